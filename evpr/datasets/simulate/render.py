@@ -13,7 +13,6 @@ exposure) in one vectorised pass is what makes 1 kHz sub-frames affordable.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -21,27 +20,12 @@ import numpy as np
 from evpr.datasets.simulate import illumination as IL
 from evpr.datasets.simulate import world as W
 from evpr.datasets.simulate.geometry import Caster, Geometry, Intrinsics, Pose
+from evpr.datasets.simulate.vehicles import Vehicle, draw_vehicles
 
 __all__ = ["Intrinsics", "Pose", "Renderer", "Vehicle"]
 
 _LUM = np.array([0.299, 0.587, 0.114], np.float32)
 _F = np.float32
-
-
-@dataclass(frozen=True)
-class Vehicle:
-    """A moving vehicle: a box face across the road (the back of a car ahead, or the front of
-    an oncoming one). ``s0`` metres at t = 0, speed ``v`` m/s (+ with us), lateral centre ``x``."""
-
-    s0: float
-    v: float
-    x: float
-    width: float
-    height: float
-    rgb: tuple[float, float, float]
-
-    def s_at(self, t_us: int) -> float:
-        return self.s0 + self.v * t_us * 1e-6
 
 
 class Renderer:
@@ -76,30 +60,32 @@ class Renderer:
         g = self.caster.cast(poses)
         world, sc = self.world, lit.scenario
         sl = slice(g.c_lo, g.c_hi)
-        b_rows = g.b.reshape(-1, 1)  # (N*H, 1)
-        e_head = self._headlights(sc, b_rows, g.t)
+        r0 = self._beam_row(sc, g.b)  # rows >= r0 may be lit by the low beams
+        e_head = None if r0 is None else self._headlights(sc, g.b.reshape(-1, 1)[r0:], g.t[r0:])
         if color:
             alb = cv2.split(cv2.remap(world.atlas_rgb[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR))
             em = lit.em_lut[cv2.remap(lit.atlas_e[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)]
             irr = self._irr_half(lit.irr, g.mapx, g.mapy, g.c_lo, 0)
             L = []
             for c in range(3):
-                e = irr[c] if e_head is None else irr[c] + e_head
+                if e_head is not None:
+                    irr[c][r0:] += e_head
                 L.append(
-                    cv2.multiply(alb[c], e, scale=1 / 255, dtype=cv2.CV_32F)
+                    cv2.multiply(alb[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F)
                     + em * _F(sc.lamp_rgb[c])
                 )
         elif e_head is None:
             L = [cv2.remap(lit.rad_y[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)]
         else:  # radiance and albedo (lit by the headlights) in one lookup
             ry = cv2.remap(lit.rad_ya[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)
-            L = [ry[..., 0] + ry[..., 1] * e_head]
+            L = [ry[..., 0].copy()]
+            L[0][r0:] += ry[r0:, :, 1] * e_head
         if math.isfinite(sc.haze_m):
             L = self._hazed(L, sc, np.exp(g.t * _F(-1 / sc.haze_m)), color)  # 0 on the sky
         self._sky(L, sc, g, poses, lit, color)
         L = self._furniture(L, g, lit, color)
         if vehicles:
-            self._vehicles(L, poses, lit, g, vehicles, color)
+            draw_vehicles(self, L, poses, lit, g, vehicles, color)
         H, Wd = self.intr.height, self.intr.width
         N = len(poses)
         out = cv2.merge(L).reshape(N, H, Wd, 3) if color else L[0].reshape(N, H, Wd)
@@ -203,11 +189,22 @@ class Renderer:
             cv2.resize(small, (mx.shape[1], mx.shape[0]), interpolation=cv2.INTER_LINEAR)
         )
 
-    def _headlights(self, sc, b_rows, t):
-        """Irradiance of the car's low beams at depth ``t`` (N*H, W) or (N*H, 1)... or None."""
+    @staticmethod
+    def _beam_row(sc, b: np.ndarray) -> int | None:
+        """First of the N*H rows that the low beams can reach (they light only below the
+        horizon; 0 for a batch of poses); None when the scenario has no headlights."""
         if sc.headlights <= 0:
             return None
-        beam = np.clip((b_rows + _F(0.03)) / _F(0.08), 0, 1) * self.beam_a
+        if b.shape[0] > 1:
+            return 0
+        return max(int(np.searchsorted(b[0, :, 0], _F(-0.03), side="right")) - 1, 0)
+
+    def _headlights(self, sc, b_rows, t, cols: slice = slice(None)):
+        """Irradiance of the car's low beams at depth ``t`` (rows, W) or (rows, 1) on the
+        rows of ``b_rows`` (rows, 1) and the image columns ``cols``... or None."""
+        if sc.headlights <= 0:
+            return None
+        beam = np.clip((b_rows + _F(0.03)) / _F(0.08), 0, 1) * self.beam_a[:, cols]
         tt = np.maximum(t, _F(2.5))  # inf (sky) gives 0
         return _F(sc.headlights * IL.HEADLIGHT_INTENSITY) * beam / (tt * tt)
 
@@ -228,75 +225,33 @@ class Renderer:
     def _furniture(self, L, g: Geometry, lit, color):
         sc = lit.scenario
         H = self.intr.height
-        ft = np.repeat(np.where(np.isfinite(g.ft), g.ft, 1e6).astype(_F), H, axis=0)  # (N*H, W)
-        e_head = self._headlights(sc, g.b.reshape(-1, 1), ft)
+        ft = np.where(np.isfinite(g.ft), g.ft, 1e6).astype(_F)  # (N, W), per column
+        if ft.shape[0] > 1:
+            ft = np.repeat(ft, H, axis=0)  # (N*H, W)
+        r0 = self._beam_row(sc, g.b)
+        e_head = (
+            None
+            if r0 is None
+            else self._headlights(sc, g.b.reshape(-1, 1)[r0:], ft[r0:] if len(ft) > 1 else ft)
+        )
         if color:
             f = cv2.split(self._fur_remap(self.world.fur_rgba, g))
             irr = cv2.split(self._fur_remap(lit.fur_irr, g, coarse=True))
             em = lit.em_lut[self._fur_remap(lit.fur_e, g)]
             Lf = []
             for c in range(3):
-                e = irr[c] if e_head is None else irr[c] + e_head
+                if e_head is not None:
+                    irr[c][r0:] += e_head
                 Lf.append(
-                    cv2.multiply(f[c], e, scale=1 / 255, dtype=cv2.CV_32F) + em * _F(sc.lamp_rgb[c])
+                    cv2.multiply(f[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F)
+                    + em * _F(sc.lamp_rgb[c])
                 )
             alpha = f[3] * _F(1 / 255)
         else:
             f = self._fur_remap(lit.fur_rad, g)  # uint8: radiance code, alpha[, albedo]
             Lf, alpha = [IL.FUR_LUT[f[..., 0]]], f[..., 1] * _F(1 / 255)
             if e_head is not None:
-                Lf[0] += f[..., 2] * (e_head * _F(1 / 255))
+                Lf[0][r0:] += f[r0:, :, 2] * (e_head * _F(1 / 255))
         if math.isfinite(sc.haze_m):
             Lf = self._hazed(Lf, sc, np.exp(-ft / _F(sc.haze_m)), color)
         return [p + alpha * (q - p) for p, q in zip(L, Lf, strict=True)]
-
-    def _vehicles(self, L, poses, lit, g: Geometry, vehicles, color) -> None:
-        sc = lit.scenario
-        H = self.intr.height
-        for n, pose in enumerate(poses):
-            rows = slice(n * H, (n + 1) * H)
-            b, fwd, lat = g.b[n], g.fwd[n], g.lat[n]
-            for v in vehicles:
-                sv = v.s_at(pose.t_us)
-                if not (pose.s + 2.0 < sv < pose.s + 120.0):
-                    continue
-                t = (sv - pose.s) / np.maximum(fwd, 1e-6)  # (W,)
-                uc = (pose.x + t * lat - (v.x - v.width / 2)) / v.width  # 0..1 across the face
-                vc = (pose.h - b * t.astype(_F)[None, :]) / _F(v.height)
-                m = (
-                    ((uc >= 0) & (uc <= 1))[None, :]
-                    & (vc >= 0.12)
-                    & (vc <= 1)
-                    & (t.astype(_F)[None, :] < g.t[rows])
-                )
-                if not m.any():
-                    continue
-                j = int(
-                    np.clip(
-                        (sv - self.world.s_origin) / (W.RES_M * IL.COARSE), 0, lit.irr.shape[1] - 1
-                    )
-                )
-                gi = (
-                    self.world.bands["ground"].row0 + int((v.x + W.GROUND_HALF_M) / W.RES_M)
-                ) // IL.COARSE
-                e = lit.irr[gi, j] * 0.7
-                uu = np.broadcast_to(uc[None, :], m.shape)[m]
-                vv = vc[m]
-                alb = np.tile(np.array(v.rgb, _F), (len(uu), 1))
-                alb[(vv > 0.6) & (vv < 0.92) & (uu > 0.08) & (uu < 0.92)] = (
-                    0.04,
-                    0.05,
-                    0.06,
-                )  # window
-                alb[vv < 0.25] *= 0.3  # bumper, shadow underneath
-                td = np.broadcast_to(t[None, :], m.shape)[m].astype(_F)
-                eh = self._headlights(sc, b, np.broadcast_to(t.astype(_F)[None, :], m.shape))
-                rad = alb * (e + (eh[m][:, None] if eh is not None else 0))
-                lamp = (vv > 0.4) & (vv < 0.55) & ((uu < 0.16) | (uu > 0.84))
-                if sc.lamps > 0 or sc.headlights > 0:
-                    rad[lamp] = (2500.0, 300.0, 200.0) if v.v > 0 else (8000.0, 7500.0, 6500.0)
-                if math.isfinite(sc.haze_m):
-                    tr = np.exp(-td / sc.haze_m)[:, None]
-                    rad = rad * tr + sc.horizon * np.array(sc.horizon_rgb, _F) * (1 - tr)
-                for c, p in enumerate(L):
-                    p[rows][m] = rad[:, c] if color else rad @ _LUM
