@@ -67,6 +67,11 @@ class Lighting:
     fur_rad: np.ndarray
     sun_rel_az: np.ndarray
 
+    @property
+    def any_emission(self) -> bool:
+        """Whether anything emits light in this scenario (else emission terms are skipped)."""
+        return bool(self.em_lut.any())
+
 
 def _radiance(
     y8: np.ndarray, irr_y: np.ndarray, e8: np.ndarray, em_lut: np.ndarray, chunk: int = 4096

@@ -64,16 +64,19 @@ class Renderer:
         e_head = None if r0 is None else self._headlights(sc, g.b.reshape(-1, 1)[r0:], g.t[r0:])
         if color:
             alb = cv2.split(cv2.remap(world.atlas_rgb[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR))
-            em = lit.em_lut[cv2.remap(lit.atlas_e[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)]
+            em = (  # cv2.LUT: ~8x faster than indexing a table with an image
+                cv2.LUT(cv2.remap(lit.atlas_e[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR), lit.em_lut)
+                if lit.any_emission
+                else None
+            )
             irr = self._irr_half(lit.irr, g.mapx, g.mapy, g.c_lo, 0)
             L = []
             for c in range(3):
                 if e_head is not None:
                     irr[c][r0:] += e_head
-                L.append(
-                    cv2.multiply(alb[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F)
-                    + em * _F(sc.lamp_rgb[c])
-                )
+                L.append(cv2.multiply(alb[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F))
+                if em is not None:
+                    L[c] += em * _F(sc.lamp_rgb[c])
         elif e_head is None:
             L = [cv2.remap(lit.rad_y[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)]
         else:  # radiance and albedo (lit by the headlights) in one lookup
@@ -237,21 +240,20 @@ class Renderer:
         if color:
             f = cv2.split(self._fur_remap(self.world.fur_rgba, g))
             irr = cv2.split(self._fur_remap(lit.fur_irr, g, coarse=True))
-            em = lit.em_lut[self._fur_remap(lit.fur_e, g)]
+            em = cv2.LUT(self._fur_remap(lit.fur_e, g), lit.em_lut) if lit.any_emission else None
             Lf = []
             for c in range(3):
                 if e_head is not None:
                     irr[c][r0:] += e_head
-                Lf.append(
-                    cv2.multiply(f[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F)
-                    + em * _F(sc.lamp_rgb[c])
-                )
+                Lf.append(cv2.multiply(f[c], irr[c], scale=1 / 255, dtype=cv2.CV_32F))
+                if em is not None:
+                    Lf[c] += em * _F(sc.lamp_rgb[c])
             alpha = f[3] * _F(1 / 255)
         else:
-            f = self._fur_remap(lit.fur_rad, g)  # uint8: radiance code, alpha[, albedo]
-            Lf, alpha = [IL.FUR_LUT[f[..., 0]]], f[..., 1] * _F(1 / 255)
+            f = cv2.split(self._fur_remap(lit.fur_rad, g))  # uint8: radiance code, alpha[, albedo]
+            Lf, alpha = [cv2.LUT(f[0], IL.FUR_LUT)], f[1] * _F(1 / 255)
             if e_head is not None:
-                Lf[0][r0:] += f[r0:, :, 2] * (e_head * _F(1 / 255))
+                Lf[0][r0:] += f[2][r0:] * (e_head * _F(1 / 255))
         if math.isfinite(sc.haze_m):
             Lf = self._hazed(Lf, sc, np.exp(-ft / _F(sc.haze_m)), color)
         return [p + alpha * (q - p) for p, q in zip(L, Lf, strict=True)]

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 RES_M = 0.1  # texel size of every texture band, metres
 BACK_M = 12.0  # atlas starts this far before s = 0
-FAR_M = 200.0  # rendering distance; the atlas extends this far past the route's end
+FAR_M = 150.0  # rendering distance; the atlas extends this far past the route's end
 ROAD_HALF_M = 6.0
 FURNITURE_D_M = 6.8
 FACADE_H_M = 16.0  # height of the facade texture band (buildings are capped at this)
