@@ -1,7 +1,7 @@
 """The illumination scenarios of the six Brisbane-Event-VPR traverses, and emission levels.
 
 Radiance is in arbitrary linear units, roughly cd/m^2: a white wall facing the afternoon sun
-is ~10^4, a lamp-lit road at night ~10, an unlit street at night ~0.01. Traverse times are
+is ~10^4, a lamp-lit road at night ~10, a street lit only by the night sky ~1. Traverse times are
 those of Brisbane-Event-VPR (local time, late April 2020: sunset ~17:35, sunrise ~06:10, the
 sun in the north-west in the afternoon and north-east in the morning): daytime 15:10, sunset1
 17:03, sunset2 17:24, sunrise 06:20, morning 09:14, night 18:12.
@@ -86,10 +86,12 @@ SCENARIOS: dict[str, Scenario] = {
             zenith_rgb=(0.85, 0.87, 0.9), horizon_rgb=(0.9, 0.9, 0.92), haze_m=140,
         ),
         Scenario(  # after dusk: street lamps, lit windows and shops, headlights; dark elsewhere
-            "night", sun_elevation_deg=-20, sun_azimuth_deg=270, sun=0.0, sun_rgb=(1, 1, 1),
-            sky=0.3, sky_rgb=(0.6, 0.65, 1.0), zenith=0.08, horizon=0.4,
+            # (18:12 is ~37 min after sunset: the last of the twilight plus the city's sky glow
+            # still light the facades dimly; the cameras run out of exposure and gain)
+            "night", sun_elevation_deg=-8, sun_azimuth_deg=270, sun=0.0, sun_rgb=(1, 1, 1),
+            sky=6.0, sky_rgb=(0.6, 0.65, 1.0), zenith=1.0, horizon=4.0,
             zenith_rgb=(0.2, 0.25, 0.45), horizon_rgb=(0.5, 0.4, 0.35), haze_m=1500, lamps=1.0,
-            windows_lit=0.3, shops_lit=0.75, signs_lit=0.6, emission=20000, headlights=1.0,
+            windows_lit=0.08, shops_lit=0.2, signs_lit=0.25, emission=20000, headlights=1.0,
         ),
     )
 }
