@@ -8,12 +8,14 @@ preprocessing and mining are not included; they are a few per cent of a step on 
 sizes are the presets' training defaults (``evpr.training.config.TRAIN_DEFAULTS``) unless
 overridden.
 
-    .venv/bin/python benchmarks/bench_train.py [--presets lite paper] [--iters 3] [--device auto]
+    .venv/bin/python benchmarks/bench_train.py [--presets lite paper] [--iters 3] [--threads 1 2]
+        [--device auto]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -78,20 +80,24 @@ def main() -> None:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--batch-size", type=int, default=None, help="anchors per step")
     ap.add_argument("--n-neg", type=int, default=None, help="negatives per anchor")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch CPU threads")
     args = ap.parse_args()
     dev = select_device(args.device)
-    print(f"device: {dev}, torch threads: {torch.get_num_threads()}")
+    print(f"device: {dev}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     print(
-        f"{'preset':8s} {'input':>8s} {'params':>8s} {'anchors':>8s} {'images':>7s} "
-        f"{'s/iter':>8s} {'img/s':>7s}"
+        f"{'preset':8s} {'input':>8s} {'params':>8s} {'threads':>7s} {'anchors':>8s} "
+        f"{'images':>7s} {'s/iter':>8s} {'img/s':>7s}"
     )
     for p in args.presets:
-        r = bench(p, args.iters, dev, args.batch_size, args.n_neg)
-        print(
-            f"{r['preset']:8s} {r['input']:>8s} {r['params_M']:7.1f}M {r['anchors']:8d} "
-            f"{r['images']:7d} {r['s_per_iter']:8.2f} {r['images'] / r['s_per_iter']:7.1f}",
-            flush=True,
-        )
+        for th in args.threads if dev.type == "cpu" else [torch.get_num_threads()]:
+            torch.set_num_threads(th)
+            r = bench(p, args.iters, dev, args.batch_size, args.n_neg)
+            print(
+                f"{r['preset']:8s} {r['input']:>8s} {r['params_M']:7.1f}M {th:7d} "
+                f"{r['anchors']:8d} {r['images']:7d} {r['s_per_iter']:8.2f} "
+                f"{r['images'] / r['s_per_iter']:7.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -69,7 +69,8 @@ def default_spec(
     }
 
 
-def _resize(img: np.ndarray, spec: dict[str, Any]) -> np.ndarray:
+def resize_to_input(img: np.ndarray, spec: dict[str, Any]) -> np.ndarray:
+    """Resize ``img`` (h, w[, c]) to the spec's network input size, as every stage does."""
     w, h = int(spec["width"]), int(spec["height"])
     if img.shape[1] == w and img.shape[0] == h:
         return img
@@ -111,7 +112,7 @@ def preprocess_event_frames(
         f = np.asarray(f)
         if f.ndim != 2 or f.dtype != np.uint8:
             raise EvprError(f"an event frame must be a 2-D uint8 array, got {f.dtype} {f.shape}")
-        out.append(_resize(f, spec)[..., None])
+        out.append(resize_to_input(f, spec)[..., None])
     if not out:
         raise EvprError("no event frames to preprocess")
     return _normalise(np.stack(out), spec)
@@ -143,7 +144,7 @@ def preprocess_images(
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         elif img.ndim != 3 or img.shape[2] != 3:
             raise EvprError(f"an image must be (h, w, 3) BGR, got shape {img.shape}")
-        img = _resize(img, spec)
+        img = resize_to_input(img, spec)
         if spec.get("channel_order", "RGB") == "RGB":
             img = img[..., ::-1]
         out.append(img)

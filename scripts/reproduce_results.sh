@@ -11,7 +11,8 @@
 #
 # Every stage skips work already done (delete WORK_DIR, or a run directory in it, to redo it).
 # Environment: MINUTES (default 10), DEVICE (default auto: CUDA when present), SEED (default 0),
-# EVPR (default .venv/bin/evpr). Writes WORK_DIR/eval/{tables.md,results.json,recall_curves.png}
+# JOBS (trainings run at once, default 1; with JOBS=2 on a 2-core CPU each training gets one
+# thread and the four take 2 x MINUTES of wall time), EVPR (default .venv/bin/evpr). Writes WORK_DIR/eval/{tables.md,results.json,recall_curves.png}
 # and WORK_DIR/timings.txt (seconds per stage, machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +22,7 @@ MINUTES=${MINUTES:-10}
 DEVICE=${DEVICE:-auto}
 SEED=${SEED:-0}
 EVPR=${EVPR:-.venv/bin/evpr}
+JOBS=${JOBS:-1}
 DATA="$WORK/demo-route"
 mkdir -p "$WORK"
 TIMINGS="$WORK/timings.txt"
@@ -39,17 +41,27 @@ stage() {  # stage NAME COMMAND...: run, append "NAME seconds" to the timings fi
     echo "# $(date -u +%Y-%m-%dT%H:%M:%SZ) $(uname -srm)"
     echo "# cpu: $(nproc) x $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//')"
     echo "# torch threads: $(.venv/bin/python -c 'import torch; print(torch.get_num_threads())')"
-    echo "# minutes per training: $MINUTES, device: $DEVICE, seed: $SEED"
+    echo "# minutes per training: $MINUTES, device: $DEVICE, seed: $SEED, trainings at once: $JOBS"
 } >>"$TIMINGS"
 
 stage simulate "$EVPR" simulate --preset demo --seed "$SEED" --out "$DATA"
 
+THREADS=()
+if [ "$JOBS" -gt 1 ]; then THREADS=(--threads 1); fi
 # run name, query modality, database modality
+i=0
 for spec in cross_modal:event:rgb rgb:rgb:rgb aps:aps:aps events:event:event; do
     IFS=: read -r name q d <<<"$spec"
     stage "train_$name" "$EVPR" train --dataset "$DATA" --preset lite --out "$WORK/$name" \
         --query-modality "$q" --database-modality "$d" --max-minutes "$MINUTES" \
-        --seed "$SEED" --device "$DEVICE" --cache-dir "$WORK/cache"
+        --seed "$SEED" --device "$DEVICE" --cache-dir "$WORK/cache/$name" "${THREADS[@]}" \
+        >"$WORK/train_$name.out" 2>&1 &
+    i=$((i + 1))
+    if [ $((i % JOBS)) -eq 0 ]; then wait; fi
+done
+wait
+for name in cross_modal rgb aps events; do
+    test -f "$WORK/$name/best.pt" || { echo "training $name failed: see $WORK/train_$name.out"; exit 1; }
 done
 
 stage evaluate "$EVPR" evaluate --dataset "$DATA" --out "$WORK/eval" --device "$DEVICE" \

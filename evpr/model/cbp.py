@@ -73,7 +73,15 @@ class Reranker(nn.Module):
     - ``pair(a (B, F), b (B, F)) -> logits (B,)``: a = query-branch, b = database-branch feature.
     """
 
-    def __init__(self, in_dim: int, sketch_dim: int, hidden: list[int], seed: int = 0):
+    def __init__(
+        self,
+        in_dim: int,
+        sketch_dim: int,
+        hidden: list[int],
+        seed: int = 0,
+        init: str = "trace",
+        init_gain: float = 8.0,
+    ):
         super().__init__()
         self.cbp = CompactBilinearPooling(in_dim, sketch_dim, seed=seed)
         h1, h2 = int(hidden[0]), int(hidden[1])
@@ -85,6 +93,48 @@ class Reranker(nn.Module):
             nn.Linear(h2, 1),
         )
         self.scale = math.sqrt(sketch_dim)
+        if init == "trace":
+            self.init_trace_readout(init_gain)
+        elif init != "random":
+            raise ValueError(f"init={init!r}: expected 'trace' or 'random'")
+
+    @torch.no_grad()
+    def trace_readout(self) -> torch.Tensor:
+        """(m,) weights w with ``w . CBP(a, b) = sum_i a_i b_i`` up to hash collisions.
+
+        The Count Sketch of the outer product puts the diagonal term a_i b_i at position
+        (h_a(i) + h_b(i)) mod m with sign s_a(i) s_b(i); summing those entries reads the trace,
+        i.e. the dot product of the two features.
+        """
+        c = self.cbp
+        w = torch.zeros(c.out_dim, device=c.hash_a.device)
+        w.index_add_(0, (c.hash_a + c.hash_b) % c.out_dim, c.sign_a * c.sign_b)
+        return w
+
+    @torch.no_grad()
+    def init_trace_readout(self, gain: float = 8.0) -> None:
+        """Start g_tau as ``gain * (cos(a, b) - 0.5)``, a similarity the BCE loss can refine.
+
+        Two units of each hidden layer carry +x and -x through the ReLUs (their difference is
+        x); the other units keep PyTorch's random initialisation, and their output weights start
+        at zero. A randomly initialised MLP
+        on the sketch takes thousands of steps to find the trace (not in the paper; measured
+        in docs/training.md).
+        """
+        l1, l2, l3 = self.mlp[0], self.mlp[2], self.mlp[4]
+        if l1.out_features < 2 or l2.out_features < 2:
+            return
+        w = self.trace_readout() / self.scale  # the fused vector is scaled by sqrt(m)
+        l1.weight[:2] = torch.stack([w, -w])
+        l1.bias[:2] = 0.0
+        l2.weight[:2] = 0.0
+        l2.weight[0, :2] = torch.tensor([1.0, -1.0])
+        l2.weight[1, :2] = torch.tensor([-1.0, 1.0])
+        l2.bias[:2] = 0.0
+        l2.weight[2:, :2] = 0.0  # the other units do not see the readout at the start
+        l3.weight.zero_()  # the other paths start silent (they learn from the first step)
+        l3.weight[0, :2] = torch.tensor([gain, -gain])
+        l3.bias.fill_(-0.5 * gain)
 
     def pair(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         fused = self.cbp(a, b) * self.scale

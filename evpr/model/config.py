@@ -38,6 +38,8 @@ class ModelConfig:
         vlad_dim: NetVLAD D (the local-feature dimension); descriptor = K * D.
         vlad_center: subtract a running mean from the intra-normalised NetVLAD descriptor
             before its final L2 normalisation (not in the paper; see docs/training.md).
+        vlad_center_mode: ``"batch"`` (training subtracts the batch mean) or ``"running"``
+            (training subtracts the running mean, as inference does); see ``NetVLAD``.
         cls_channels: output channels of the convs of the classification head ``f_omega``
             (the first one has stride 2).
         cls_pool: (h, w) of the adaptive average pool before the fully connected layer.
@@ -46,8 +48,14 @@ class ModelConfig:
         sketch_dim: Count Sketch size m of compact bilinear pooling (paper: 1024).
         sketch_seed: seed of the fixed Count Sketch hashes and signs.
         mlp_hidden: hidden sizes of the 3-layer similarity MLP (two hidden layers + output).
+        mlp_init: ``"trace"``: the MLP starts as a scaled cosine similarity of the two features
+            (read off the sketched outer product; see ``Reranker.init_trace_readout``), or
+            ``"random"`` (PyTorch's default initialisation).
         query_modality: modality of the query branch (``event_branch``): event, rgb or aps.
         database_modality: modality of the database branch (``image_branch``).
+        share_branches: one branch (one set of weights) embeds both sides; only with the same
+            modality on both sides: the single-modality baselines of Table II are one network,
+            as in NetVLAD.
     """
 
     name: str = "lite"
@@ -59,6 +67,7 @@ class ModelConfig:
     num_clusters: int = 16
     vlad_dim: int = 64
     vlad_center: bool = False
+    vlad_center_mode: str = "batch"
     cls_channels: list[int] = field(default_factory=list)
     cls_pool: list[int] = field(default_factory=lambda: [2, 2])
     cls_dim: int = 256
@@ -66,14 +75,21 @@ class ModelConfig:
     sketch_dim: int = 256
     sketch_seed: int = 0
     mlp_hidden: list[int] = field(default_factory=lambda: [128, 32])
+    mlp_init: str = "trace"
     query_modality: str = "event"
     database_modality: str = "rgb"
+    share_branches: bool = False
 
     def __post_init__(self) -> None:
         for attr in ("query_modality", "database_modality"):
             v = getattr(self, attr)
             if v not in MODALITY_CHANNELS:
                 raise ModelError(f"{attr}={v!r}: expected one of {sorted(MODALITY_CHANNELS)}")
+        if self.share_branches and self.query_modality != self.database_modality:
+            raise ModelError(
+                f"share_branches needs one modality on both sides, got {self.query_modality} "
+                f"-> {self.database_modality}"
+            )
         if len(self.retr_channels) != 3:
             raise ModelError(f"retr_channels={self.retr_channels}: the paper's f_phi has 3 convs")
         if not self.cls_channels:
@@ -149,8 +165,8 @@ PRESETS: dict[str, ModelConfig] = {
         vlad_center=True,
         cls_channels=[96, 64],
         cls_pool=[2, 2],
-        cls_dim=256,
-        sketch_dim=256,
+        cls_dim=64,  # n < m: the sketch's collision noise ~ sqrt(n / m) (docs/training.md)
+        sketch_dim=512,
         mlp_hidden=[128, 32],
     ),
     # For the tests: trains a few steps in seconds.

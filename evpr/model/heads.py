@@ -37,6 +37,7 @@ class RetrievalHead(nn.Module):
         dim: int,
         batch_norm: bool = False,
         center: bool = False,
+        center_mode: str = "batch",
     ):
         super().__init__()
         layers: list[nn.Module] = []
@@ -46,7 +47,7 @@ class RetrievalHead(nn.Module):
             layers += _conv(c, v, batch_norm and not last, relu=not last)
             c = v
         self.convs = nn.Sequential(*layers)
-        self.netvlad = NetVLAD(c, num_clusters, dim, center=center)
+        self.netvlad = NetVLAD(c, num_clusters, dim, center=center, center_mode=center_mode)
 
     def local_features(self, feat: torch.Tensor) -> torch.Tensor:
         """Backbone features -> NetVLAD's normalised local features (B, D, h, w)."""

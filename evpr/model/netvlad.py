@@ -30,10 +30,13 @@ class NetVLAD(nn.Module):
         dim: D, the local-feature dimension; if it differs from ``in_channels`` a 1x1 conv
             projects the input to ``dim`` channels first.
         normalize_input: L2-normalise each local feature over channels (NetVLAD default).
-        center: centre the intra-normalised descriptor before the final L2 normalisation, as
-            BatchNorm centres (no scaling): in training by the batch mean (gradient through
-            it), in eval mode by a running mean (updated with ``center_momentum`` by every
-            training forward). Not in NetVLAD or Ji et al.: trained from scratch, each
+        center: centre the intra-normalised descriptor before the final L2 normalisation by
+            a running mean (updated with ``center_momentum`` by every training forward).
+        center_mode: ``"batch"`` (default): training subtracts the batch mean (gradient
+            through it), as BatchNorm does; ``"running"``: training subtracts the running mean
+            too (detached, after this batch's update), the function inference computes. On
+            the demo route, ``running`` reached a test Recall@1 of 0.11 where ``batch``
+            reached 0.35 (lite, 6 minutes; docs/training.md). Not in NetVLAD or Ji et al.: trained from scratch, each
             modality's descriptors are dominated by a constant component (clusters with little
             assignment still give unit-norm blocks), and one database image becomes the
             nearest to every query (see docs/training.md).
@@ -49,6 +52,7 @@ class NetVLAD(nn.Module):
         normalize_input: bool = True,
         center: bool = False,
         center_momentum: float = 0.1,
+        center_mode: str = "batch",
     ):
         super().__init__()
         self.in_channels = in_channels
@@ -63,6 +67,9 @@ class NetVLAD(nn.Module):
         nn.init.zeros_(self.assign.bias)
         self.center = center
         self.center_momentum = center_momentum
+        if center_mode not in ("running", "batch"):
+            raise ModelError(f"center_mode={center_mode!r}: expected 'running' or 'batch'")
+        self.center_mode = center_mode
         if center:
             self.register_buffer("running_mean", torch.zeros(num_clusters * dim))
 
@@ -97,7 +104,10 @@ class NetVLAD(nn.Module):
                 with torch.no_grad():
                     rm = m.detach().float().to(self.running_mean.dtype)
                     self.running_mean.lerp_(rm, self.center_momentum)
-                vlad = vlad - m
+                if self.center_mode == "batch":
+                    vlad = vlad - m
+                else:
+                    vlad = vlad - self.running_mean.to(vlad.dtype)
             else:
                 vlad = vlad - self.running_mean.to(vlad.dtype)
         return F.normalize(vlad, p=2, dim=1)

@@ -38,6 +38,7 @@ class Branch(nn.Module):
             config.vlad_dim,
             config.batch_norm,
             config.vlad_center,
+            config.vlad_center_mode,
         )
         self.classification = ClassificationHead(
             c,
@@ -82,6 +83,25 @@ class Branch(nn.Module):
         self.train(was)
 
     @torch.no_grad()
+    def recalibrate(self, inputs: list[torch.Tensor]) -> None:
+        """Precise statistics: BatchNorm running statistics and the NetVLAD running mean set
+        to their values over ``inputs`` (a list of batches), instead of the momentum averages
+        of the last few training batches. Restores the previous mode.
+
+        With 8 anchors a batch, the momentum averages are noisy enough that the eval-mode
+        network changed visibly between validations at a tiny learning rate (val Recall@1 0.60
+        -> 0.43 over the last 140 steps of a cosine schedule); see docs/training.md.
+        """
+        self.calibrate_batchnorm(inputs)
+        nv = self.retrieval.netvlad
+        if nv.center:
+            was = self.training
+            self.eval()
+            vl = [nv.intra_normalised(self.retrieval.convs(self.backbone(x))) for x in inputs]
+            nv.set_center(torch.cat(vl))
+            self.train(was)
+
+    @torch.no_grad()
     def init_netvlad(
         self, inputs: list[torch.Tensor], max_descriptors: int = 50_000, seed: int = 0
     ) -> None:
@@ -101,22 +121,29 @@ class Branch(nn.Module):
         nv = self.retrieval.netvlad
         nv.init_from_descriptors(desc, seed=seed)
         if nv.center:
-            self.eval()
-            vl = [nv.intra_normalised(self.retrieval.convs(self.backbone(x))) for x in inputs]
-            nv.set_center(torch.cat(vl))
-            self.train(was)
+            self.recalibrate(inputs)
 
 
 class CrossModalNet(nn.Module):
-    """The full network: ``event_branch`` (query), ``image_branch`` (database), ``reranker``."""
+    """The full network: ``event_branch`` (query), ``image_branch`` (database), ``reranker``.
+
+    With ``config.share_branches`` the two names are one module (one set of weights).
+    """
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
         self.event_branch = Branch(config, MODALITY_CHANNELS[config.query_modality])
-        self.image_branch = Branch(config, MODALITY_CHANNELS[config.database_modality])
+        if config.share_branches:  # one network for both sides (single-modality baselines)
+            self.image_branch = self.event_branch
+        else:
+            self.image_branch = Branch(config, MODALITY_CHANNELS[config.database_modality])
         self.reranker = Reranker(
-            config.cls_dim, config.sketch_dim, config.mlp_hidden, seed=config.sketch_seed
+            config.cls_dim,
+            config.sketch_dim,
+            config.mlp_hidden,
+            seed=config.sketch_seed,
+            init=config.mlp_init,
         )
 
     @property

@@ -28,6 +28,11 @@ class TrainConfig:
         optimizer: ``"adam"`` or ``"sgd"`` (paper: SGD, lr 0.1; see docs/training.md).
         lr, momentum, weight_decay: optimizer parameters.
         grad_clip: max gradient norm (None: no clipping).
+        schedule: ``"cosine"`` (learning rate decays from ``lr`` to ``lr * final_lr`` over the
+            run: its step limit, time limit or epochs, whichever ends it first) or
+            ``"constant"``.
+        warmup_steps: linear learning-rate warm-up over the first steps.
+        final_lr: the cosine schedule's last learning rate, as a fraction of ``lr``.
         epochs: default number of epochs when no step/time limit is given.
         min_crop: augmentation: random crops of side scale in [min_crop, 1] (1 disables).
         cache_scale: cached inputs are this many times the network input size.
@@ -39,8 +44,19 @@ class TrainConfig:
         val_max_queries: at most this many val queries per traverse (None: all).
         rerank_k: validation re-ranks the top ``rerank_k`` retrieved (the hybrid method).
         select: ``"retrieval"`` or ``"hybrid"``: which mean val Recall@1 picks ``best.pt``.
+        select_from: fraction of the run (the cosine schedule's progress) before which a
+            checkpoint only becomes ``best.pt`` while no later one exists: the demo route's
+            val split (30 places a traverse, chance 0.22) is small enough that an early,
+            high-learning-rate checkpoint wins by noise (one 6-minute ``lite`` run kept its
+            step-130 checkpoint of 432, val 0.57, test 0.19; docs/training.md). 0 disables
+            the rule.
         netvlad_init_images: images per branch whose features initialise NetVLAD (k-means).
+        calib_images: train inputs per branch over which BatchNorm running statistics and
+            the NetVLAD running mean are recomputed before every validation and mining
+            refresh ("precise BN"; 0 keeps the momentum averages).
         amp: bfloat16 autocast on CUDA (ignored on CPU).
+        channels_last: train in the NHWC memory format (a forward + backward of the ``lite``
+            image branch took 0.45 s instead of 0.72 s for 24 images on one CPU core).
         eval_batch_size: batch size of embedding for validation and the mining cache.
     """
 
@@ -57,6 +73,9 @@ class TrainConfig:
     momentum: float = 0.9
     weight_decay: float = 0.0
     grad_clip: float | None = None
+    schedule: str = "cosine"
+    warmup_steps: int = 20
+    final_lr: float = 0.02
     epochs: int = 30
     min_crop: float = 0.8
     cache_scale: float = 1.25
@@ -67,8 +86,11 @@ class TrainConfig:
     val_max_queries: int | None = None
     rerank_k: int = 10
     select: str = "retrieval"
+    select_from: float = 0.5
     netvlad_init_images: int = 64
+    calib_images: int = 256
     amp: bool = False
+    channels_last: bool = True
     eval_batch_size: int = 64
 
     def __post_init__(self) -> None:
@@ -76,6 +98,8 @@ class TrainConfig:
             raise EvprError(f"positives={self.positives!r}: expected 'database' or 'same'")
         if self.optimizer not in ("adam", "sgd"):
             raise EvprError(f"optimizer={self.optimizer!r}: expected 'adam' or 'sgd'")
+        if self.schedule not in ("cosine", "constant"):
+            raise EvprError(f"schedule={self.schedule!r}: expected 'cosine' or 'constant'")
         if self.select not in ("retrieval", "hybrid"):
             raise EvprError(f"select={self.select!r}: expected 'retrieval' or 'hybrid'")
         for name in ("batch_size", "n_neg", "n_candidates", "refresh_every", "epochs"):
@@ -105,6 +129,7 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "n_neg": 2,
         "refresh_every": 10,
         "netvlad_init_images": 16,
+        "calib_images": 64,
         "epochs": 3,
     },
 }

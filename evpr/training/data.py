@@ -5,8 +5,9 @@ training and serving preprocess identically. Raw inputs are cached in memory as 
 ``cache_scale`` x the network input size (event frames are built once per sample with
 :func:`evpr.events.frame.event_frame` on the dataset's sensor grid; optionally kept on disk in
 ``cache_dir``). Training views are random crops (scale in [min_crop, 1], random position: shifts
-and crops) of the cached array, resized by the preprocessing; evaluation views are the whole
-cached array.
+and crops) of the cached array, resized by the preprocessing; evaluation views (validation, the
+mining cache) are the raw input resized once to the network input, exactly as export, the index
+builder and the service preprocess it (no train/serve skew).
 
 Triplets (Ji et al., Sec. III-D): anchor = the query-modality input of a train sample (event
 frame), positive = the database-modality image of the same place, negative = a database image of
@@ -21,6 +22,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +35,7 @@ from evpr.datasets.format import Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.errors import EmptyWindowError, EvprError
 from evpr.events.frame import FrameConfig, event_frame
-from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.preprocess import preprocess_event_frames, preprocess_images, resize_to_input
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +77,7 @@ class InputStore:
         self.cache_size = (max(1, round(w * cache_scale)), max(1, round(h * cache_scale)))
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._mem: dict[Key, np.ndarray] = {}
+        self._view: dict[Key, np.ndarray] = {}
         self.missing: set[Key] = set()
 
     def _shrink(self, img: np.ndarray) -> np.ndarray:
@@ -83,11 +86,17 @@ class InputStore:
             return np.ascontiguousarray(img)
         return cv2.resize(img, (cw, ch), interpolation=cv2.INTER_AREA)
 
+    def _put(self, key: Key, raw: np.ndarray) -> None:
+        """Cache ``raw`` (the full-resolution input): a crop source and the evaluation view."""
+        part = self.spec["event" if key[2] == "event" else "image"]
+        self._mem[key] = self._shrink(raw)
+        self._view[key] = np.ascontiguousarray(resize_to_input(raw, part))
+
     def _frames_file(self, traverse: str) -> Path | None:
         if self.cache_dir is None:
             return None
         tag = json.dumps(
-            [str(self.ds.root), traverse, self.frame_config.to_dict(), self.cache_size],
+            [str(self.ds.root), traverse, self.frame_config.to_dict(), "full-resolution/2"],
             sort_keys=True,
         )
         h = hashlib.sha1(tag.encode()).hexdigest()[:12]
@@ -103,7 +112,7 @@ class InputStore:
             with np.load(path) as z:
                 idx, frames, bad = z["index"], z["frames"], z["bad"]
             for i, f in zip(idx.tolist(), frames, strict=True):
-                self._mem[(traverse, i, "event")] = f
+                self._put((traverse, i, "event"), f)
             self.missing.update((traverse, int(i), "event") for i in bad)
             todo = [s for s in todo if _key(s, "event") not in self._mem]
             todo = [s for s in todo if _key(s, "event") not in self.missing]
@@ -116,6 +125,7 @@ class InputStore:
         t_end = np.array([s.t_us for s in todo], dtype=np.int64)
         hi = np.asarray(archive.searchsorted(t_end, "right"))
         lo = np.asarray(archive.searchsorted(t_end - win, "right"))
+        full: dict[int, np.ndarray] = {}  # full-resolution frames built here (for the disk cache)
         bar = tqdm(total=len(todo), desc=f"event frames {traverse}", leave=False, unit="frame")
         i = 0
         while i < len(todo):  # read runs of consecutive windows in one go (bounded memory)
@@ -131,21 +141,24 @@ class InputStore:
                 except EmptyWindowError:
                     self.missing.add(_key(s, "event"))
                     continue
-                self._mem[_key(s, "event")] = self._shrink(f)
+                self._put(_key(s, "event"), f)
+                full[s.index] = f
             bar.update(j - i)
             i = j
         bar.close()
         if path is not None:
-            mine = sorted(k[1] for k in self._mem if k[0] == traverse and k[2] == "event")
+            if path.is_file():  # keep what an earlier run cached for other samples
+                with np.load(path) as z:
+                    for i, f in zip(z["index"].tolist(), z["frames"], strict=True):
+                        full.setdefault(int(i), f)
+            mine = sorted(full)
             bad = sorted(k[1] for k in self.missing if k[0] == traverse and k[2] == "event")
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.stem + ".tmp.npz")
-            np.savez(
+            tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+            np.savez_compressed(
                 tmp,
                 index=np.array(mine, np.int64),
-                frames=np.stack([self._mem[(traverse, i, "event")] for i in mine])
-                if mine
-                else np.zeros((0, self.cache_size[1], self.cache_size[0]), np.uint8),
+                frames=np.stack([full[i] for i in mine]) if mine else np.zeros((0, h, w), np.uint8),
                 bad=np.array(bad, np.int64),
             )
             tmp.replace(path)
@@ -160,7 +173,7 @@ class InputStore:
             if img is None:
                 self.missing.add(_key(s, modality))
                 continue
-            self._mem[_key(s, modality)] = self._shrink(img)
+            self._put(_key(s, modality), img)
 
     def load(self, samples: list[Sample], modality: str) -> list[Sample]:
         """Cache the ``modality`` inputs of ``samples``; returns those that have one."""
@@ -194,10 +207,12 @@ class InputStore:
         rng: np.random.Generator | None = None,
         min_crop: float = 0.8,
     ) -> np.ndarray:
-        """Network inputs float32 (B, C, H, W); random crops when ``rng`` is given."""
-        arrs = [self.raw(s, modality) for s in samples]
-        if rng is not None:
-            arrs = [random_crop(a, rng, min_crop) for a in arrs]
+        """Network inputs float32 (B, C, H, W): random crops of the cache when ``rng`` is
+        given, else the evaluation views (the serving preprocessing)."""
+        if rng is None:
+            arrs = [self._view[_key(s, modality)] for s in samples]
+        else:
+            arrs = [random_crop(self.raw(s, modality), rng, min_crop) for s in samples]
         if modality == "event":
             return preprocess_event_frames(arrs, self.spec["event"])
         return preprocess_images(arrs, self.spec["image"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import random
 import time
 from collections.abc import Callable
@@ -31,6 +32,17 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
     return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
+def scheduled_lr(cfg: TrainConfig, step: int, progress: float) -> float:
+    """Learning rate at ``step`` with ``progress`` in [0, 1] of the run done: linear warm-up
+    over ``cfg.warmup_steps``, then cosine decay to ``cfg.lr * cfg.final_lr`` (or constant)."""
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
+    if cfg.schedule == "constant":
+        return cfg.lr * warm
+    p = min(1.0, max(0.0, progress))
+    lo = cfg.final_lr
+    return cfg.lr * warm * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * p)))
+
+
 class Trainer:
     """Runs epochs of triplet training over ``triplets``."""
 
@@ -44,6 +56,8 @@ class Trainer:
         amp: bool = False,
         seed: int = 0,
     ):
+        if cfg.channels_last:  # NHWC convolutions: 1.6x faster on CPU (benchmarks/bench_train)
+            model.to(memory_format=torch.channels_last)
         self.model = model
         self.cfg = cfg
         self.store = store
@@ -58,30 +72,58 @@ class Trainer:
         self.step = 0
         self.epoch = 0
         self.best_score: float | None = None
+        self.best_key: list | None = None  # [eligible, score] of best.pt
         self.history: list[dict[str, Any]] = []
         self.val_seconds = 0.0
         self._losses: list[float] = []
+        #: returns the fraction of the run done, in [0, 1] (drives the cosine schedule)
+        self.progress: Callable[[], float] = lambda: 0.0
 
-    # --- initialisation ---------------------------------------------------------------------
+    # --- initialisation and precise statistics ----------------------------------------------
+    def _sides(self) -> list[tuple[torch.nn.Module, list, str]]:
+        """(branch, its train samples, modality) for each distinct branch."""
+        anchors = self.triplets.anchors
+        pool = [s for p in self.triplets.pools.values() for s in p]
+        if self.model.image_branch is self.model.event_branch:  # one shared branch
+            return [(self.model.event_branch, anchors + pool, self.qmod)]
+        return [
+            (self.model.event_branch, anchors, self.qmod),
+            (self.model.image_branch, pool, self.dmod),
+        ]
+
+    def _inputs(self, samples: list, modality: str, n: int, seed: int) -> list[torch.Tensor]:
+        """Evaluation views of a fixed random subset of ``n`` samples, in batches."""
+        rng = np.random.default_rng(seed)
+        pick = rng.choice(len(samples), min(n, len(samples)), replace=False)
+        chosen = [samples[i] for i in sorted(pick)]
+        bs = self.cfg.eval_batch_size
+        return [
+            self._input(torch.from_numpy(self.store.batch(chosen[i : i + bs], modality)))
+            for i in range(0, len(chosen), bs)
+        ]
+
     @torch.no_grad()
     def init_netvlad(self) -> None:
         """NetVLAD centres of both branches from k-means of their train features."""
         n = self.cfg.netvlad_init_images
-        anchors = self.triplets.anchors
-        pool = [s for p in self.triplets.pools.values() for s in p]
-        for branch, samples, mod in (
-            (self.model.event_branch, anchors, self.qmod),
-            (self.model.image_branch, pool, self.dmod),
-        ):
-            pick = self.rng.choice(len(samples), min(n, len(samples)), replace=False)
-            chosen = [samples[i] for i in sorted(pick)]
-            bs = self.cfg.eval_batch_size
-            xs = [
-                torch.from_numpy(self.store.batch(chosen[i : i + bs], mod)).to(self.device)
-                for i in range(0, len(chosen), bs)
-            ]
+        for branch, samples, mod in self._sides():
+            xs = self._inputs(samples, mod, n, int(self.rng.integers(1 << 30)))
             branch.init_netvlad(xs, seed=int(self.rng.integers(1 << 30)))
         log.info("NetVLAD initialised from k-means of %d images per branch", n)
+
+    @torch.no_grad()
+    def recalibrate(self) -> None:
+        """Precise BatchNorm / NetVLAD-centre statistics of both branches over
+        ``cfg.calib_images`` fixed train inputs (before validation and mining refreshes)."""
+        if not self.cfg.calib_images:
+            return
+        for k, (branch, samples, mod) in enumerate(self._sides()):
+            branch.recalibrate(self._inputs(samples, mod, self.cfg.calib_images, 1000 + k))
+
+    def _input(self, x: torch.Tensor) -> torch.Tensor:
+        """A batch on the device, in the model's memory format."""
+        x = x.to(self.device)
+        return x.contiguous(memory_format=torch.channels_last) if self.cfg.channels_last else x
 
     # --- one step ---------------------------------------------------------------------------
     def train_step(self, ids: np.ndarray) -> dict[str, float]:
@@ -90,12 +132,13 @@ class Trainer:
             self.cache.refreshed_at is None
             or self.step - self.cache.refreshed_at >= cfg.refresh_every
         ):
+            self.recalibrate()
             self.cache.refresh(self.model.image_branch, self.store, dev, self.step, self.amp)
         self.model.train()
         anchors = [tr.anchors[i] for i in ids]
         xa = torch.from_numpy(self.store.batch(anchors, self.qmod, self.rng, cfg.min_crop))
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.amp):
-            a_retr, a_cls = self.model.event_branch(xa.to(dev))
+            a_retr, a_cls = self.model.event_branch(self._input(xa))
         negs = self.cache.mine(
             ids, a_retr.detach().float().cpu().numpy(), cfg.n_neg, cfg.n_candidates, self.rng
         )
@@ -108,7 +151,7 @@ class Trainer:
         samples = [tr.pools[p][j] for p, j in cands]
         xd = torch.from_numpy(self.store.batch(samples, self.dmod, self.rng, cfg.min_crop))
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.amp):
-            d_retr, d_cls = self.model.image_branch(xd.to(dev))
+            d_retr, d_cls = self.model.image_branch(self._input(xd))
         b = len(ids)
         mask = np.zeros((b, len(cands)), dtype=bool)
         for r, a in enumerate(ids):
@@ -128,6 +171,9 @@ class Trainer:
         s_an = self.model.reranker(a_cls.float(), d_cls.float()[neg_idx])
         l_cls = classification_loss(s_ap, s_an)
         loss = l_trip + cfg.cls_weight * l_cls
+        lr = scheduled_lr(cfg, self.step, self.progress())
+        for g in self.opt.param_groups:
+            g["lr"] = lr
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip:
@@ -136,6 +182,7 @@ class Trainer:
         self.step += 1
         out = {
             "loss": float(loss.detach()),
+            "lr": lr,
             "triplet": float(l_trip.detach()),
             "cls": float(l_cls.detach()),
             **stats,
@@ -175,8 +222,10 @@ class Trainer:
                 on_step(self.step)
             if self.step % 50 == 0:
                 log.info(
-                    "step %d loss %.4f (triplet %.4f cls %.4f) violating %.2f d_ap %.3f d_an %.3f",
+                    "step %d lr %.2g loss %.4f (triplet %.4f cls %.4f) violating %.2f d_ap %.3f "
+                    "d_an %.3f",
                     self.step,
+                    s["lr"],
                     s["loss"],
                     s["triplet"],
                     s["cls"],
@@ -196,6 +245,7 @@ class Trainer:
             "step": self.step,
             "epoch": self.epoch,
             "best_score": self.best_score,
+            "best_key": self.best_key,
             "history": self.history,
             "optimizer": self.opt.state_dict(),
             "rng": {
@@ -211,6 +261,7 @@ class Trainer:
         self.opt.load_state_dict(st["optimizer"])
         self.step, self.epoch = int(st["step"]), int(st["epoch"])
         self.best_score = st["best_score"]
+        self.best_key = st.get("best_key")
         self.history = list(st["history"])
         self.rng.bit_generator.state = st["rng"]["numpy"]
         torch.set_rng_state(st["rng"]["torch"])

@@ -19,6 +19,7 @@ import logging
 import random
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +90,28 @@ def _prepare_out(out: Path, resume: bool, overwrite: bool) -> bool:
         raise EvprError(f"--resume: {out / 'last.pt'} does not exist")
     out.mkdir(parents=True, exist_ok=True)
     return False
+
+
+def _progress_fn(
+    trainer: Trainer, max_steps: int | None, deadline: float | None, n_epochs: int
+) -> Callable[[], float]:
+    """The fraction of the run done, by whichever limit ends it first (steps, time, epochs)."""
+    t_start, s_start = time.monotonic(), trainer.step
+    per_epoch = max(1, len(trainer.triplets) // trainer.cfg.batch_size)
+
+    def progress() -> float:
+        p = [trainer.step / (n_epochs * per_epoch)] if n_epochs < 10**9 else [0.0]
+        if max_steps is not None:
+            p.append(trainer.step / max(1, max_steps))
+        if deadline is not None:
+            # the time left for steps: the final validation is budgeted in
+            left = deadline - t_start - trainer.val_seconds
+            p.append((time.monotonic() - t_start) / max(1.0, left))
+        if deadline is None and max_steps is None and n_epochs >= 10**9:
+            p.append((trainer.step - s_start) / per_epoch)
+        return min(1.0, max(p))
+
+    return progress
 
 
 def main(
@@ -176,6 +199,8 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
         cfg = ModelConfig.from_dict(last["config"])
         tcfg = TrainConfig(**{**last["train"]["config"], **t_over})
     else:
+        # one network for both sides when they are one modality (Table II baselines)
+        m_over.setdefault("share_branches", a["query_modality"] == a["database_modality"])
         cfg = get_preset(
             preset,
             query_modality=a["query_modality"],
@@ -272,10 +297,12 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
     deadline = t0 + max_minutes * 60.0 if max_minutes else None
     limited = max_steps is not None or max_minutes is not None
     n_epochs = tcfg.epochs if (epochs is not None or not limited) else 10**9
+    trainer.progress = _progress_fn(trainer, max_steps, deadline, n_epochs)
     history = trainer.history
 
     def evaluate_and_save(tag: str) -> float:
         tv = time.monotonic()
+        trainer.recalibrate()
         metrics = validate(
             model,
             store,
@@ -299,6 +326,8 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
         score = metrics["mean_r1"] if tcfg.select == "retrieval" else metrics["mean_hybrid_r1"]
         score = float(np.nan_to_num(score, nan=-1.0))
         metrics["score"] = score
+        # checkpoints from the first select_from of the run only compete among themselves
+        metrics["eligible"] = bool(trainer.progress() >= tcfg.select_from)
         history.append(metrics)
         with (out / "metrics.jsonl").open("a") as f:
             f.write(json.dumps(metrics) + "\n")
@@ -313,8 +342,9 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
             metrics["top1_distinct"],
             time.monotonic() - tv,
         )
-        if trainer.best_score is None or score > trainer.best_score:
-            trainer.best_score = score
+        key = [metrics["eligible"], score]
+        if trainer.best_key is None or key > trainer.best_key:
+            trainer.best_score, trainer.best_key = score, key
             save_checkpoint(
                 out / "best.pt",
                 model,

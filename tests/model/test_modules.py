@@ -136,6 +136,34 @@ def test_reranker_is_trainable():
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in rr.parameters())
 
 
+def test_trace_readout_reads_the_dot_product():
+    """w . CBP(a, b) = a . b up to hash collisions (rare with m >> n)."""
+    torch.manual_seed(0)
+    rr = Reranker(8, 4096, [16, 8], init="trace")
+    a = torch.nn.functional.normalize(torch.randn(6, 8), dim=1)
+    b = torch.nn.functional.normalize(torch.randn(6, 8), dim=1)
+    w = rr.trace_readout()
+    torch.testing.assert_close(rr.cbp(a, b) @ w, (a * b).sum(1), atol=1e-4, rtol=1e-4)
+    # the initialised MLP is gain * (cos - 0.5) (the other hidden units start silent)
+    torch.testing.assert_close(rr.pair(a, b), 8.0 * ((a * b).sum(1) - 0.5), atol=1e-3, rtol=1e-3)
+    assert (rr.pair(a, a) > rr.pair(a, b)).all()
+    with pytest.raises(ValueError):
+        Reranker(8, 16, [16, 8], init="other")
+
+
+def test_shared_branches(tiny):
+    cfg = get_preset("tiny", query_modality="rgb", database_modality="rgb", share_branches=True)
+    net = CrossModalNet(cfg)
+    assert net.image_branch is net.event_branch
+    clone = CrossModalNet(cfg)
+    clone.load_state_dict(net.state_dict())
+    x = torch.randn(2, 3, cfg.input_height, cfg.input_width)
+    clone.eval(), net.eval()
+    torch.testing.assert_close(clone.image_branch(x)[0], net.event_branch(x)[0])
+    with pytest.raises(ModelError):
+        get_preset("tiny", share_branches=True)  # event -> rgb: two modalities
+
+
 def test_load_vgg16_weights(tmp_path, tiny):
     rgb = VGGBackbone(3, tiny.backbone, batch_norm=False)
     path = tmp_path / "vgg.pth"
@@ -169,9 +197,27 @@ def test_paper_preset_forward_backward():
     assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
 
 
-def test_netvlad_centering():
+def test_netvlad_centering_running():
+    """center_mode="running": training subtracts the (just updated, detached) running mean."""
     torch.manual_seed(2)
-    nv = NetVLAD(8, 4, 8, center=True)
+    nv = NetVLAD(8, 4, 8, center=True, center_mode="running")
+    x = torch.randn(6, 8, 5, 5) + 2.0
+    raw = nv.intra_normalised(x)
+    nv.set_center(raw[:3])
+    nv.train()
+    y = nv(x)
+    rm = 0.9 * raw[:3].mean(0) + 0.1 * raw.mean(0)
+    torch.testing.assert_close(nv.running_mean, rm)
+    torch.testing.assert_close(y, torch.nn.functional.normalize(raw - rm, dim=1))
+    nv.eval()
+    torch.testing.assert_close(nv(x), y)  # the same function in both modes
+    with pytest.raises(ModelError):
+        NetVLAD(8, 4, 8, center=True, center_mode="other")
+
+
+def test_netvlad_centering_batch():
+    torch.manual_seed(2)
+    nv = NetVLAD(8, 4, 8, center=True)  # the default: the batch mean in training
     x = torch.randn(6, 8, 5, 5) + 2.0  # a common component
     raw = nv.intra_normalised(x)
     assert "running_mean" in nv.state_dict()

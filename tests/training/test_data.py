@@ -77,3 +77,15 @@ def test_random_crop():
         assert 64 <= c.shape[0] <= 80 and 80 <= c.shape[1] <= 100
         assert abs(c.shape[1] / c.shape[0] - 1.25) < 0.05
     assert random_crop(img, rng, 1.0) is img
+
+
+@pytest.mark.parametrize("modality", ["event", "rgb", "aps"])
+def test_eval_views_are_the_serving_preprocessing(store, modality):
+    """Validation and mining see exactly what export, the index builder and the service see:
+    the raw input resized once (no detour through the crop cache)."""
+    from evpr.evaluation.methods import InputLoader
+
+    s = store.load(store.ds.samples("daytime", "test")[:4], modality)
+    assert s
+    want = InputLoader(store.ds).batch(s, modality, store.spec)
+    np.testing.assert_array_equal(store.batch(s, modality), want)

@@ -38,7 +38,10 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     assert (ev["frame_width"], ev["frame_height"]) == (w, h) and ev["frame"]["window_us"] == 25_000
     m = _metrics(run)
     assert m[0]["tag"] == "init" and m[-1]["step"] == 30
-    assert meta["metrics"]["score"] == max(x["score"] for x in m)  # best.pt is the best val
+    # best.pt is the best val among the checkpoints of the second half of the run (select_from)
+    late = [x for x in m if x["eligible"]]
+    assert late and all(x["eligible"] == (x["step"] >= 15) for x in m if x["tag"] != "init")
+    assert meta["metrics"]["score"] == max(x["score"] for x in late)
     for x in m:
         assert set(x["retrieval"]) == set(Dataset.open(tiny_dataset).traverses)
         assert 0.0 <= x["mean_r1"] <= 1.0 and 0.0 <= x["mean_hybrid_r1"] <= 1.0
@@ -130,3 +133,36 @@ def test_training_improves_recall(tiny_dataset, tmp_path):
     init, final = m[0]["mean_r1"], m[-1]["mean_r1"]
     assert final >= init + 0.15, (init, final)
     assert final > m[0]["chance"] + 0.15
+
+
+@pytest.mark.parametrize(("query", "database"), [("rgb", "rgb"), ("event", "event")])
+def test_single_modality_baselines_train(tiny_dataset, tmp_path, query, database):
+    """The Table II baselines train with the same code (a few steps)."""
+    best = train_main(
+        dataset=tiny_dataset,
+        out=tmp_path / "run",
+        preset="tiny",
+        max_steps=2,
+        device="cpu",
+        query_modality=query,
+        database_modality=database,
+    )
+    model, meta = load_checkpoint(best)
+    assert meta["modality"] == {"query": query, "database": database}
+    want = {"rgb": 3, "event": 1}
+    assert model.event_branch.in_channels == want[query]
+    assert model.image_branch is model.event_branch  # one network, as in NetVLAD
+    assert meta["config"]["share_branches"] is True
+
+
+def test_cosine_schedule():
+    from evpr.training.config import TrainConfig
+    from evpr.training.loop import scheduled_lr
+
+    cfg = TrainConfig(lr=1e-3, warmup_steps=10, final_lr=0.1)
+    assert scheduled_lr(cfg, 0, 0.0) == pytest.approx(1e-4)  # warm-up
+    assert scheduled_lr(cfg, 50, 0.0) == pytest.approx(1e-3)
+    assert scheduled_lr(cfg, 50, 0.5) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
+    assert scheduled_lr(cfg, 50, 1.0) == pytest.approx(1e-4)
+    const = TrainConfig(lr=1e-3, warmup_steps=0, schedule="constant")
+    assert scheduled_lr(const, 50, 0.9) == pytest.approx(1e-3)
