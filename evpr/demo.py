@@ -41,8 +41,14 @@ def _stage(name: str, done: Path, overwrite: bool) -> bool:
     return True
 
 
-def replay(dataset: Path, url: str, *, top_k: int = 10, window_us: int = 25_000) -> dict:
-    """Send every test-split event query of every traverse; Recall@N and latency per traverse."""
+def replay(
+    dataset: Path, url: str, *, top_k: int = 10, window_us: int = 25_000, rerank: bool = True
+) -> dict:
+    """Send every test-split event query of every traverse; Recall@N and latency per traverse.
+
+    ``rerank``: the service re-ranks its retrieval candidates with the classifier (the hybrid
+    method, at the service's default depth) or returns the retrieval order.
+    """
     from evpr.client import Localizer, LocalizerError
 
     ds = Dataset.open(dataset)
@@ -58,7 +64,7 @@ def replay(dataset: Path, url: str, *, top_k: int = 10, window_us: int = 25_000)
                 window = archive.event_window(s.t_us, window_us)
                 t0 = time.perf_counter()
                 try:
-                    res = client.localize(window, top_k=top_k, t_end_us=s.t_us)
+                    res = client.localize(window, top_k=top_k, t_end_us=s.t_us, rerank=rerank)
                 except LocalizerError as exc:
                     errors += 1
                     log.warning("%s sample %d: %s", trav, s.index, exc)
@@ -86,21 +92,46 @@ def replay(dataset: Path, url: str, *, top_k: int = 10, window_us: int = 25_000)
     return report
 
 
+def chance_r1(dataset: Path) -> float:
+    """Recall@1 of a blind guess: the mean fraction of the daytime test images within the
+    radius of a test query (every traverse)."""
+    from evpr.datasets.info import chance_level
+
+    ds = Dataset.open(dataset)
+    ll = lambda ss: np.array([[s.lat, s.lon] for s in ss], np.float64).reshape(-1, 2)  # noqa: E731
+    db = ll(ds.samples("daytime", split="test"))
+    q = np.concatenate([ll(ds.samples(t, split="test")) for t in ds.traverses])
+    return chance_level(q, db, RADIUS_M)
+
+
 def format_report(report: dict) -> str:
+    """Per traverse: Recall@N of retrieval (``report["retrieval"]``) and of the hybrid
+    re-ranking (``report["hybrid"]``), and the latency of the hybrid requests."""
+    ret, hyb = report["retrieval"], report["hybrid"]
     cols = [f"R@{n}" for n in RECALL_N]
+    depth = report.get("rerank_depth")
     lines = [
-        f"| traverse | queries | {' | '.join(cols)} | p50 ms | p95 ms |",
-        "|---|---:|" + "---:|" * len(cols) + "---:|---:|",
+        f"| traverse | queries | retrieval {' | '.join(cols)} | hybrid {' | '.join(cols)} "
+        "| p50 ms | p95 ms |",
+        "|---|---:|" + "---:|" * (2 * len(cols)) + "---:|---:|",
     ]
-    for trav, r in report["traverses"].items():
-        rec = " | ".join(f"{r[f'recall@{n}']:.2f}" for n in RECALL_N)
+    for trav, h in hyb["traverses"].items():
+        r = ret["traverses"][trav]
+        rr = " | ".join(f"{r[f'recall@{n}']:.2f}" for n in RECALL_N)
+        rh = " | ".join(f"{h[f'recall@{n}']:.2f}" for n in RECALL_N)
         lines.append(
-            f"| {trav} | {r['queries']} | {rec} | {r['latency_ms_p50'] or float('nan'):.1f} | "
-            f"{r['latency_ms_p95'] or float('nan'):.1f} |"
+            f"| {trav} | {h['queries']} | {rr} | {rh} | {h['latency_ms_p50'] or float('nan'):.1f} "
+            f"| {h['latency_ms_p95'] or float('nan'):.1f} |"
         )
+    mean = {
+        name: float(np.mean([t["recall@1"] for t in rep["traverses"].values()]))
+        for name, rep in (("retrieval", ret), ("hybrid", hyb))
+    }
     lines.append(
-        f"\nall queries over HTTP: latency p50 {report['latency_ms_p50']:.1f} ms, "
-        f"p95 {report['latency_ms_p95']:.1f} ms (a match is correct within {RADIUS_M:.0f} m)"
+        f"\nmean Recall@1: retrieval {mean['retrieval']:.2f}, hybrid {mean['hybrid']:.2f} "
+        f"(re-ranking the top {depth}); chance ~{report.get('chance_r1', float('nan')):.2f}"
+        f"\nhybrid queries over HTTP: latency p50 {hyb['latency_ms_p50']:.1f} ms, "
+        f"p95 {hyb['latency_ms_p95']:.1f} ms (a match is correct within {RADIUS_M:.0f} m)"
     )
     return "\n".join(lines)
 
@@ -115,6 +146,7 @@ def main(
     device: str = "auto",
 ) -> Path:
     """Run the demo into ``out``; returns the path of ``report.json``."""
+    from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
     from evpr.training.train import main as train_main
     from index_builder.build import main as build_main
@@ -170,7 +202,15 @@ def main(
     server = start_server(index, models)
     try:
         log.info("[replay] %s: sending the test-split queries of every traverse", server.url)
-        report = replay(data, server.url)
+        with Localizer(server.url) as client:
+            depth = client.info()["defaults"]["rerank_depth"]
+        log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
+        report = {
+            "retrieval": replay(data, server.url, rerank=False),
+            "hybrid": replay(data, server.url, rerank=True),
+            "rerank_depth": depth,
+            "chance_r1": chance_r1(data),
+        }
         timings["replay_s"] = time.perf_counter() - t
         report["stage_seconds"] = timings
         report["url"] = server.url

@@ -93,7 +93,21 @@ def _query_options(request: Request) -> tuple[dict, int | None, int | None]:
     return opts, dims[0], dims[1]
 
 
-def _options(raw: dict, s: Settings) -> tuple[LocalizeOptions, int, int]:
+#: Re-ranking depth when neither the request, the settings nor model.json give one.
+FALLBACK_RERANK_DEPTH = 20
+
+
+def default_rerank_depth(s: Settings, res: Resources | None) -> int:
+    """EVPR_DEFAULT_RERANK_DEPTH if set, else model.json's depth (chosen on val), else 20."""
+    if s.default_rerank_depth is not None:
+        return s.default_rerank_depth
+    model_depth = res.models.rerank_depth if res is not None else None
+    return model_depth or FALLBACK_RERANK_DEPTH
+
+
+def _options(
+    raw: dict, s: Settings, res: Resources | None = None
+) -> tuple[LocalizeOptions, int, int]:
     """Validated options and the effective ``(top_k, rerank_depth)``."""
     try:
         opts = LocalizeOptions.model_validate(raw)
@@ -104,7 +118,7 @@ def _options(raw: dict, s: Settings) -> tuple[LocalizeOptions, int, int]:
         v = getattr(opts, name)
         if v is not None and v > s.max_top_k:
             raise _error(422, f"invalid option {name!r}: {v} exceeds the limit of {s.max_top_k}")
-    return opts, opts.top_k or s.default_top_k, opts.rerank_depth or s.default_rerank_depth
+    return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
 
 
 class Admission:
@@ -230,7 +244,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "workers": s.workers,
                 "max_top_k": s.max_top_k,
             },
-            "defaults": {"top_k": s.default_top_k, "rerank_depth": s.default_rerank_depth},
+            "defaults": {"top_k": s.default_top_k, "rerank_depth": default_rerank_depth(s, res)},
             "auth": bool(s.api_key),
         }
 
@@ -266,7 +280,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 t_dec = time.perf_counter()
                 stream, body_opts = decode_body(content_type, body, width, height, s.max_events)
                 decode_ms = (time.perf_counter() - t_dec) * 1e3
-                opts, top_k, depth = _options({**q_opts, **body_opts}, s)
+                opts, top_k, depth = _options({**q_opts, **body_opts}, s, res)
                 out = localize(res, stream, opts, top_k=top_k, rerank_depth=depth)
                 out["timings_ms"] = {
                     "queue": (t_dec - t_read) * 1e3,

@@ -36,5 +36,11 @@ class Settings(BaseSettings):
     log_level: str = Field("info", description="uvicorn log level")
 
     default_top_k: int = Field(10, ge=1, le=1000)
-    default_rerank_depth: int = Field(20, ge=1, le=1000)
+    default_rerank_depth: int | None = Field(
+        None,
+        ge=1,
+        le=1000,
+        description="candidates re-ranked when a request does not say; unset: the depth chosen "
+        "on val in training (model.json rerank_depth), else 20",
+    )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")

@@ -225,6 +225,12 @@ class ModelBundle:
         return int(self.meta["cls_dim"])
 
     @property
+    def rerank_depth(self) -> int | None:
+        """The re-ranking depth chosen on val in training (model.json), or None."""
+        v = self.meta.get("rerank_depth")
+        return int(v) if isinstance(v, int) and v > 0 else None
+
+    @property
     def identity(self) -> dict[str, Any]:
         """What identifies these models: preset, sha256 of every graph and of model.json, the
         precision in use, the checkpoint sha256, and the descriptor sizes."""

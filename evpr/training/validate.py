@@ -16,6 +16,9 @@ from evpr.training.data import EvalSplit, InputStore, latlon
 from evpr.training.mining import embed
 from evpr.training.recall import DEFAULT_NS, rank_by_distance, recall_at_n, rerank
 
+#: Re-ranking depths compared on val (as ``evpr evaluate --rerank-k auto`` compares them).
+RERANK_KS = (5, 10, 20, 30)
+
 
 @torch.no_grad()
 def rerank_logits(
@@ -49,22 +52,31 @@ def validate(
 
     Returns:
         ``{"retrieval": {traverse: recall_at_n result}, "hybrid": {...}, "mean_r1",
-        "mean_hybrid_r1", "chance" (mean over traverses), "rerank_k"}``; recall keys are
-        strings (JSON).
+        "mean_hybrid_r1", "chance" (mean over traverses), "rerank_k", "hybrid_r1_by_k" (mean
+        hybrid Recall@1 for each depth in ``RERANK_KS``), "best_rerank_k" (the best of them,
+        recorded in model.json by the export as the service's default depth)}``; recall keys
+        are strings (JSON).
     """
     db_retr, db_cls = embed(
         model.image_branch, store, split.database, database_modality, device, batch_size, amp
     )
     db_ll = latlon(split.database)
     res: dict[str, Any] = {"retrieval": {}, "hybrid": {}, "rerank_k": int(rerank_k)}
+    ks = sorted({k for k in RERANK_KS if k <= len(split.database)} | {int(rerank_k)})
+    r1_by_k: dict[int, list[float]] = {k: [] for k in ks}
     for t, qs in split.queries.items():
         q_retr, q_cls = embed(
             model.event_branch, store, qs, query_modality, device, batch_size, amp
         )
         q_ll = latlon(qs)
-        ranked = rank_by_distance(q_retr, db_retr, max(max(ns), rerank_k))
-        k = min(rerank_k, ranked.shape[1])
-        scores = rerank_logits(model, q_cls, db_cls[ranked[:, :k]], device, batch_size)
+        ranked = rank_by_distance(q_retr, db_retr, max(max(ns), *ks))
+        kmax = min(max(ks), ranked.shape[1])
+        all_scores = rerank_logits(model, q_cls, db_cls[ranked[:, :kmax]], device, batch_size)
+        for kk in ks:  # hybrid Recall@1 per re-ranking depth (the service's default is chosen)
+            if len(qs):
+                rk = rerank(ranked, all_scores[:, : min(kk, kmax)])
+                r1_by_k[kk].append(recall_at_n(rk, q_ll, db_ll, (1,))["recall"][1])
+        scores = all_scores[:, : min(rerank_k, kmax)]
         for name, rk in (("retrieval", ranked), ("hybrid", rerank(ranked, scores))):
             r = recall_at_n(rk, q_ll, db_ll, ns)
             r["recall"] = {str(n): v for n, v in r["recall"].items()}
@@ -81,4 +93,8 @@ def validate(
     ch = [r["chance"] for r in res["retrieval"].values() if r["n_queries"]]
     res["chance"] = float(np.mean(ch)) if ch else float("nan")
     res["top1_distinct"] = float(np.mean([r["top1_distinct"] for r in res["retrieval"].values()]))
+    by_k = {str(k): float(np.mean(v)) for k, v in r1_by_k.items() if v}
+    res["hybrid_r1_by_k"] = by_k
+    # the depth with the best mean hybrid Recall@1 (ties: the shallower, cheaper one)
+    res["best_rerank_k"] = int(min(by_k, key=lambda k: (-by_k[k], int(k)))) if by_k else None
     return res

@@ -83,6 +83,14 @@ def reference_frame(res, stream: EventStream, t_end_us: int | None = None) -> np
     return event_frame(ev, fw, fh, config=res.frame_config, t_end_us=t_end)
 
 
+def served_depth(res) -> int:
+    """The re-ranking depth the service uses by default with these resources."""
+    from service.app import default_rerank_depth
+    from service.settings import Settings
+
+    return default_rerank_depth(Settings(), res)
+
+
 def reference_ranking(
     res,
     stream: EventStream,

@@ -7,7 +7,15 @@ import base64
 import cv2
 import numpy as np
 import pytest
-from svc_helpers import KINDS, encode, json_body, octet, reference_frame, reference_ranking
+from svc_helpers import (
+    KINDS,
+    encode,
+    json_body,
+    octet,
+    reference_frame,
+    reference_ranking,
+    served_depth,
+)
 
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
@@ -15,7 +23,7 @@ from evpr.events.types import EventStream
 
 @pytest.fixture(scope="module")
 def reference(resources, window):
-    return reference_ranking(resources, window, top_k=10, depth=20)
+    return reference_ranking(resources, window, top_k=10, depth=served_depth(resources))
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -205,3 +205,18 @@ def test_a_bug_is_a_logged_json_500_and_counted(make_app, window, monkeypatch):
         assert r.json() == {"detail": "internal error: RuntimeError"}
         assert 'evpr_requests_total{route="/localize",status="500"} 1.0' in c.get("/metrics").text
         assert "evpr_requests_in_flight 0.0" in c.get("/metrics").text
+
+
+def test_default_rerank_depth_comes_from_model_json(make_app, resources):
+    """Unset EVPR_DEFAULT_RERANK_DEPTH: the depth chosen on val in training (model.json)."""
+    from service.app import FALLBACK_RERANK_DEPTH, default_rerank_depth
+    from service.settings import Settings
+
+    chosen = resources.models.meta.get("rerank_depth")
+    assert chosen in (5, 10, 20, 30)  # the tiny checkpoint's validation chose one
+    assert resources.models.rerank_depth == chosen
+    with TestClient(make_app()) as c:
+        assert c.get("/info").json()["defaults"]["rerank_depth"] == chosen
+    with TestClient(make_app(default_rerank_depth=7)) as c:  # the operator's setting wins
+        assert c.get("/info").json()["defaults"]["rerank_depth"] == 7
+    assert default_rerank_depth(Settings(), None) == FALLBACK_RERANK_DEPTH

@@ -23,7 +23,7 @@ import signal
 
 import numpy as np
 import pytest
-from svc_helpers import reference_ranking
+from svc_helpers import reference_ranking, served_depth
 
 from evpr.cli import main as evpr_main
 from evpr.client import Localizer
@@ -71,7 +71,9 @@ def test_real_server_answers_correct_places(
     db_ll = np.array([(m["lat"], m["lon"]) for m in db])
     hits, ref_hits, chance = 0, 0, 0.0
     for (sample, win), res in zip(windows, results, strict=True):
-        ids, scores = reference_ranking(resources, win, top_k=K, depth=20, t_end_us=sample.t_us)
+        ids, scores = reference_ranking(
+            resources, win, top_k=K, depth=served_depth(resources), t_end_us=sample.t_us
+        )
         assert [m.id for m in res.matches] == ids
         np.testing.assert_allclose([m.rerank_score for m in res.matches], scores, atol=1e-5)
         assert res.window["t_end_us"] == sample.t_us

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from svc_helpers import reference_ranking
+from svc_helpers import reference_ranking, served_depth
 
 from evpr.events.types import EVENT_DTYPE
 
@@ -57,5 +57,5 @@ def test_serves_with_torch_blocked(models_dir, index_dir, window, resources, tmp
     assert out["ready"] == 200
     assert out["status"] == 200, out["body"]
     assert out["torch"] is True and out["heavy"] == []
-    ids, _ = reference_ranking(resources, window, top_k=3, depth=20)
+    ids, _ = reference_ranking(resources, window, top_k=3, depth=served_depth(resources))
     assert [m["id"] for m in out["body"]["matches"]] == ids

@@ -42,6 +42,11 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     late = [x for x in m if x["eligible"]]
     assert late and all(x["eligible"] == (x["step"] >= 15) for x in m if x["tag"] != "init")
     assert meta["metrics"]["score"] == max(x["score"] for x in late)
+    by_k = meta["metrics"]["hybrid_r1_by_k"]  # hybrid val R@1 per re-ranking depth
+    assert set(by_k) >= {"5", "10"} and all(0.0 <= v <= 1.0 for v in by_k.values())
+    best_k = meta["metrics"]["best_rerank_k"]
+    assert by_k[str(best_k)] == max(by_k.values())
+    assert by_k["10"] == pytest.approx(meta["metrics"]["mean_hybrid_r1"])  # rerank_k = 10
     for x in m:
         assert set(x["retrieval"]) == set(Dataset.open(tiny_dataset).traverses)
         assert 0.0 <= x["mean_r1"] <= 1.0 and 0.0 <= x["mean_hybrid_r1"] <= 1.0

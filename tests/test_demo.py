@@ -1,0 +1,32 @@
+"""The demo's report: retrieval and hybrid Recall@N side by side, with the chance level."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evpr.demo import chance_r1, format_report
+
+
+def _rep(r1: float) -> dict:
+    t = {
+        "queries": 4,
+        "recall@1": r1,
+        "recall@5": 1.0,
+        "recall@10": 1.0,
+        "latency_ms_p50": 10.0,
+        "latency_ms_p95": 20.0,
+    }
+    return {"traverses": {"daytime": t, "night": t}, "latency_ms_p50": 10.0, "latency_ms_p95": 20.0}
+
+
+def test_format_report_shows_both_methods():
+    text = format_report(
+        {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "rerank_depth": 5, "chance_r1": 0.07}
+    )
+    assert "| night | 4 | 0.50 | 1.00 | 1.00 | 0.25 | 1.00 | 1.00 | 10.0 | 20.0 |" in text
+    assert "retrieval 0.50, hybrid 0.25 (re-ranking the top 5); chance ~0.07" in text
+
+
+def test_chance_r1(tiny_dataset):
+    c = chance_r1(tiny_dataset)
+    assert 0.0 < c < 1.0 and np.isfinite(c)
