@@ -48,6 +48,7 @@ __all__ = [
     "EventArchive",
     "Sample",
     "TraverseWriter",
+    "encode_image",
 ]
 
 
@@ -200,6 +201,19 @@ class Dataset:
         return f"Dataset({str(self.root)!r}, name={self.name!r}, traverses={self.traverses})"
 
 
+def _image_params(ext: str) -> list[int]:
+    return [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
+
+
+def encode_image(img: np.ndarray, ext: str) -> bytes:
+    """The file :class:`TraverseWriter` writes for ``img`` (BGR or grey uint8) in format ``ext``
+    (".jpg": JPEG quality 95, ".png"), as bytes: the same bytes as its ``cv2.imwrite``."""
+    ok, buf = cv2.imencode(ext, np.asarray(img), _image_params(ext))
+    if not ok:
+        raise DatasetError(f"could not encode a {ext} image")
+    return buf.tobytes()
+
+
 class TraverseWriter:
     """Writes one traverse: events (streamed into HDF5), samples and their images."""
 
@@ -225,19 +239,21 @@ class TraverseWriter:
     def n_samples(self) -> int:
         return len(self._rows)
 
-    def _write_image(self, kind: str, img: np.ndarray | None, ext: str) -> str:
+    def _write_image(self, kind: str, img: np.ndarray | bytes | None, ext: str) -> str:
         if img is None:
             return ""
+        rel = f"{kind}/{len(self._rows):06d}{ext}"
+        path = self.directory / rel
+        path.parent.mkdir(exist_ok=True)
+        if isinstance(img, bytes | bytearray | memoryview):  # encoded by encode_image(.., ext)
+            path.write_bytes(img)
+            return rel
         img = np.asarray(img)
         if img.dtype != np.uint8 or img.ndim not in (2, 3):
             raise DatasetError(
                 f"{self.name}: {kind} image must be uint8 (H,W) or (H,W,3), got {img.dtype} {img.shape}"
             )
-        rel = f"{kind}/{len(self._rows):06d}{ext}"
-        path = self.directory / rel
-        path.parent.mkdir(exist_ok=True)
-        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
-        if not cv2.imwrite(str(path), img, params):
+        if not cv2.imwrite(str(path), img, _image_params(ext)):
             raise DatasetError(f"{path}: could not write image")
         return rel
 
@@ -246,11 +262,13 @@ class TraverseWriter:
         t_us: int,
         lat: float,
         lon: float,
-        rgb_img: np.ndarray | None,
-        aps_img: np.ndarray | None,
+        rgb_img: np.ndarray | bytes | None,
+        aps_img: np.ndarray | bytes | None,
         split: str,
     ) -> int:
-        """Add one place visit; images are BGR (or grayscale) uint8. Returns the sample index."""
+        """Add one place visit; images are BGR (or grayscale) uint8, or the bytes that
+        :func:`encode_image` made of one for this writer's format (e.g. in a worker process).
+        Returns the sample index."""
         if split not in SPLITS:
             raise DatasetError(f"{self.name}: split must be one of {SPLITS}, got {split!r}")
         if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):

@@ -9,7 +9,7 @@ import pytest
 
 from evpr.datasets import geo
 from evpr.datasets.archive import BLOCK_EVENTS
-from evpr.datasets.format import Dataset, DatasetWriter
+from evpr.datasets.format import Dataset, DatasetWriter, encode_image
 from evpr.errors import DatasetError, EventValidationError
 from evpr.events.types import EVENT_DTYPE, make_events
 
@@ -138,3 +138,21 @@ def test_geo():
     assert np.allclose(d[1, 0], 111.2, atol=0.2)
     assert np.allclose(d, [[geo.distance_m(*p, *q) for q in b] for p in a])
     assert np.allclose(geo.cumulative_m(a), [0, d[1, 0]])
+
+
+def test_pre_encoded_images_are_the_same_files(tmp_path):
+    """Images passed as encode_image() bytes (the simulator's workers) give the same files as
+    images passed as arrays."""
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    aps = rng.integers(0, 255, (26, 34, 3), dtype=np.uint8)
+    files = []
+    for k, (r, a) in enumerate(
+        [(img, aps), (encode_image(img, ".jpg"), encode_image(aps, ".png"))]
+    ):
+        w = DatasetWriter(tmp_path / f"d{k}", "t", (W, H), (64, 48))
+        w.traverse("daytime").add_sample(0, 1.0, 1.0, r, a, "train")
+        root = w.close()
+        s = Dataset.open(root).samples("daytime")[0]
+        files.append((s.rgb.read_bytes(), s.aps.read_bytes()))
+    assert files[0] == files[1]

@@ -150,6 +150,7 @@ def simulate(
     }
     from tqdm import tqdm
 
+    exts = (".jpg", ".png")  # images are encoded in the workers, the parent writes the bytes
     with DatasetWriter(
         out,
         f"synthetic-{preset}",
@@ -158,10 +159,12 @@ def simulate(
         provenance,
         split=split,
         overwrite=overwrite,
+        rgb_ext=exts[0],
+        aps_ext=exts[1],
     ) as w:
         bar = tqdm(total=len(tasks), desc="simulate", unit="sample", disable=len(tasks) < 50)
         for (name, i, _), res in zip(
-            tasks, G.render_all(world, route, cfg, tasks, workers), strict=True
+            tasks, G.render_all(world, route, cfg, tasks, workers, encode=exts), strict=True
         ):
             tw = w.traverse(name)
             tw.append_events(res["events"])

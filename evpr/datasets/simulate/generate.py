@@ -136,8 +136,17 @@ def _init_worker() -> None:
 
 
 def _render_chunk(chunk: list[tuple[str, int, float]]) -> list[dict]:
-    r = _SHARED["renderer"]
-    return [r.sample(t, i, s) for t, i, s in chunk]
+    r, exts = _SHARED["renderer"], _SHARED.get("encode")
+    out = [r.sample(t, i, s) for t, i, s in chunk]
+    if exts:  # encode in the worker: the parent only writes bytes (and the pipe carries less)
+        from evpr.datasets.format import encode_image
+
+        for res in out:
+            res["rgb"], res["aps"] = (
+                encode_image(res["rgb"], exts[0]),
+                encode_image(res["aps"], exts[1]),
+            )
+    return out
 
 
 def render_all(
@@ -147,11 +156,15 @@ def render_all(
     tasks: list[tuple[str, int, float]],
     workers: int | None = None,
     chunk: int = 6,
+    encode: tuple[str, str] | None = None,
 ):
-    """Yield the rendered samples of ``tasks`` in order (a generator; forks ``workers``)."""
+    """Yield the rendered samples of ``tasks`` in order (a generator; forks ``workers``).
+
+    With ``encode = (rgb_ext, aps_ext)`` the images come as the bytes of those files
+    (:func:`evpr.datasets.format.encode_image`), encoded in the workers."""
     workers = workers if workers is not None else min(len(os.sched_getaffinity(0)), 8)
     chunks = [tasks[i : i + chunk] for i in range(0, len(tasks), chunk)]
-    _SHARED.update(world=world, route=route, cfg=cfg)
+    _SHARED.update(world=world, route=route, cfg=cfg, encode=encode)
     if workers <= 1:
         try:
             _init_worker()

@@ -213,7 +213,7 @@ class Caster:
         fmy = top.astype(_F)[:, None, :] + b * (ftz / res).astype(_F)[:, None, :]
         fmx = np.ascontiguousarray(np.broadcast_to(fmx.astype(_F)[:, None, :], fmy.shape))
         sky = t == 0
-        t[sky] = np.inf
+        np.copyto(t, np.inf, where=sky)
         NH = N * H
         return Geometry(
             mapx=mapx.reshape(NH, Wd),

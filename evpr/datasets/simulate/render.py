@@ -104,11 +104,13 @@ class Renderer:
         return [sc.horizon * float(np.dot(sc.horizon_rgb, _LUM))]
 
     def _hazed(self, L, sc, tr, color):
-        """``L * tr + haze * (1 - tr)`` per plane; ``tr`` broadcasts against the planes."""
-        return [
-            (p - _F(hz)) * tr + _F(hz)
-            for p, hz in zip(L, self._haze_colour(sc, color), strict=True)
-        ]
+        """``L * tr + haze * (1 - tr)`` per plane, in place (the planes are the render's own
+        arrays); ``tr`` broadcasts against the planes."""
+        for p, hz in zip(L, self._haze_colour(sc, color), strict=True):
+            p -= _F(hz)  # (p - hz) * tr + hz, operation for operation
+            p *= tr
+            p += _F(hz)
+        return L
 
     def _sky(self, L, sc, g: Geometry, poses, lit, color) -> None:
         """The sky dome where no surface is hit, and the veiling glare of a low sun.
@@ -256,4 +258,8 @@ class Renderer:
                 Lf[0][r0:] += f[2][r0:] * (e_head * _F(1 / 255))
         if math.isfinite(sc.haze_m):
             Lf = self._hazed(Lf, sc, np.exp(-ft / _F(sc.haze_m)), color)
-        return [p + alpha * (q - p) for p, q in zip(L, Lf, strict=True)]
+        for p, q in zip(L, Lf, strict=True):  # p + alpha * (q - p), in place on q
+            q -= p
+            q *= alpha
+            q += p
+        return Lf
