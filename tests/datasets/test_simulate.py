@@ -209,6 +209,30 @@ def test_deterministic_for_a_seed(tiny_dataset):
     assert not np.array_equal(other.sample("night", k, float(layout.s[k]))["events"], got["events"])
 
 
+@pytest.mark.parametrize("traverse", ["daytime", "sunset1"])
+def test_sample_does_not_depend_on_what_the_worker_rendered_before(traverse):
+    """A sunlit sample renders the same whether it is a worker's first or its tenth: no state
+    carries over from one sample to the next (the renderers' sun-glow caches are reset at
+    every sample, so that 2-worker runs cannot depend on the worker schedule)."""
+    from evpr.datasets.simulate import PRESETS
+    from evpr.datasets.simulate import generate as G
+    from evpr.datasets.simulate import route as R
+    from evpr.datasets.simulate.world import build_world
+
+    p = PRESETS["tiny"]
+    layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)
+    world, route = build_world(layout.length_m, 0), R.Route(layout.length_m, 0)
+    cfg = G.RenderConfig(seed=0, traverses=("daytime", "sunset1"), vehicles=p.vehicles)
+    k = 20
+    fresh = G.SampleRenderer(world, route, cfg).sample(traverse, k, float(layout.s[k]))
+    busy = G.SampleRenderer(world, route, cfg)
+    for j in range(k - 9, k):
+        busy.sample(traverse, j, float(layout.s[j]))
+    got = busy.sample(traverse, k, float(layout.s[k]))
+    for key in ("rgb", "aps", "events"):
+        assert np.array_equal(got[key], fresh[key]), key
+
+
 def test_existing_dataset_is_kept_and_bad_arguments(tiny_dataset, tmp_path):
     from evpr.datasets.simulate import simulate
 

@@ -80,6 +80,8 @@ class SampleRenderer:
     def sample(self, traverse: str, index: int, s_place: float) -> dict:
         """Render one place visit; returns t_us, lat, lon, events, rgb and aps (BGR uint8)."""
         cfg = self.cfg
+        for r in (self.dvs_r, self.rgb_r):  # deterministic whatever the worker schedule
+            r.reset_cache()
         ti = cfg.traverses.index(traverse)
         rng = np.random.default_rng([cfg.seed, ti, index, 0x5A])
         traj, veh = self.traj[traverse], self.veh[traverse]

@@ -35,13 +35,19 @@ class Renderer:
         self.world, self.intr = world, intr
         self.caster = Caster(world, intr, far_m)
         self.beam_a = np.exp(-((self.caster.a0 / 0.5) ** 2)).astype(_F)[None, :]
-        self._glow_cache: dict = {}
+        self._glow_cache: dict = {}  # reset per sample (reset_cache): no cross-sample reuse
         # per split column: the furniture band's first row for each column (left | right)
         cols = np.arange(intr.width)
         l0, r0 = world.bands["fur_l"].row0, world.bands["fur_r"].row0
         self._fur_row0 = [
             np.where(cols < k, l0, r0).astype(_F)[None, :] for k in range(intr.width + 1)
         ]
+
+    def reset_cache(self) -> None:
+        """Forget cached sun glow. Called at the start of every sample, so that a sample's
+        output depends on (seed, traverse, index) only, not on which samples the same worker
+        rendered before it."""
+        self._glow_cache.clear()
 
     def render(
         self,
