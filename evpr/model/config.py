@@ -151,6 +151,9 @@ PRESETS: dict[str, ModelConfig] = {
         cls_dim=4096,
         sketch_dim=1024,
         mlp_hidden=[512, 128],
+        # n = 4096 > m = 1024: the trace read-out's collision noise swamps it (initial L_cls
+        # ~308 on unit features, 2.95 with PyTorch's init), so the paper's MLP starts random
+        mlp_init="random",
     ),
     # Same structure, ~1.5M parameters for two branches, half resolution.
     "lite": ModelConfig(
