@@ -93,6 +93,11 @@ class Branch(nn.Module):
         -> 0.43 over the last 140 steps of a cosine schedule); see docs/training.md.
         """
         self.calibrate_batchnorm(inputs)
+        self._set_vlad_center(inputs)
+
+    @torch.no_grad()
+    def _set_vlad_center(self, inputs: list[torch.Tensor]) -> None:
+        """NetVLAD's running mean = the mean eval-mode descriptor of ``inputs`` (if it centres)."""
         nv = self.retrieval.netvlad
         if nv.center:
             was = self.training
@@ -120,8 +125,7 @@ class Branch(nn.Module):
             desc = desc[rng.choice(len(desc), max_descriptors, replace=False)]
         nv = self.retrieval.netvlad
         nv.init_from_descriptors(desc, seed=seed)
-        if nv.center:
-            self.recalibrate(inputs)
+        self._set_vlad_center(inputs)  # BatchNorm is calibrated above; k-means does not touch it
 
 
 class CrossModalNet(nn.Module):
