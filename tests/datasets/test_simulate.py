@@ -233,6 +233,32 @@ def test_sample_does_not_depend_on_what_the_worker_rendered_before(traverse):
         assert np.array_equal(got[key], fresh[key]), key
 
 
+@pytest.mark.parametrize("traverse", ["night", "sunset2", "daytime"])
+def test_grey_render_of_one_pose_equals_the_whole_image_path(traverse):
+    """A grey render of one pose composites its furniture only inside the windows where it
+    can be opaque; a batch of poses takes the whole-image path. Both give the same image, bit
+    for bit (night: headlights; sunset2: haze and sun glow), and the windows leave out part of
+    the image (else the test would not test them)."""
+    from evpr.datasets.simulate import PRESETS
+    from evpr.datasets.simulate import generate as G
+    from evpr.datasets.simulate import route as R
+    from evpr.datasets.simulate.world import build_world
+
+    p = PRESETS["tiny"]
+    layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)
+    world, route = build_world(layout.length_m, 0), R.Route(layout.length_m, 0)
+    sr = G.SampleRenderer(world, route, G.RenderConfig(seed=0, traverses=(traverse,)))
+    lit, traj, rend = sr.lighting(R.TRAVERSES[traverse].scenario), sr.traj[traverse], sr.dvs_r
+    for k in (5, 30, 50):
+        pose = traj.pose(float(traj.t_at(float(layout.s[k]))))
+        one = rend.render(pose, lit, vehicles=sr.veh[traverse])
+        two = rend.render([pose, pose], lit, vehicles=sr.veh[traverse])
+        assert np.array_equal(one, two[0]) and np.array_equal(one, two[1])
+        wins = rend._fur_windows(rend.caster.cast([pose]))
+        covered = sum((r.stop - r.start) * (c.stop - c.start) for r, c in wins)
+        assert 0.2 < covered / one.size < 0.8
+
+
 def test_existing_dataset_is_kept_and_bad_arguments(tiny_dataset, tmp_path):
     from evpr.datasets.simulate import simulate
 

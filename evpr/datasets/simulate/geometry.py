@@ -71,6 +71,7 @@ class Geometry:
     fmx: np.ndarray
     fmy: np.ndarray
     ft: np.ndarray  # (N, W) furniture depth per column (inf: none)
+    frows: np.ndarray  # (N, 2, W) int: rows [lo, hi) where a column's furniture can be opaque
     c_lo: int
     c_hi: int
     b: np.ndarray  # (N, H, 1) float32
@@ -131,11 +132,13 @@ class Caster:
                 t2 = np.where(facing & (t2 > 0.05) & (q >= 0) & (q <= dep), t2, np.inf)
             t_all = np.concatenate([t, t2], axis=1)  # (N, 2n, Wc)
             k = min(K, 2 * n)
-            idx = (
-                np.argpartition(t_all, k - 1, axis=1)[:, :k] if 2 * n > k else np.argsort(t_all, 1)
-            )
-            idx = np.take_along_axis(idx, np.argsort(np.take_along_axis(t_all, idx, 1), 1), 1)
-            T[:, :k, cols] = np.take_along_axis(t_all, idx, 1)
+            idx = np.empty((N, k, t_all.shape[2]), np.intp)  # the k nearest, nearest first
+            for j in range(k):  # k argmins: much cheaper than a partition and a sort of 2n
+                ij = np.argmin(t_all, axis=1)[:, None, :]
+                idx[:, j : j + 1] = ij
+                T[:, j : j + 1, cols] = np.take_along_axis(t_all, ij, 1)
+                if j + 1 < k:
+                    np.put_along_axis(t_all, ij, np.inf, 1)
             m = idx % n
             qs = np.take_along_axis(np.concatenate([sh, q], axis=1), idx, 1)
             b0, b1 = B[1][m], B[2][m]
@@ -144,6 +147,23 @@ class Caster:
             VT[:, :k, cols] = B[6][m]
             HH[:, :k, cols] = B[5][m]
         return T, U, VT, HH
+
+    def _furniture_rows(self, b, top, k, fin) -> np.ndarray:
+        """Rows ``[lo, hi)`` of each column outside which its furniture lookup falls in the
+        transparent padding, (N, 2, W) int: the band-relative row ``top + b * k`` grows down
+        the column, and bilinear reads stay clear of the band while it is below -1 or above
+        ``rows`` (half a texel more margin on each side). Columns without furniture: (0, 0)."""
+        rows = self.world.bands["fur_l"].rows
+        out = np.zeros((b.shape[0], 2, top.shape[1]), np.int64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lo = np.where(fin, (-1.5 - top) / k, np.inf)
+            hi = np.where(fin, (rows + 0.5 - top) / k, -np.inf)
+        for n in range(b.shape[0]):
+            bc = b[n, :, 0].astype(np.float64)
+            out[n, 0] = np.searchsorted(bc, lo[n], side="left")
+            out[n, 1] = np.searchsorted(bc, hi[n], side="right")
+        np.maximum(out[:, 1], out[:, 0], out=out[:, 1])
+        return out
 
     def cast(self, poses: list[Pose]) -> Geometry:
         world, res, K = self.world, W.RES_M, K_LAYERS
@@ -212,6 +232,7 @@ class Caster:
         top = np.where(ffin, world.bands["fur_l"].height_m / res - 0.5 - h[:, None] / res, -100.0)
         fmy = top.astype(_F)[:, None, :] + b * (ftz / res).astype(_F)[:, None, :]
         fmx = np.ascontiguousarray(np.broadcast_to(fmx.astype(_F)[:, None, :], fmy.shape))
+        frows = self._furniture_rows(b, top, ftz / res, ffin)
         sky = t == 0
         np.copyto(t, np.inf, where=sky)
         NH = N * H
@@ -223,6 +244,7 @@ class Caster:
             fmx=fmx.reshape(NH, Wd),
             fmy=fmy.reshape(NH, Wd),
             ft=ft,
+            frows=frows,
             c_lo=c_lo,
             c_hi=c_hi,
             b=b,

@@ -219,24 +219,50 @@ class Renderer:
         tt = np.maximum(t, _F(2.5))  # inf (sky) gives 0
         return _F(sc.headlights * IL.HEADLIGHT_INTENSITY) * beam / (tt * tt)
 
-    def _fur_remap(self, src: np.ndarray, g: Geometry, coarse: bool = False) -> np.ndarray:
-        """Remap a furniture atlas (rows as the world's furniture bands) for both sides at once.
+    def _fur_remap(
+        self, src: np.ndarray, g: Geometry, coarse: bool = False, win=None
+    ) -> np.ndarray:
+        """Remap a furniture atlas (rows as the world's furniture bands) for both sides at once,
+        over the whole image or the rectangle ``win = (rows, cols)`` of it.
 
         Band-relative rows are clipped into the transparent padding around the bands, then
         offset by each column's band, so that every lookup is inside the source (OpenCV's
         out-of-range path is several times slower)."""
         P = W.FUR_PAD
+        rs, cs = win if win is not None else (slice(None), slice(None))
         rows = self.world.bands["fur_l"].rows
-        my = np.clip(g.fmy, -P + 0.5, rows + P - 1.5)
-        my += self._fur_row0[g.split]
+        my = np.clip(g.fmy[rs, cs], -P + 0.5, rows + P - 1.5)
+        my += self._fur_row0[g.split][:, cs]
         if coarse:
             return cv2.merge(self._irr_half(src, g.fmx, my, g.c_lo, 0))
-        return cv2.remap(src[:, g.c_lo : g.c_hi], g.fmx, my, cv2.INTER_LINEAR)
+        return cv2.remap(src[:, g.c_lo : g.c_hi], g.fmx[rs, cs], my, cv2.INTER_LINEAR)
+
+    def _fur_windows(self, g: Geometry, strip: int = 48) -> list[tuple[slice, slice]]:
+        """Rectangles ``(rows, cols)`` of a single pose's image outside which its furniture is
+        transparent: the columns in strips of ``strip``, each strip with the union of its
+        columns' opaque rows (:attr:`Geometry.frows`). A grey render composites the furniture
+        only inside them, ~40 % of the image; outside, alpha is exactly 0 and the pixel stays."""
+        lo, hi = g.frows[0]
+        out = []
+        for c0 in range(0, lo.shape[0], strip):
+            lw, hw = lo[c0 : c0 + strip], hi[c0 : c0 + strip]
+            cols = np.flatnonzero(hw > lw)
+            if cols.size:
+                m = hw > lw
+                out.append(
+                    (
+                        slice(int(lw[m].min()), int(hw[m].max())),
+                        slice(c0 + int(cols[0]), c0 + int(cols[-1]) + 1),
+                    )
+                )
+        return out
 
     def _furniture(self, L, g: Geometry, lit, color):
         sc = lit.scenario
         H = self.intr.height
         ft = np.where(np.isfinite(g.ft), g.ft, 1e6).astype(_F)  # (N, W), per column
+        if not color and ft.shape[0] == 1:  # one pose: only where furniture can be opaque
+            return self._furniture_grey(L, g, lit, ft)
         if ft.shape[0] > 1:
             ft = np.repeat(ft, H, axis=0)  # (N*H, W)
         r0 = self._beam_row(sc, g.b)
@@ -269,3 +295,26 @@ class Renderer:
             q *= alpha
             q += p
         return Lf
+
+    def _furniture_grey(self, L, g: Geometry, lit, ft):
+        """:meth:`_furniture` of a grey render of one pose, in place on ``L``, computed only in
+        :meth:`_fur_windows` (the same operations as over the whole image, pixel for pixel)."""
+        sc = lit.scenario
+        r0 = self._beam_row(sc, g.b)
+        b_rows = g.b.reshape(-1, 1)
+        tr = np.exp(-ft / _F(sc.haze_m)) if math.isfinite(sc.haze_m) else None
+        for rs, cs in self._fur_windows(g):
+            f = cv2.split(self._fur_remap(lit.fur_rad, g, win=(rs, cs)))
+            q, alpha = cv2.LUT(f[0], IL.FUR_LUT), f[1] * _F(1 / 255)
+            if r0 is not None and max(r0, rs.start) < rs.stop:
+                ra = max(r0, rs.start)
+                e_head = self._headlights(sc, b_rows[ra : rs.stop], ft[:, cs], cs)
+                q[ra - rs.start :] += f[2][ra - rs.start :] * (e_head * _F(1 / 255))
+            if tr is not None:
+                self._hazed([q], sc, tr[:, cs], False)
+            p = L[0][rs, cs]
+            q -= p
+            q *= alpha
+            q += p
+            p[...] = q
+        return L
