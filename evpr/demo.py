@@ -106,7 +106,8 @@ def chance_r1(dataset: Path) -> float:
 
 def format_report(report: dict) -> str:
     """Per traverse: Recall@N of retrieval (``report["retrieval"]``) and of the hybrid
-    re-ranking (``report["hybrid"]``), and the latency of the hybrid requests."""
+    re-ranking (``report["hybrid"]``), the latency of the hybrid requests, and which of the two
+    the service returns by default (``report["default_rerank"]``, from ``/info``)."""
     ret, hyb = report["retrieval"], report["hybrid"]
     cols = [f"R@{n}" for n in RECALL_N]
     depth = report.get("rerank_depth")
@@ -131,8 +132,19 @@ def format_report(report: dict) -> str:
         f"\nmean Recall@1: retrieval {mean['retrieval']:.2f}, hybrid {mean['hybrid']:.2f} "
         f"(re-ranking the top {depth}); chance ~{report.get('chance_r1', float('nan')):.2f}"
         f"\nhybrid queries over HTTP: latency p50 {hyb['latency_ms_p50']:.1f} ms, "
-        f"p95 {hyb['latency_ms_p95']:.1f} ms (a match is correct within {RADIUS_M:.0f} m)"
+        f"p95 {hyb['latency_ms_p95']:.1f} ms; retrieval only: p50 {ret['latency_ms_p50']:.1f} ms "
+        f"(a match is correct within {RADIUS_M:.0f} m)"
     )
+    default = report.get("default_rerank")
+    if default is not None:
+        lines.append(
+            "the service's default (POST /localize without `rerank`): "
+            + (
+                "hybrid: re-ranking beat the retrieval order on val in training"
+                if default
+                else "retrieval order: re-ranking did not beat it on val in training"
+            )
+        )
     return "\n".join(lines)
 
 
@@ -203,12 +215,14 @@ def main(
     try:
         log.info("[replay] %s: sending the test-split queries of every traverse", server.url)
         with Localizer(server.url) as client:
-            depth = client.info()["defaults"]["rerank_depth"]
+            defaults = client.info()["defaults"]
+        depth = defaults["rerank_depth"]
         log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
         report = {
             "retrieval": replay(data, server.url, rerank=False),
             "hybrid": replay(data, server.url, rerank=True),
             "rerank_depth": depth,
+            "default_rerank": defaults.get("rerank"),
             "chance_r1": chance_r1(data),
         }
         timings["replay_s"] = time.perf_counter() - t

@@ -113,8 +113,10 @@ def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str,
         "config": cfg,
         "preprocess": ckpt["preprocess"],
         "modality": ckpt.get("modality") or {"query": "event", "database": "rgb"},
-        # the re-ranking depth with the best hybrid val Recall@1 in training (None: unknown)
+        # the re-ranking depth with the best hybrid val Recall@1 in training (None: unknown),
+        # and whether re-ranking beat the retrieval order there (the service's default)
         "rerank_depth": (ckpt.get("metrics") or {}).get("best_rerank_k"),
+        "rerank": (ckpt.get("metrics") or {}).get("rerank_helps"),
         "retrieval_dim": int(cfg["num_clusters"]) * int(cfg["vlad_dim"]),
         "cls_dim": int(cfg["cls_dim"]),
         "opset": None,

@@ -105,10 +105,19 @@ def default_rerank_depth(s: Settings, res: Resources | None) -> int:
     return model_depth or FALLBACK_RERANK_DEPTH
 
 
+def default_rerank(s: Settings, res: Resources | None) -> bool:
+    """EVPR_DEFAULT_RERANK if set, else model.json's recommendation (re-ranking beat the
+    retrieval order on val in training), else True (the paper's method)."""
+    if s.default_rerank is not None:
+        return s.default_rerank
+    rec = res.models.rerank_recommended if res is not None else None
+    return True if rec is None else rec
+
+
 def _options(
     raw: dict, s: Settings, res: Resources | None = None
 ) -> tuple[LocalizeOptions, int, int]:
-    """Validated options and the effective ``(top_k, rerank_depth)``."""
+    """Validated options (``rerank`` resolved) and the effective ``(top_k, rerank_depth)``."""
     try:
         opts = LocalizeOptions.model_validate(raw)
     except ValidationError as exc:
@@ -118,6 +127,8 @@ def _options(
         v = getattr(opts, name)
         if v is not None and v > s.max_top_k:
             raise _error(422, f"invalid option {name!r}: {v} exceeds the limit of {s.max_top_k}")
+    if opts.rerank is None:
+        opts = opts.model_copy(update={"rerank": default_rerank(s, res)})
     return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
 
 
@@ -244,7 +255,11 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "workers": s.workers,
                 "max_top_k": s.max_top_k,
             },
-            "defaults": {"top_k": s.default_top_k, "rerank_depth": default_rerank_depth(s, res)},
+            "defaults": {
+                "top_k": s.default_top_k,
+                "rerank": default_rerank(s, res),
+                "rerank_depth": default_rerank_depth(s, res),
+            },
             "auth": bool(s.api_key),
         }
 

@@ -27,7 +27,11 @@ class LocalizeOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     top_k: int | None = Field(None, ge=1, description="matches returned")
-    rerank: bool = Field(True, description="re-rank retrieval candidates with the CBP classifier")
+    rerank: bool | None = Field(
+        None,
+        description="re-rank retrieval candidates with the CBP classifier; default: "
+        "EVPR_DEFAULT_RERANK, else model.json's recommendation (it beat retrieval on val), else true",
+    )
     rerank_depth: int | None = Field(None, ge=1, description="retrieval candidates re-ranked")
     t_end_us: int | None = Field(None, description="window end; default the chunk's last event")
     window_ms: float | None = Field(

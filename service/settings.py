@@ -43,4 +43,9 @@ class Settings(BaseSettings):
         description="candidates re-ranked when a request does not say; unset: the depth chosen "
         "on val in training (model.json rerank_depth), else 20",
     )
+    default_rerank: bool | None = Field(
+        None,
+        description="re-rank when a request does not say; unset: as model.json recommends "
+        "(re-ranking beat retrieval on val in training), else true",
+    )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")

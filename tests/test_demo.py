@@ -25,6 +25,17 @@ def test_format_report_shows_both_methods():
     )
     assert "| night | 4 | 0.50 | 1.00 | 1.00 | 0.25 | 1.00 | 1.00 | 10.0 | 20.0 |" in text
     assert "retrieval 0.50, hybrid 0.25 (re-ranking the top 5); chance ~0.07" in text
+    assert "service's default" not in text  # not known: not printed
+
+
+def test_format_report_says_which_the_service_returns_by_default():
+    rep = {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "rerank_depth": 5, "chance_r1": 0.07}
+    assert "default (POST /localize without `rerank`): retrieval order" in format_report(
+        {**rep, "default_rerank": False}
+    )
+    assert "default (POST /localize without `rerank`): hybrid" in format_report(
+        {**rep, "default_rerank": True}
+    )
 
 
 def test_chance_r1(tiny_dataset):

@@ -28,7 +28,12 @@ def register(subparsers) -> None:
     p.add_argument("--at", type=int, dest="t_end_us", help="window end, microseconds")
     p.add_argument("--window-ms", type=float, default=25.0)
     p.add_argument("--top-k", type=int, default=5)
-    p.add_argument("--no-rerank", action="store_true", help="retrieval order only")
+    p.add_argument(
+        "--rerank",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="re-rank with the classifier (--no-rerank: retrieval order; default: the service's)",
+    )
     p.add_argument("--api-key", help="Bearer key (default: env EVPR_API_KEY)")
     p.add_argument("--json", action="store_true", help="print the whole response as JSON")
     p.set_defaults(func=_run)
@@ -55,7 +60,7 @@ def _run(args: argparse.Namespace) -> int:
             res = loc.localize(
                 window,
                 top_k=args.top_k,
-                rerank=not args.no_rerank,
+                rerank=args.rerank,
                 t_end_us=t_end,
                 window_ms=args.window_ms,
             )

@@ -231,6 +231,13 @@ class ModelBundle:
         return int(v) if isinstance(v, int) and v > 0 else None
 
     @property
+    def rerank_recommended(self) -> bool | None:
+        """Whether re-ranking beat the retrieval order on val in training (model.json
+        ``rerank``), or None when the checkpoint did not record it."""
+        v = self.meta.get("rerank")
+        return v if isinstance(v, bool) else None
+
+    @property
     def identity(self) -> dict[str, Any]:
         """What identifies these models: preset, sha256 of every graph and of model.json, the
         precision in use, the checkpoint sha256, and the descriptor sizes."""

@@ -54,8 +54,9 @@ def validate(
         ``{"retrieval": {traverse: recall_at_n result}, "hybrid": {...}, "mean_r1",
         "mean_hybrid_r1", "chance" (mean over traverses), "rerank_k", "hybrid_r1_by_k" (mean
         hybrid Recall@1 for each depth in ``RERANK_KS``), "best_rerank_k" (the best of them,
-        recorded in model.json by the export as the service's default depth)}``; recall keys
-        are strings (JSON).
+        recorded in model.json by the export as the service's default depth), "rerank_gain"
+        (hybrid Recall@1 at that depth minus retrieval Recall@1) and "rerank_helps" (gain > 0:
+        whether the service re-ranks by default)}``; recall keys are strings (JSON).
     """
     db_retr, db_cls = embed(
         model.image_branch, store, split.database, database_modality, device, batch_size, amp
@@ -97,4 +98,9 @@ def validate(
     res["hybrid_r1_by_k"] = by_k
     # the depth with the best mean hybrid Recall@1 (ties: the shallower, cheaper one)
     res["best_rerank_k"] = int(min(by_k, key=lambda k: (-by_k[k], int(k)))) if by_k else None
+    # re-ranking is worth its cost only if it beats the retrieval order it re-orders (an
+    # under-trained classifier lowers Recall@1; the service then returns the FAISS order)
+    gain = by_k[str(res["best_rerank_k"])] - res["mean_r1"] if by_k else float("nan")
+    res["rerank_gain"] = float(gain)
+    res["rerank_helps"] = bool(gain > 0) if by_k else None
     return res

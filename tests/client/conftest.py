@@ -25,7 +25,8 @@ def app(client_artifacts):
 
     _, models, index = client_artifacts
     res = load_resources(models, index, ort_threads=1)
-    return create_app(Settings(models_dir=models, index_dir=index, api_key="k3y"), resources=res)
+    settings = Settings(models_dir=models, index_dir=index, api_key="k3y", default_rerank=True)
+    return create_app(settings, resources=res)
 
 
 @pytest.fixture(scope="session")

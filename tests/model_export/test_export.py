@@ -36,6 +36,9 @@ def test_model_json_records_everything(tiny_models: Path, tiny_checkpoint: Path)
     cfg = ckpt["config"]
     assert meta["retrieval_dim"] == cfg["num_clusters"] * cfg["vlad_dim"]
     assert meta["cls_dim"] == cfg["cls_dim"]
+    # the service's defaults, chosen on val in training
+    assert meta["rerank_depth"] == ckpt["metrics"]["best_rerank_k"]
+    assert meta["rerank"] is ckpt["metrics"]["rerank_helps"] and isinstance(meta["rerank"], bool)
     assert isinstance(meta["opset"], int) and meta["opset"] >= 18
     assert set(meta["files"]) == set(FP32_FILES.values())
     for name, sha in meta["files"].items():

@@ -68,11 +68,15 @@ def mismatched_index(index_dir, tmp_path_factory) -> Path:
 
 @pytest.fixture
 def make_app(resources, models_dir, index_dir):
-    """``make_app(**settings)``: an app on the shared resources."""
+    """``make_app(**settings)``: an app on the shared resources. It re-ranks by default
+    (``default_rerank=True``) whatever the tiny model's val recommended, so that the tests of
+    the re-ranking path do not depend on how its training went; pass ``default_rerank=None``
+    for the model's own default."""
     from service.app import create_app
     from service.settings import Settings
 
     def make(**kw):
+        kw.setdefault("default_rerank", True)
         settings = Settings(models_dir=models_dir, index_dir=index_dir, ort_threads=1, **kw)
         return create_app(settings, resources=resources)
 

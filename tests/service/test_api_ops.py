@@ -220,3 +220,25 @@ def test_default_rerank_depth_comes_from_model_json(make_app, resources):
     with TestClient(make_app(default_rerank_depth=7)) as c:  # the operator's setting wins
         assert c.get("/info").json()["defaults"]["rerank_depth"] == 7
     assert default_rerank_depth(Settings(), None) == FALLBACK_RERANK_DEPTH
+
+
+@pytest.mark.parametrize("recommended", [True, False, None])
+def test_default_rerank_follows_model_json(make_app, resources, window, monkeypatch, recommended):
+    """A request without ``rerank`` re-ranks as model.json recommends (re-ranking beat the
+    retrieval order on val in training: ``rerank``); unknown (older models): it re-ranks.
+    EVPR_DEFAULT_RERANK wins over model.json, and the request wins over both."""
+    from service.app import default_rerank
+    from service.settings import Settings
+
+    monkeypatch.setitem(resources.models.meta, "rerank", recommended)
+    expect = True if recommended is None else recommended
+    assert resources.models.rerank_recommended is recommended
+    assert default_rerank(Settings(), resources) is expect
+    with TestClient(make_app(default_rerank=None)) as c:
+        assert c.get("/info").json()["defaults"]["rerank"] is expect
+        scores = [m["rerank_score"] for m in c.post("/localize", **octet(window)).json()["matches"]]
+        assert all((s is not None) == expect for s in scores)
+        forced = c.post("/localize", **octet(window, rerank="true")).json()["matches"]
+        assert all(m["rerank_score"] is not None for m in forced)
+    with TestClient(make_app(default_rerank=not expect)) as c:  # the operator's setting wins
+        assert c.get("/info").json()["defaults"]["rerank"] is (not expect)

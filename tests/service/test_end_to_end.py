@@ -43,7 +43,7 @@ def test_real_server_answers_correct_places(
     artifacts, windows, resources, tmp_path, monkeypatch, capsys
 ):
     _, models_dir, index_dir = artifacts
-    env = {"EVPR_ORT_THREADS": "1", "EVPR_API_KEY": KEY}
+    env = {"EVPR_ORT_THREADS": "1", "EVPR_API_KEY": KEY, "EVPR_DEFAULT_RERANK": "true"}
     server = start_server(index_dir, models_dir, env=env, extra_args=["--workers", "1"])
     with server:
         assert server.url.startswith("http://127.0.0.1:")

@@ -46,6 +46,9 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     assert set(by_k) >= {"5", "10"} and all(0.0 <= v <= 1.0 for v in by_k.values())
     best_k = meta["metrics"]["best_rerank_k"]
     assert by_k[str(best_k)] == max(by_k.values())
+    gain = meta["metrics"]["rerank_gain"]  # re-ranking at that depth against retrieval alone
+    assert gain == pytest.approx(by_k[str(best_k)] - meta["metrics"]["mean_r1"])
+    assert meta["metrics"]["rerank_helps"] is (gain > 0)
     assert by_k["10"] == pytest.approx(meta["metrics"]["mean_hybrid_r1"])  # rerank_k = 10
     for x in m:
         assert set(x["retrieval"]) == set(Dataset.open(tiny_dataset).traverses)
