@@ -25,6 +25,8 @@ class TrainConfig:
         refresh_every: steps between refreshes of the mining descriptor cache.
         margin: triplet margin alpha (paper: 0.1).
         cls_weight: weight of L_cls in L = L_triplet + cls_weight * L_cls (paper: 1).
+        reranker_lr_mult: the re-ranker's (CBP + MLP) learning rate, as a multiple of ``lr``
+            (1: the paper's single rate).
         optimizer: ``"adam"`` or ``"sgd"`` (paper: SGD, lr 0.1; see docs/training.md).
         lr, momentum, weight_decay: optimizer parameters.
         grad_clip: max gradient norm (None: no clipping).
@@ -68,6 +70,7 @@ class TrainConfig:
     refresh_every: int = 100
     margin: float = 0.1
     cls_weight: float = 1.0
+    reranker_lr_mult: float = 1.0
     optimizer: str = "adam"
     lr: float = 1e-3
     momentum: float = 0.9

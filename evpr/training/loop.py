@@ -23,8 +23,16 @@ log = logging.getLogger(__name__)
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
-    """Adam (default) or SGD with momentum (the paper's: lr 0.1)."""
-    params = [p for p in model.parameters() if p.requires_grad]
+    """Adam (default) or SGD with momentum (the paper's: lr 0.1); the re-ranker's parameters
+    in a group of their own when ``cfg.reranker_lr_mult`` != 1 (its ``lr_mult``)."""
+    params: list = [p for p in model.parameters() if p.requires_grad]
+    rr = getattr(model, "reranker", None)
+    if cfg.reranker_lr_mult != 1.0 and rr is not None:
+        own = {id(p) for p in rr.parameters()}
+        params = [
+            {"params": [p for p in params if id(p) not in own], "lr_mult": 1.0},
+            {"params": [p for p in params if id(p) in own], "lr_mult": cfg.reranker_lr_mult},
+        ]
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(
             params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay
@@ -76,6 +84,7 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         self.val_seconds = 0.0
         self._losses: list[float] = []
+        self._calibrated_at: int | None = None  # step of the last recalibration
         #: returns the fraction of the run done, in [0, 1] (drives the cosine schedule)
         self.progress: Callable[[], float] = lambda: 0.0
 
@@ -109,16 +118,22 @@ class Trainer:
         for branch, samples, mod in self._sides():
             xs = self._inputs(samples, mod, n, int(self.rng.integers(1 << 30)))
             branch.init_netvlad(xs, seed=int(self.rng.integers(1 << 30)))
+        self._calibrated_at = None
         log.info("NetVLAD initialised from k-means of %d images per branch", n)
 
     @torch.no_grad()
     def recalibrate(self) -> None:
         """Precise BatchNorm / NetVLAD-centre statistics of both branches over
-        ``cfg.calib_images`` fixed train inputs (before validation and mining refreshes)."""
-        if not self.cfg.calib_images:
+        ``cfg.calib_images`` fixed train inputs (before validation and mining refreshes).
+
+        Skipped when nothing changed since the last one (no step since): a run's start
+        validates and then refreshes the mining cache at step 0, and the pass, over the same
+        inputs, would give the same statistics again."""
+        if not self.cfg.calib_images or self._calibrated_at == self.step:
             return
         for k, (branch, samples, mod) in enumerate(self._sides()):
             branch.recalibrate(self._inputs(samples, mod, self.cfg.calib_images, 1000 + k))
+        self._calibrated_at = self.step
 
     def _input(self, x: torch.Tensor) -> torch.Tensor:
         """A batch on the device, in the model's memory format."""
@@ -173,7 +188,7 @@ class Trainer:
         loss = l_trip + cfg.cls_weight * l_cls
         lr = scheduled_lr(cfg, self.step, self.progress())
         for g in self.opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_mult", 1.0)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip:
@@ -260,6 +275,7 @@ class Trainer:
         st = ckpt["train"]
         self.opt.load_state_dict(st["optimizer"])
         self.step, self.epoch = int(st["step"]), int(st["epoch"])
+        self._calibrated_at = None
         self.best_score = st["best_score"]
         self.best_key = st.get("best_key")
         self.history = list(st["history"])

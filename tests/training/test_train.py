@@ -69,6 +69,19 @@ def test_finished_run_is_skipped(tiny_checkpoint, tiny_dataset):
     assert again == tiny_checkpoint and tiny_checkpoint.stat().st_mtime_ns == before
 
 
+def test_statistics_are_recalibrated_once_per_step(tiny_dataset, tmp_path, monkeypatch):
+    """Precise BN runs before each validation and mining refresh, but not twice at one step:
+    the start of a run validates and then refreshes the mining cache, both at step 0."""
+    from evpr.model.network import Branch
+
+    calls: list[int] = []
+    real = Branch.recalibrate
+    monkeypatch.setattr(Branch, "recalibrate", lambda self, xs: calls.append(1) or real(self, xs))
+    train_main(dataset=tiny_dataset, out=tmp_path / "run", preset="tiny", max_steps=2, device="cpu")
+    # two branches; validated at step 0 (then refreshed at step 0: skipped) and at step 2
+    assert len(calls) == 4
+
+
 def test_resume(tiny_checkpoint, tiny_dataset, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_checkpoint.parent, run)
@@ -174,3 +187,21 @@ def test_cosine_schedule():
     assert scheduled_lr(cfg, 50, 1.0) == pytest.approx(1e-4)
     const = TrainConfig(lr=1e-3, warmup_steps=0, schedule="constant")
     assert scheduled_lr(const, 50, 0.9) == pytest.approx(1e-3)
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "sgd"])
+def test_reranker_lr_mult_gives_the_reranker_its_own_group(optimizer):
+    from evpr.model.config import get_preset
+    from evpr.model.network import CrossModalNet
+    from evpr.training.config import TrainConfig
+    from evpr.training.loop import make_optimizer
+
+    net = CrossModalNet(get_preset("tiny"))
+    one = make_optimizer(net, TrainConfig(optimizer=optimizer))
+    assert len(one.param_groups) == 1  # the paper's single rate
+    opt = make_optimizer(net, TrainConfig(optimizer=optimizer, reranker_lr_mult=10.0))
+    rest, head = opt.param_groups
+    assert (rest["lr_mult"], head["lr_mult"]) == (1.0, 10.0)
+    assert {id(p) for p in head["params"]} == {id(p) for p in net.reranker.parameters()}
+    n_all = sum(1 for p in net.parameters() if p.requires_grad)
+    assert len(rest["params"]) + len(head["params"]) == n_all
