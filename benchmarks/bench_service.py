@@ -102,7 +102,7 @@ def in_process(res, windows: list, top_k: int, reps: int) -> dict:
     from service.pipeline import localize
     from service.schemas import LocalizeOptions
 
-    opts = LocalizeOptions()
+    opts = LocalizeOptions(rerank=True)  # the full pipeline, as the HTTP side asks for it
     localize(res, windows[0], opts, top_k=top_k, rerank_depth=20)  # warm-up
     lat, stages = [], {s: [] for s in STAGES}
     for i in range(reps):
@@ -124,7 +124,7 @@ def over_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
 
     def loop() -> None:
         with Localizer(url, trust_env=False) as loc:
-            loc.localize(windows[0], top_k=top_k)  # connect + warm-up, not counted
+            loc.localize(windows[0], top_k=top_k, rerank=True)  # connect + warm-up, not counted
             while True:
                 with lock:
                     i = next(counter, None)
@@ -132,7 +132,7 @@ def over_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
                     return
                 t0 = time.perf_counter()
                 try:
-                    out = loc.localize(windows[i % len(windows)], top_k=top_k)
+                    out = loc.localize(windows[i % len(windows)], top_k=top_k, rerank=True)
                 except Exception as exc:  # noqa: BLE001 - counted and reported
                     with lock:
                         errors.append(repr(exc)[:120])

@@ -137,13 +137,19 @@ def format_report(report: dict) -> str:
     )
     default = report.get("default_rerank")
     if default is not None:
+        why = {
+            "model.json": (
+                "re-ranking beat the retrieval order on val in training"
+                if default
+                else "re-ranking did not beat it on val in training"
+            ),
+            "EVPR_DEFAULT_RERANK": "set by EVPR_DEFAULT_RERANK",
+            "fallback": "the models do not say whether re-ranking helps",
+        }.get(report.get("default_rerank_from"), "")
         lines.append(
             "the service's default (POST /localize without `rerank`): "
-            + (
-                "hybrid: re-ranking beat the retrieval order on val in training"
-                if default
-                else "retrieval order: re-ranking did not beat it on val in training"
-            )
+            + ("hybrid" if default else "retrieval order")
+            + (f": {why}" if why else "")
         )
     return "\n".join(lines)
 
@@ -223,6 +229,7 @@ def main(
             "hybrid": replay(data, server.url, rerank=True),
             "rerank_depth": depth,
             "default_rerank": defaults.get("rerank"),
+            "default_rerank_from": defaults.get("rerank_from"),
             "chance_r1": chance_r1(data),
         }
         timings["replay_s"] = time.perf_counter() - t

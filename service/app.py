@@ -108,10 +108,16 @@ def default_rerank_depth(s: Settings, res: Resources | None) -> int:
 def default_rerank(s: Settings, res: Resources | None) -> bool:
     """EVPR_DEFAULT_RERANK if set, else model.json's recommendation (re-ranking beat the
     retrieval order on val in training), else True (the paper's method)."""
+    return default_rerank_source(s, res)[0]
+
+
+def default_rerank_source(s: Settings, res: Resources | None) -> tuple[bool, str]:
+    """:func:`default_rerank` and where it comes from: ``"EVPR_DEFAULT_RERANK"``,
+    ``"model.json"`` or ``"fallback"`` (model.json does not say: older models)."""
     if s.default_rerank is not None:
-        return s.default_rerank
+        return s.default_rerank, "EVPR_DEFAULT_RERANK"
     rec = res.models.rerank_recommended if res is not None else None
-    return True if rec is None else rec
+    return (True, "fallback") if rec is None else (rec, "model.json")
 
 
 def _options(
@@ -258,6 +264,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             "defaults": {
                 "top_k": s.default_top_k,
                 "rerank": default_rerank(s, res),
+                "rerank_from": default_rerank_source(s, res)[1],
                 "rerank_depth": default_rerank_depth(s, res),
             },
             "auth": bool(s.api_key),
@@ -295,7 +302,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 t_dec = time.perf_counter()
                 stream, body_opts = decode_body(content_type, body, width, height, s.max_events)
                 decode_ms = (time.perf_counter() - t_dec) * 1e3
-                opts, top_k, depth = _options({**q_opts, **body_opts}, s, res)
+                body_set = {k: v for k, v in body_opts.items() if v is not None}  # null: unset
+                opts, top_k, depth = _options({**q_opts, **body_set}, s, res)
                 out = localize(res, stream, opts, top_k=top_k, rerank_depth=depth)
                 out["timings_ms"] = {
                     "queue": (t_dec - t_read) * 1e3,

@@ -76,6 +76,8 @@ def localize(
     Raises:
         evpr.errors.EmptyWindowError: the chosen window holds no usable events.
     """
+    if opts.rerank is None:  # service.app._options resolves it (request, settings, model.json)
+        raise ValueError("localize: opts.rerank must be resolved to true or false")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 

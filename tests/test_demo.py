@@ -30,12 +30,17 @@ def test_format_report_shows_both_methods():
 
 def test_format_report_says_which_the_service_returns_by_default():
     rep = {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "rerank_depth": 5, "chance_r1": 0.07}
-    assert "default (POST /localize without `rerank`): retrieval order" in format_report(
-        {**rep, "default_rerank": False}
+    head = "the service's default (POST /localize without `rerank`): "
+    text = format_report({**rep, "default_rerank": False, "default_rerank_from": "model.json"})
+    assert head + "retrieval order: re-ranking did not beat it on val in training" in text
+    text = format_report({**rep, "default_rerank": True, "default_rerank_from": "model.json"})
+    assert head + "hybrid: re-ranking beat the retrieval order on val in training" in text
+    text = format_report({**rep, "default_rerank": True, "default_rerank_from": "fallback"})
+    assert head + "hybrid: the models do not say whether re-ranking helps" in text
+    text = format_report(
+        {**rep, "default_rerank": False, "default_rerank_from": "EVPR_DEFAULT_RERANK"}
     )
-    assert "default (POST /localize without `rerank`): hybrid" in format_report(
-        {**rep, "default_rerank": True}
-    )
+    assert head + "retrieval order: set by EVPR_DEFAULT_RERANK" in text
 
 
 def test_chance_r1(tiny_dataset):

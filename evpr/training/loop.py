@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from evpr.errors import EvprError
 from evpr.model.network import CrossModalNet
 from evpr.training.config import TrainConfig
 from evpr.training.data import InputStore, TripletSet
@@ -273,7 +274,18 @@ class Trainer:
     def load_state(self, ckpt: dict[str, Any]) -> None:
         self.model.load_state_dict(ckpt["state_dict"])
         st = ckpt["train"]
-        self.opt.load_state_dict(st["optimizer"])
+        saved = st["optimizer"]
+        if len(saved["param_groups"]) != len(self.opt.param_groups):
+            raise EvprError(
+                f"cannot resume: the run's optimizer has {len(saved['param_groups'])} parameter "
+                f"group(s), this configuration {len(self.opt.param_groups)} (reranker_lr_mult "
+                "was changed between 1 and another value); resume with the run's value, or "
+                "start a new run (--overwrite)"
+            )
+        mults = [g.get("lr_mult", 1.0) for g in self.opt.param_groups]
+        self.opt.load_state_dict(saved)
+        for g, m in zip(self.opt.param_groups, mults, strict=True):  # this config's multiples
+            g["lr_mult"] = m
         self.step, self.epoch = int(st["step"]), int(st["epoch"])
         self._calibrated_at = None
         self.best_score = st["best_score"]

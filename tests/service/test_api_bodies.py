@@ -81,6 +81,11 @@ def test_json_options_and_query_options(client, window):
     assert len(out["matches"]) == 4
     out = client.post("/localize", json=json_body(window, top_k=1), params={"top_k": 4}).json()
     assert len(out["matches"]) == 1
+    # a JSON null is "not set": the query parameter (else the service's default) applies
+    body = json_body(window, rerank=None)
+    out = client.post("/localize", json=body, params={"rerank": "false"}).json()
+    assert out["matches"][0]["rerank_score"] is None
+    assert client.post("/localize", json=body).json()["matches"][0]["rerank_score"] is not None
 
 
 def test_window_options_pick_the_window(client, window, resources):

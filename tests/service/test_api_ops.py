@@ -235,10 +235,14 @@ def test_default_rerank_follows_model_json(make_app, resources, window, monkeypa
     assert resources.models.rerank_recommended is recommended
     assert default_rerank(Settings(), resources) is expect
     with TestClient(make_app(default_rerank=None)) as c:
-        assert c.get("/info").json()["defaults"]["rerank"] is expect
+        defaults = c.get("/info").json()["defaults"]
+        assert defaults["rerank"] is expect
+        assert defaults["rerank_from"] == ("fallback" if recommended is None else "model.json")
         scores = [m["rerank_score"] for m in c.post("/localize", **octet(window)).json()["matches"]]
         assert all((s is not None) == expect for s in scores)
         forced = c.post("/localize", **octet(window, rerank="true")).json()["matches"]
         assert all(m["rerank_score"] is not None for m in forced)
     with TestClient(make_app(default_rerank=not expect)) as c:  # the operator's setting wins
-        assert c.get("/info").json()["defaults"]["rerank"] is (not expect)
+        defaults = c.get("/info").json()["defaults"]
+        assert defaults["rerank"] is (not expect)
+        assert defaults["rerank_from"] == "EVPR_DEFAULT_RERANK"

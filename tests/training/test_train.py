@@ -97,6 +97,24 @@ def test_resume(tiny_checkpoint, tiny_dataset, tmp_path):
     assert last["train"]["step"] == 33
 
 
+def test_resume_with_another_optimizer_layout_is_a_clear_error(
+    tiny_checkpoint, tiny_dataset, tmp_path
+):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint.parent, run)
+    (run / "done.json").unlink()
+    with pytest.raises(EvprError, match="reranker_lr_mult"):
+        train_main(
+            dataset=tiny_dataset,
+            out=run,
+            preset="tiny",
+            max_steps=33,
+            device="cpu",
+            resume=True,
+            reranker_lr_mult=10.0,
+        )
+
+
 def test_bad_arguments(tiny_dataset, tmp_path):
     with pytest.raises(EvprError, match="nonsense"):
         train_main(dataset=tiny_dataset, out=tmp_path / "a", preset="tiny", nonsense=1)

@@ -241,7 +241,7 @@ class Renderer:
         """Rectangles ``(rows, cols)`` of a single pose's image outside which its furniture is
         transparent: the columns in strips of ``strip``, each strip with the union of its
         columns' opaque rows (:attr:`Geometry.frows`). A grey render composites the furniture
-        only inside them, ~40 % of the image; outside, alpha is exactly 0 and the pixel stays."""
+        only inside them, ~45 % of the image; outside, alpha is exactly 0 and the pixel stays."""
         lo, hi = g.frows[0]
         out = []
         for c0 in range(0, lo.shape[0], strip):
