@@ -209,6 +209,31 @@ def test_deterministic_for_a_seed(tiny_dataset):
     assert not np.array_equal(other.sample("night", k, float(layout.s[k]))["events"], got["events"])
 
 
+@pytest.mark.slow
+def test_the_same_bytes_whatever_the_number_of_workers(tiny_dataset, tmp_path):
+    """The whole dataset, generated again by one worker, equals the session's (generated with
+    the default, one worker per CPU: two in CI): every image file, frames.csv, dataset.json and
+    event array."""
+    import os
+
+    import h5py
+
+    from evpr.datasets.simulate import simulate
+
+    assert len(os.sched_getaffinity(0)) >= 2 or pytest.skip("one CPU: nothing to compare")
+    one = simulate(tmp_path / "one", preset="tiny", seed=0, workers=1)
+    files = sorted(p.relative_to(tiny_dataset) for p in tiny_dataset.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    for rel in files:
+        if rel.suffix == ".h5":
+            with h5py.File(tiny_dataset / rel) as a, h5py.File(one / rel) as b:
+                assert sorted(a) == sorted(b)
+                for k in a:
+                    assert np.array_equal(a[k][...], b[k][...]), (rel, k)
+        else:
+            assert (tiny_dataset / rel).read_bytes() == (one / rel).read_bytes(), rel
+
+
 @pytest.mark.parametrize("traverse", ["daytime", "sunset1"])
 def test_sample_does_not_depend_on_what_the_worker_rendered_before(traverse):
     """A sunlit sample renders the same whether it is a worker's first or its tenth: no state
