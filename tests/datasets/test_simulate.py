@@ -296,6 +296,11 @@ def test_existing_dataset_is_kept_and_bad_arguments(tiny_dataset, tmp_path):
         simulate(tmp_path / "b", preset="tiny", traverses=["dusk"])
     with pytest.raises(DatasetError, match="places"):
         simulate(tmp_path / "c", preset="tiny", places=10)
+    with pytest.raises(DatasetError, match="seed"):
+        simulate(tmp_path / "d", preset="tiny", seed=-1)
+    for w in (0, -2):
+        with pytest.raises(DatasetError, match="workers"):
+            simulate(tmp_path / "e", preset="tiny", workers=w)
     assert not any(tmp_path.iterdir())
 
 

@@ -85,7 +85,8 @@ def simulate(
         workers: processes (default: the CPUs available).
 
     Raises:
-        DatasetError: unknown preset or traverse, too few places.
+        DatasetError: unknown preset or traverse, too few places, a negative seed, fewer than
+            one worker.
     """
     from evpr.datasets.format import DatasetWriter
     from evpr.datasets.simulate import generate as G
@@ -98,6 +99,12 @@ def simulate(
     if preset not in PRESETS:
         raise DatasetError(f"unknown simulator preset {preset!r} (have: {', '.join(PRESETS)})")
     p = PRESETS[preset]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise DatasetError(f"--seed {seed!r}: expected a non-negative integer")
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
+    ):
+        raise DatasetError(f"--workers {workers!r}: expected at least 1")
     trav = tuple(traverses) if traverses else p.traverses
     bad = [t for t in trav if t not in R.TRAVERSES]
     if bad or not trav:
