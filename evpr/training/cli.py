@@ -71,9 +71,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _handler(args: argparse.Namespace) -> int:
+    from evpr.errors import EvprError
     from evpr.training.train import main
 
     overrides = _parse_set(args.set)
+    own = set(vars(args)) - {"set", "func"}  # options of their own (--lr, --seed, ...)
+    for key in overrides:
+        if key in own:  # main() takes it as a parameter of its own: one way to set it
+            raise EvprError(f"--set {key}=...: use --{key.replace('_', '-')} instead")
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
     best = main(

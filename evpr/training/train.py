@@ -164,6 +164,11 @@ def main(
     """
     t0 = time.monotonic()
     dataset, out = Path(dataset), Path(out)
+    for name, v, lo in (("max_steps", max_steps, 1), ("threads", threads, 1)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            raise EvprError(f"{name} must be an integer >= {lo}, got {v!r}")
+    if max_minutes is not None and not max_minutes > 0:
+        raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")
     args = {k: (str(v) if isinstance(v, Path) else v) for k, v in locals().items() if k != "t0"}
     args.pop("overrides", None)
     args.update(overrides)

@@ -122,6 +122,25 @@ def test_bad_arguments(tiny_dataset, tmp_path):
         train_main(dataset=tiny_dataset, out=tmp_path / "b", preset="tiny", positives="x")
     with pytest.raises(EvprError, match="no such dataset"):
         train_main(dataset=tmp_path / "missing", out=tmp_path / "c", preset="tiny")
+    for kw, words in (
+        ({"max_steps": 0}, "max_steps"),
+        ({"max_steps": -3}, "max_steps"),
+        ({"max_minutes": -1.0}, "max_minutes"),
+        ({"max_minutes": 0}, "max_minutes"),
+        ({"threads": 0}, "threads"),
+    ):
+        with pytest.raises(EvprError, match=words):
+            train_main(dataset=tiny_dataset, out=tmp_path / "d", preset="tiny", **kw)
+    assert not (tmp_path / "d").exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize("key", ["lr", "batch_size", "seed"])
+def test_cli_set_of_an_option_of_its_own_is_refused(key, tmp_path, capsys):
+    from evpr.cli import main
+
+    argv = ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--set", f"{key}=1"]
+    assert main(argv) != 0
+    assert f"use --{key.replace('_', '-')} instead" in capsys.readouterr().err
 
 
 def test_cli_parses():
