@@ -244,6 +244,18 @@ def main(
     from model_export.graphs import export_graphs, graph_metadata
 
     checkpoint, out = Path(checkpoint), Path(out)
+    for name, v, lo, optional in (
+        ("parity samples", parity_queries, 1, False),
+        ("parity samples", parity_database, 1, False),
+        ("calibration samples", calib_samples, 1, False),
+        ("recall queries", recall_queries, 1, True),
+        ("recall database", recall_database, 1, True),
+        ("threads", threads, 1, True),
+    ):
+        if v is None and optional:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ModelError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not checkpoint.is_file():
         raise ModelError(f"checkpoint {checkpoint} does not exist")
     if quantize and dataset is None:

@@ -19,7 +19,7 @@ class Settings(BaseSettings):
     index_dir: Path | None = Field(None, description="INDEX_DIR built by `evpr index build`")
     models_dir: Path | None = Field(None, description="MODEL_DIR written by `evpr export`")
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free one)")
 
     ort_threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads")
     faiss_threads: int | None = Field(None, ge=1, description="FAISS OpenMP threads")

@@ -47,6 +47,10 @@ def _run(args: argparse.Namespace) -> int:
     from evpr.errors import EvprError
     from evpr.events.readers import read_events
 
+    if not args.window_ms > 0:
+        raise EvprError(f"--window-ms must be positive, got {args.window_ms}")
+    if args.top_k < 1:
+        raise EvprError(f"--top-k must be at least 1, got {args.top_k}")
     stream, _fmt = read_events(args.file, sensor=args.sensor)
     if len(stream) == 0:
         raise EvprError(f"{args.file}: no events")

@@ -192,6 +192,8 @@ def main(
         raise EvprError("no checkpoint to evaluate")
     if rerank_k != "auto" and (not str(rerank_k).isdigit() or int(rerank_k) < 1):
         raise EvprError(f"rerank_k must be a positive integer or 'auto', got {rerank_k!r}")
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+        raise EvprError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     paths = {r: resolve_checkpoint(p) for r, p in checkpoints.items()}
 
     from evpr.model import load_checkpoint

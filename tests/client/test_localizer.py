@@ -114,3 +114,14 @@ def test_unreachable_service_raises_transport_error(query):
     url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
     with Localizer(url, timeout=2) as loc, pytest.raises(httpx.TransportError):
         loc.localize(query)
+
+
+@pytest.mark.parametrize(
+    "flags, words", [(["--top-k", "0"], "--top-k"), (["--window-ms", "-5"], "--window-ms")]
+)
+def test_cli_bad_numbers_are_named(flags, words, tmp_path, capsys):
+    """Checked before the file is read or the service is called."""
+    from evpr.cli import main
+
+    assert main(["localize", str(tmp_path / "any.npy"), *flags]) != 0
+    assert words in capsys.readouterr().err

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from evpr.datasets.format import Dataset
-from evpr.errors import ModelError
+from evpr.errors import EvprError, ModelError
 from evpr.evaluation import protocol as P
 from evpr.evaluation.evaluate import main, resolve_checkpoint
 
@@ -121,3 +121,5 @@ def test_wrong_checkpoint_role(tiny_dataset, tiny_checkpoint, baselines, tmp_pat
         main(tiny_dataset, {"cross_modal": baselines["rgb"]}, tmp_path / "y", device="cpu")
     with pytest.raises(ModelError, match="no such checkpoint"):
         resolve_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(EvprError, match="batch_size"):
+        main(tiny_dataset, {"cross_modal": tiny_checkpoint}, tmp_path / "z", batch_size=0)

@@ -125,6 +125,15 @@ def test_existing_foreign_dir_is_refused(tmp_path: Path, tiny_checkpoint: Path) 
     assert (out / "notes.txt").read_text() == "mine"
     with pytest.raises(ModelError, match="does not exist"):
         export_main(checkpoint=tmp_path / "none.pt", out=tmp_path / "m2")
+    for kw, words in (
+        ({"calib_samples": -1}, "calibration"),
+        ({"parity_queries": 0}, "parity"),
+        ({"recall_queries": 0}, "recall"),
+        ({"threads": 0}, "threads"),
+    ):
+        with pytest.raises(ModelError, match=words):
+            export_main(checkpoint=tiny_checkpoint, out=tmp_path / "m3", **kw)
+    assert not (tmp_path / "m3").exists()
 
 
 def test_parity_failure_fails_the_export(

@@ -33,6 +33,9 @@ def test_bad_settings_name_the_variable(monkeypatch):
     monkeypatch.delenv("EVPR_MAX_QUEUE")
     with pytest.raises(EvprError, match="workers"):
         settings_from_args(_args("--workers", "0"))
+    for port in ("99999", "-1"):  # not a traceback from bind() later
+        with pytest.raises(EvprError, match="port.*EVPR_PORT"):
+            settings_from_args(_args("--port", port))
 
 
 def test_serve_refuses_missing_or_mismatched_directories(
