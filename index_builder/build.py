@@ -171,6 +171,8 @@ def main(
     t_start = time.perf_counter()
     if batch_size < 1 or shard_size < 1:
         raise IndexError_(f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}")
+    if train_size is not None and train_size < 1:
+        raise IndexError_(f"--train-size must be >= 1, got {train_size}")
     out = Path(out).expanduser().absolute()
     models = Path(models).expanduser().absolute()
     records, source = _records(dataset, traverse, split, images, images_csv)
@@ -194,6 +196,18 @@ def main(
     from evpr.runtime.models import ModelBundle
 
     bundle = ModelBundle.load(models, threads=threads, precision=precision)
+    if search_params:  # checked now, not when the service opens the index
+        import faiss
+
+        try:
+            faiss.ParameterSpace().set_index_parameters(
+                make_index(factory, bundle.retrieval_dim), search_params
+            )
+        except RuntimeError as exc:
+            msg = str(exc).strip().splitlines()[-1].rsplit(":", 1)[-1].strip()
+            raise IndexError_(
+                f"bad --search-params {search_params!r} for {factory!r} ({msg})"
+            ) from None
     bundle.batch_size = batch_size  # images per ONNX Runtime call
     key = {
         "models": ident["files"],

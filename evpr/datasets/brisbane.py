@@ -316,7 +316,13 @@ def main(
         raise DatasetError(
             f"unknown Brisbane traverse(s) {unknown} (known: {', '.join(TRAVERSES)})"
         )
-    spacing = float(spacing_m or DEFAULT_SPACING_M)
+    spacing = float(DEFAULT_SPACING_M if spacing_m is None else spacing_m)
+    if not spacing > 0:
+        raise DatasetError(f"--spacing-m must be > 0, got {spacing_m}")
+    if not split_gap_m >= 0:
+        raise DatasetError(f"--split-gap-m must be >= 0, got {split_gap_m}")
+    if rgb_size is not None and (len(rgb_size) != 2 or min(int(v) for v in rgb_size) < 1):
+        raise DatasetError(f"--rgb-size must be WxH with both >= 1, got {rgb_size}")
 
     plans = {}
     for name in wanted:

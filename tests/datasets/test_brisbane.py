@@ -309,3 +309,12 @@ def test_cli_and_errors(release, tmp_path, capsys):
     assert "unknown Brisbane traverse 'dusk'" in capsys.readouterr().err
     assert cli_main([*args, "--out", str(tmp_path / "x"), "--traverses", "sunrise"]) == 2
     assert "sunrise" in capsys.readouterr().err
+    for flag, value, words in (
+        ("--spacing-m", "0", "--spacing-m must be > 0"),  # 0 once meant the default silently
+        ("--spacing-m", "-3", "--spacing-m must be > 0"),
+        ("--split-gap-m", "-1", "--split-gap-m must be >= 0"),
+        ("--rgb-size", "0x10", "--rgb-size"),
+    ):
+        assert cli_main([*args, "--out", str(tmp_path / "x"), flag, value]) == 2
+        assert words in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

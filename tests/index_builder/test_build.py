@@ -89,6 +89,12 @@ def test_bad_factory_fails_before_embedding(toy_models, db_csv, tmp_path, monkey
     monkeypatch.setattr(embed_mod, "embed_shard", lambda *a, **k: pytest.fail("embedded"))
     with pytest.raises(IndexError_, match="bad FAISS factory string 'IVFxyz'"):
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", factory="IVFxyz")
+    with pytest.raises(IndexError_, match="could not set parameter nprobe"):  # not when served
+        build_main(
+            images_csv=db_csv, models=toy_models, out=tmp_path / "idx", search_params="nprobe=4"
+        )
+    with pytest.raises(IndexError_, match="train-size"):
+        build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", train_size=-5)
     with pytest.raises(IndexError_, match="cannot train 'IVF64,Flat' on 40"):
         monkeypatch.undo()
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", factory="IVF64,Flat")
