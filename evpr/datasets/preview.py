@@ -127,6 +127,8 @@ def main(
     split: str | None = None,
 ) -> Path:
     """Render the preview of ``dataset`` and write it (atomically) to ``out``; returns ``out``."""
+    if isinstance(places, bool) or not isinstance(places, int) or places < 1:
+        raise DatasetError(f"--places must be at least 1, got {places!r}")
     img = render(Dataset.open(dataset), places, traverses, split)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

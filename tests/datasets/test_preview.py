@@ -39,3 +39,7 @@ def test_preview(tmp_path):
     assert (tmp_path / "c.png").is_file()
     with pytest.raises(DatasetError, match="sunrise"):
         render(ds, traverses=["sunrise"])
+    for n in (0, -2):  # no silent one-place preview
+        with pytest.raises(DatasetError, match="--places"):
+            preview_main(root, tmp_path / "bad.png", places=n)
+    assert not (tmp_path / "bad.png").exists()
