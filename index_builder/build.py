@@ -94,7 +94,25 @@ def _records(
     return records, source
 
 
-def _up_to_date(out: Path, ident: dict, source: dict, factory: str) -> bool:
+def _check_factory(factory: str, search_params: str | None, dim: int) -> None:
+    """A bad factory string or search parameters fail before any embedding (and are not
+    stored to fail later, when the service opens the index)."""
+    index = make_index(factory, dim)
+    if search_params:
+        import faiss
+
+        try:
+            faiss.ParameterSpace().set_index_parameters(index, search_params)
+        except RuntimeError as exc:
+            msg = str(exc).strip().splitlines()[-1].rsplit(":", 1)[-1].strip()
+            raise IndexError_(
+                f"bad --search-params {search_params!r} for {factory!r} ({msg})"
+            ) from None
+
+
+def _up_to_date(
+    out: Path, ident: dict, source: dict, factory: str, search_params: str | None = None
+) -> bool:
     """True when ``out`` is an index of these images, models and factory; raises when it is
     something else (so that nothing is replaced without ``--overwrite``)."""
     try:
@@ -110,6 +128,8 @@ def _up_to_date(out: Path, ident: dict, source: dict, factory: str) -> bool:
         diffs.append("images")
     if m.get("factory") != factory:
         diffs.append(f"factory ({m.get('factory')!r})")
+    if search_params is not None and m.get("search_params") != search_params:
+        diffs.append(f"search parameters ({m.get('search_params')!r})")
     if diffs:
         raise IndexError_(
             f"{out} exists, built with different {', '.join(diffs)}; pass --overwrite to rebuild"
@@ -173,19 +193,21 @@ def main(
         raise IndexError_(f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}")
     if train_size is not None and train_size < 1:
         raise IndexError_(f"--train-size must be >= 1, got {train_size}")
+    if threads is not None and threads < 1:
+        raise IndexError_(f"--threads must be >= 1, got {threads}")
     out = Path(out).expanduser().absolute()
     models = Path(models).expanduser().absolute()
     records, source = _records(dataset, traverse, split, images, images_csv)
     ident = model_identity(models)
+    retr_dim = ident["model_json"].get("retrieval_dim")
+    if retr_dim:
+        _check_factory(factory, search_params, int(retr_dim))
     cleanup_stale(out)
-    if out.exists() and not overwrite and _up_to_date(out, ident, source, factory):
+    if out.exists() and not overwrite and _up_to_date(out, ident, source, factory, search_params):
         log.info(
             "%s is up to date (same models, images and factory); pass --overwrite to rebuild", out
         )
         return out
-    retr_dim = ident["model_json"].get("retrieval_dim")
-    if retr_dim:
-        make_index(factory, int(retr_dim))  # a bad factory string fails before any embedding
     missing = missing_images(records)
     if missing and not skip_bad:
         first = ", ".join(str(r.path or r.id) for _, r in missing[:3])
@@ -196,18 +218,8 @@ def main(
     from evpr.runtime.models import ModelBundle
 
     bundle = ModelBundle.load(models, threads=threads, precision=precision)
-    if search_params:  # checked now, not when the service opens the index
-        import faiss
-
-        try:
-            faiss.ParameterSpace().set_index_parameters(
-                make_index(factory, bundle.retrieval_dim), search_params
-            )
-        except RuntimeError as exc:
-            msg = str(exc).strip().splitlines()[-1].rsplit(":", 1)[-1].strip()
-            raise IndexError_(
-                f"bad --search-params {search_params!r} for {factory!r} ({msg})"
-            ) from None
+    if not retr_dim:  # model.json without it (older exports): checked with the loaded models
+        _check_factory(factory, search_params, bundle.retrieval_dim)
     bundle.batch_size = batch_size  # images per ONNX Runtime call
     key = {
         "models": ident["files"],

@@ -145,6 +145,8 @@ def verify(model_dir: Path, dataset: Path | None = None, threads: int | None = N
     from evpr.model.checkpoint import load_checkpoint
 
     model_dir = Path(model_dir)
+    if threads is not None and threads < 1:
+        raise ModelError(f"threads must be >= 1, got {threads}")
     meta = read_model_json(model_dir)
     problems = check_files(model_dir, meta["files"])
     if problems:

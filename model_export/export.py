@@ -245,8 +245,8 @@ def main(
 
     checkpoint, out = Path(checkpoint), Path(out)
     for name, v, lo, optional in (
-        ("parity samples", parity_queries, 1, False),
-        ("parity samples", parity_database, 1, False),
+        ("parity queries", parity_queries, 1, False),
+        ("parity database images", parity_database, 1, False),
         ("calibration samples", calib_samples, 1, False),
         ("recall queries", recall_queries, 1, True),
         ("recall database", recall_database, 1, True),

@@ -75,10 +75,15 @@ def _handler(args: argparse.Namespace) -> int:
     from evpr.training.train import main
 
     overrides = _parse_set(args.set)
-    own = set(vars(args)) - {"set", "func"}  # options of their own (--lr, --seed, ...)
+    import inspect
+
+    # options of their own (--lr, --seed, ...) and main()'s other parameters (argv)
+    own = (set(vars(args)) | set(inspect.signature(main).parameters)) - {"set", "func", "overrides"}
     for key in overrides:
         if key in own:  # main() takes it as a parameter of its own: one way to set it
-            raise EvprError(f"--set {key}=...: use --{key.replace('_', '-')} instead")
+            flag = f"--{key.replace('_', '-')}"
+            hint = f"use {flag} instead" if key in vars(args) else "not a config field"
+            raise EvprError(f"--set {key}=...: {hint}")
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
     best = main(

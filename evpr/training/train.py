@@ -77,6 +77,15 @@ def _attach_log(out: Path) -> tuple[logging.Handler, int]:
     return h, old
 
 
+def _check_limits(max_steps, max_minutes, threads) -> None:
+    """``max_steps`` and ``threads`` integers >= 1, ``max_minutes`` > 0 (each None: unset)."""
+    for name, v in (("max_steps", max_steps), ("threads", threads)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+            raise EvprError(f"{name} must be an integer >= 1, got {v!r}")
+    if max_minutes is not None and not max_minutes > 0:
+        raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")
+
+
 def _prepare_out(out: Path, resume: bool, overwrite: bool) -> bool:
     """Returns True when a finished run is already there (and nothing is to be done)."""
     if overwrite and not resume:
@@ -164,14 +173,10 @@ def main(
     """
     t0 = time.monotonic()
     dataset, out = Path(dataset), Path(out)
-    for name, v, lo in (("max_steps", max_steps, 1), ("threads", threads, 1)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
-            raise EvprError(f"{name} must be an integer >= {lo}, got {v!r}")
-    if max_minutes is not None and not max_minutes > 0:
-        raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")
     args = {k: (str(v) if isinstance(v, Path) else v) for k, v in locals().items() if k != "t0"}
     args.pop("overrides", None)
     args.update(overrides)
+    _check_limits(max_steps, max_minutes, threads)
     if _prepare_out(out, resume, overwrite):
         log.info("%s: finished run found, nothing to do (pass overwrite=True to retrain)", out)
         return out / "best.pt"

@@ -110,6 +110,18 @@ def test_skip_existing_and_overwrite(toy_models, db_csv, tmp_path):
         build_main(images_csv=db_csv, models=toy_models, out=out, factory="HNSW8")
     build_main(images_csv=db_csv, models=toy_models, out=out, factory="HNSW8", overwrite=True)
     assert IndexStore.load(out).factory == "HNSW8"
+    with pytest.raises(IndexError_, match="different search parameters"):  # not a silent no-op
+        build_main(
+            images_csv=db_csv,
+            models=toy_models,
+            out=out,
+            factory="HNSW8",
+            search_params="efSearch=8",
+        )
+    with pytest.raises(IndexError_, match="could not set parameter nprobe"):  # checked first
+        build_main(
+            images_csv=db_csv, models=toy_models, out=out, factory="HNSW8", search_params="nprobe=4"
+        )
     (tmp_path / "other").mkdir()
     with pytest.raises(IndexError_, match="exists and is not a valid index"):
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "other")

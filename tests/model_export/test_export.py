@@ -171,6 +171,8 @@ def test_parity_failure_fails_the_export(
 def test_verify_passes_and_detects_corruption(tiny_models: Path, tmp_path: Path) -> None:
     rep = verify(tiny_models)
     assert rep["parity"]["passed"] and rep["inputs"]["source"] == "dataset"
+    with pytest.raises(ModelError, match="threads"):
+        verify(tiny_models, threads=0)
     broken = tmp_path / "m"
     shutil.copytree(tiny_models, broken)
     data = bytearray((broken / "image_branch.onnx").read_bytes())

@@ -27,6 +27,10 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     assert tiny_checkpoint.name == "best.pt"
     for name in (*RUN_FILES, "done.json"):
         assert (run / name).is_file(), name
+    import inspect
+
+    recorded = json.loads((run / "args.json").read_text())["args"]
+    assert set(recorded) <= set(inspect.signature(train_main).parameters)  # nothing stray
     model, meta = load_checkpoint(tiny_checkpoint, "cpu")
     assert meta["config"]["name"] == "tiny" and meta["modality"] == {
         "query": "event",
@@ -134,13 +138,21 @@ def test_bad_arguments(tiny_dataset, tmp_path):
     assert not (tmp_path / "d").exists()  # refused before anything is written
 
 
-@pytest.mark.parametrize("key", ["lr", "batch_size", "seed"])
-def test_cli_set_of_an_option_of_its_own_is_refused(key, tmp_path, capsys):
+@pytest.mark.parametrize(
+    "key, words",
+    [
+        ("lr", "use --lr instead"),
+        ("batch_size", "use --batch-size instead"),
+        ("seed", "use --seed instead"),
+        ("argv", "not a config field"),  # a parameter of main(), not an option
+    ],
+)
+def test_cli_set_of_an_option_of_its_own_is_refused(key, words, tmp_path, capsys):
     from evpr.cli import main
 
     argv = ["train", "--dataset", str(tmp_path), "--out", str(tmp_path / "o"), "--set", f"{key}=1"]
     assert main(argv) != 0
-    assert f"use --{key.replace('_', '-')} instead" in capsys.readouterr().err
+    assert words in capsys.readouterr().err
 
 
 def test_cli_parses():
