@@ -33,3 +33,9 @@ class ModelError(EvprError):
 
 class IndexError_(EvprError):
     """An index directory is missing, corrupt, or does not match the models."""
+
+
+def is_int_at_least(value: object, lo: int) -> bool:
+    """True for a plain integer (not a bool) ``>= lo``: the test behind the "must be an
+    integer >= N" errors of the CLIs and stage functions."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= lo

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from evpr import __version__
-from evpr.errors import DatasetError, ModelError
+from evpr.errors import DatasetError, ModelError, is_int_at_least
 from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.models import (
     FP32_FILES,
@@ -254,7 +254,7 @@ def main(
     ):
         if v is None and optional:
             continue
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        if not is_int_at_least(v, lo):
             raise ModelError(f"{name} must be an integer >= {lo}, got {v!r}")
     if not checkpoint.is_file():
         raise ModelError(f"checkpoint {checkpoint} does not exist")

@@ -18,7 +18,7 @@ import numpy as np
 
 from evpr.datasets.format import DEFAULT_WINDOW_US, Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
-from evpr.errors import DatasetError, EmptyWindowError
+from evpr.errors import DatasetError, EmptyWindowError, is_int_at_least
 from evpr.events.frame import FrameConfig, event_frame
 
 log = logging.getLogger(__name__)
@@ -127,7 +127,7 @@ def main(
     split: str | None = None,
 ) -> Path:
     """Render the preview of ``dataset`` and write it (atomically) to ``out``; returns ``out``."""
-    if isinstance(places, bool) or not isinstance(places, int) or places < 1:
+    if not is_int_at_least(places, 1):
         raise DatasetError(f"--places must be at least 1, got {places!r}")
     img = render(Dataset.open(dataset), places, traverses, split)
     out = Path(out)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from evpr.datasets.format import Dataset, Sample
-from evpr.errors import DatasetError, EvprError, ModelError
+from evpr.errors import DatasetError, EvprError, ModelError, is_int_at_least
 from evpr.evaluation import methods as M
 from evpr.evaluation import protocol as P
 from evpr.evaluation import tables as T
@@ -192,7 +192,7 @@ def main(
         raise EvprError("no checkpoint to evaluate")
     if rerank_k != "auto" and (not str(rerank_k).isdigit() or int(rerank_k) < 1):
         raise EvprError(f"rerank_k must be a positive integer or 'auto', got {rerank_k!r}")
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
+    if not is_int_at_least(batch_size, 1):
         raise EvprError(f"batch_size must be an integer >= 1, got {batch_size!r}")
     paths = {r: resolve_checkpoint(p) for r, p in checkpoints.items()}
 

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from evpr.datasets.format import Dataset
-from evpr.errors import EvprError
+from evpr.errors import EvprError, is_int_at_least
 from evpr.events.frame import FrameConfig
 from evpr.model.backbone import load_vgg16_weights
 from evpr.model.checkpoint import read_checkpoint, save_checkpoint
@@ -80,7 +80,7 @@ def _attach_log(out: Path) -> tuple[logging.Handler, int]:
 def _check_limits(max_steps, max_minutes, threads) -> None:
     """``max_steps`` and ``threads`` integers >= 1, ``max_minutes`` > 0 (each None: unset)."""
     for name, v in (("max_steps", max_steps), ("threads", threads)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+        if v is not None and not is_int_at_least(v, 1):
             raise EvprError(f"{name} must be an integer >= 1, got {v!r}")
     if max_minutes is not None and not max_minutes > 0:
         raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")

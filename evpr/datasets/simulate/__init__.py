@@ -17,7 +17,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from evpr.errors import DatasetError
+from evpr.errors import DatasetError, is_int_at_least
 
 log = logging.getLogger(__name__)
 
@@ -99,11 +99,9 @@ def simulate(
     if preset not in PRESETS:
         raise DatasetError(f"unknown simulator preset {preset!r} (have: {', '.join(PRESETS)})")
     p = PRESETS[preset]
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+    if not is_int_at_least(seed, 0):
         raise DatasetError(f"--seed {seed!r}: expected a non-negative integer")
-    if workers is not None and (
-        isinstance(workers, bool) or not isinstance(workers, int) or workers < 1
-    ):
+    if workers is not None and not is_int_at_least(workers, 1):
         raise DatasetError(f"--workers {workers!r}: expected at least 1")
     trav = tuple(traverses) if traverses else p.traverses
     bad = [t for t in trav if t not in R.TRAVERSES]
