@@ -241,6 +241,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     async def info(holder: HolderDep, s: SettingsDep) -> dict:
         """Version, models, index, frame parameters and limits."""
         res = holder.get()
+        rerank, rerank_from = default_rerank_source(s, res)
         return {
             "version": __version__,
             "ready": res is not None,
@@ -263,8 +264,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             },
             "defaults": {
                 "top_k": s.default_top_k,
-                "rerank": default_rerank(s, res),
-                "rerank_from": default_rerank_source(s, res)[1],
+                "rerank": rerank,
+                "rerank_from": rerank_from,
                 "rerank_depth": default_rerank_depth(s, res),
             },
             "auth": bool(s.api_key),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import sys
 from pathlib import Path
@@ -75,8 +76,6 @@ def _handler(args: argparse.Namespace) -> int:
     from evpr.training.train import main
 
     overrides = _parse_set(args.set)
-    import inspect
-
     # options of their own (--lr, --seed, ...) and main()'s other parameters (argv)
     own = (set(vars(args)) | set(inspect.signature(main).parameters)) - {"set", "func", "overrides"}
     for key in overrides:

@@ -152,7 +152,8 @@ class Caster:
         """Rows ``[lo, hi)`` of each column outside which its furniture lookup falls in the
         transparent padding, (N, 2, W) int: the band-relative row ``top + b * k`` grows down
         the column, and bilinear reads stay clear of the band while it is below -1 or above
-        ``rows`` (half a texel more margin on each side). Columns without furniture: an empty range (lo = hi)."""
+        ``rows`` (half a texel more margin on each side). Columns without furniture: an empty
+        range (lo = hi)."""
         rows = self.world.bands["fur_l"].rows
         out = np.zeros((b.shape[0], 2, top.shape[1]), np.int64)
         with np.errstate(divide="ignore", invalid="ignore"):

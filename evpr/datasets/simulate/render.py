@@ -28,6 +28,16 @@ _LUM = np.array([0.299, 0.587, 0.114], np.float32)
 _F = np.float32
 
 
+def _over(q: np.ndarray, p: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Composite ``q`` over ``p`` with ``alpha``: ``p + alpha * (q - p)``, in place on ``q``
+    (returned). The one compositing step of the furniture, windowed or not, so that both
+    paths compute the same floats in the same order."""
+    q -= p
+    q *= alpha
+    q += p
+    return q
+
+
 class Renderer:
     """Renders ``world`` through a camera of intrinsics ``intr``."""
 
@@ -231,11 +241,12 @@ class Renderer:
         P = W.FUR_PAD
         rs, cs = win if win is not None else (slice(None), slice(None))
         rows = self.world.bands["fur_l"].rows
+        mx = g.fmx[rs, cs]
         my = np.clip(g.fmy[rs, cs], -P + 0.5, rows + P - 1.5)
         my += self._fur_row0[g.split][:, cs]
         if coarse:
-            return cv2.merge(self._irr_half(src, g.fmx, my, g.c_lo, 0))
-        return cv2.remap(src[:, g.c_lo : g.c_hi], g.fmx[rs, cs], my, cv2.INTER_LINEAR)
+            return cv2.merge(self._irr_half(src, mx, my, g.c_lo, 0))
+        return cv2.remap(src[:, g.c_lo : g.c_hi], mx, my, cv2.INTER_LINEAR)
 
     def _fur_windows(self, g: Geometry, strip: int = 48) -> list[tuple[slice, slice]]:
         """Rectangles ``(rows, cols)`` of a single pose's image outside which its furniture is
@@ -246,9 +257,9 @@ class Renderer:
         out = []
         for c0 in range(0, lo.shape[0], strip):
             lw, hw = lo[c0 : c0 + strip], hi[c0 : c0 + strip]
-            cols = np.flatnonzero(hw > lw)
+            m = hw > lw
+            cols = np.flatnonzero(m)
             if cols.size:
-                m = hw > lw
                 out.append(
                     (
                         slice(int(lw[m].min()), int(hw[m].max())),
@@ -290,10 +301,8 @@ class Renderer:
                 Lf[0][r0:] += f[2][r0:] * (e_head * _F(1 / 255))
         if math.isfinite(sc.haze_m):
             Lf = self._hazed(Lf, sc, np.exp(-ft / _F(sc.haze_m)), color)
-        for p, q in zip(L, Lf, strict=True):  # p + alpha * (q - p), in place on q
-            q -= p
-            q *= alpha
-            q += p
+        for p, q in zip(L, Lf, strict=True):
+            _over(q, p, alpha)
         return Lf
 
     def _furniture_grey(self, L, g: Geometry, lit, ft):
@@ -313,8 +322,5 @@ class Renderer:
             if tr is not None:
                 self._hazed([q], sc, tr[:, cs], False)
             p = L[0][rs, cs]
-            q -= p
-            q *= alpha
-            q += p
-            p[...] = q
+            p[...] = _over(q, p, alpha)
         return L
