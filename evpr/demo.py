@@ -95,13 +95,10 @@ def replay(
 def chance_r1(dataset: Path) -> float:
     """Recall@1 of a blind guess: the mean fraction of the daytime test images within the
     radius of a test query (every traverse)."""
-    from evpr.datasets.info import chance_level
+    from evpr.datasets.info import chance_by_split
 
-    ds = Dataset.open(dataset)
-    ll = lambda ss: np.array([[s.lat, s.lon] for s in ss], np.float64).reshape(-1, 2)  # noqa: E731
-    db = ll(ds.samples("daytime", split="test"))
-    q = np.concatenate([ll(ds.samples(t, split="test")) for t in ds.traverses])
-    return chance_level(q, db, RADIUS_M)
+    c = chance_by_split(Dataset.open(dataset), "daytime", RADIUS_M)[1].get("test")
+    return float("nan") if c is None else c
 
 
 def format_report(report: dict) -> str:

@@ -53,19 +53,43 @@ def chance_level(
     return float(np.concatenate(hits).mean())
 
 
+def chance_by_split(
+    ds: Dataset, database: str = "daytime", radius_m: float = MATCH_RADIUS_M
+) -> tuple[str | None, dict[str, float | None]]:
+    """The database traverse (``database``, else the first one) and the chance level of each
+    split: queries of every traverse against that split of the database (None: the database
+    has no sample in the split)."""
+    positions = {}
+    for trav in ds.traverses:
+        samples = ds.samples(trav)
+        ll = np.array([(s.lat, s.lon) for s in samples], dtype=np.float64).reshape(-1, 2)
+        positions[trav] = (ll, np.array([s.split for s in samples]))
+    db_name = database if database in positions else (ds.traverses[0] if ds.traverses else None)
+    chance: dict[str, float | None] = {}
+    for s in SPLITS:
+        if db_name is None:
+            break
+        db_ll, db_split = positions[db_name]
+        queries = [ll[sp == s] for ll, sp in positions.values()]
+        q = np.concatenate(queries) if queries else np.zeros((0, 2))
+        if len(q):
+            c = chance_level(q, db_ll[db_split == s], radius_m)
+            chance[s] = c if np.isfinite(c) else None  # None: no database sample in this split
+    return db_name, chance
+
+
 def info(
     root: str | os.PathLike, database: str = "daytime", radius_m: float = MATCH_RADIUS_M
 ) -> dict[str, Any]:
     """Summary of a dataset as a dict: ``rows`` (one per traverse and split, plus ``all``),
     ``chance`` (split -> chance level, with the database traverse), and dataset metadata."""
     ds = Dataset.open(root)
-    rows, positions = [], {}
+    rows = []
     for trav in ds.traverses:
         samples = ds.samples(trav)
         t = np.array([s.t_us for s in samples], dtype=np.int64)
         ll = np.array([(s.lat, s.lon) for s in samples], dtype=np.float64).reshape(-1, 2)
         split = np.array([s.split for s in samples])
-        positions[trav] = (ll, split)
         try:
             ar = ds.events(trav)
             n_events = len(ar)
@@ -79,17 +103,7 @@ def info(
         total = _stats(t, ll, between, np.ones(len(t), bool))
         total["events"] = n_events
         rows.append({"traverse": trav, "split": "all", **total})
-    db_name = database if database in positions else (ds.traverses[0] if ds.traverses else None)
-    chance = {}
-    for s in SPLITS:
-        if db_name is None:
-            break
-        db_ll, db_split = positions[db_name]
-        queries = [ll[sp == s] for ll, sp in positions.values()]
-        q = np.concatenate(queries) if queries else np.zeros((0, 2))
-        if len(q):
-            c = chance_level(q, db_ll[db_split == s], radius_m)
-            chance[s] = c if np.isfinite(c) else None  # None: no database sample in this split
+    db_name, chance = chance_by_split(ds, database, radius_m)
     return {
         "root": str(ds.root),
         "name": ds.name,
