@@ -99,15 +99,18 @@ def _pct(values: list[float], q: float) -> float:
 
 def in_process(res, windows: list, top_k: int, reps: int) -> dict:
     """``service.pipeline.localize`` called directly: per-stage and total medians (ms)."""
+    from service.app import default_rerank_depth
     from service.pipeline import localize
     from service.schemas import LocalizeOptions
+    from service.settings import Settings
 
     opts = LocalizeOptions(rerank=True)  # the full pipeline, as the HTTP side asks for it
-    localize(res, windows[0], opts, top_k=top_k, rerank_depth=20)  # warm-up
+    depth = default_rerank_depth(Settings(), res)  # the depth the served requests re-rank
+    localize(res, windows[0], opts, top_k=top_k, rerank_depth=depth)  # warm-up
     lat, stages = [], {s: [] for s in STAGES}
     for i in range(reps):
         t0 = time.perf_counter()
-        out = localize(res, windows[i % len(windows)], opts, top_k=top_k, rerank_depth=20)
+        out = localize(res, windows[i % len(windows)], opts, top_k=top_k, rerank_depth=depth)
         lat.append((time.perf_counter() - t0) * 1e3)
         for s in STAGES:
             stages[s].append(out["timings_ms"].get(s, 0.0))
