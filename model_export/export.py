@@ -117,6 +117,10 @@ def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str,
         # and whether re-ranking beat the retrieval order there (the service's default)
         "rerank_depth": (ckpt.get("metrics") or {}).get("best_rerank_k"),
         "rerank": (ckpt.get("metrics") or {}).get("rerank_helps"),
+        # the fused-score weight chosen with it (0: the paper's classifier order; evpr.scoring)
+        "rerank_distance_weight": float(
+            (ckpt.get("metrics") or {}).get("rerank_distance_weight") or 0.0
+        ),
         "retrieval_dim": int(cfg["num_clusters"]) * int(cfg["vlad_dim"]),
         "cls_dim": int(cfg["cls_dim"]),
         "opset": None,

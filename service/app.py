@@ -105,6 +105,13 @@ def default_rerank_depth(s: Settings, res: Resources | None) -> int:
     return model_depth or FALLBACK_RERANK_DEPTH
 
 
+def rerank_distance_weight(s: Settings, res: Resources | None) -> float:
+    """EVPR_RERANK_DISTANCE_WEIGHT if set, else model.json's (chosen on val), else 0."""
+    if s.rerank_distance_weight is not None:
+        return float(s.rerank_distance_weight)
+    return res.models.rerank_distance_weight if res is not None else 0.0
+
+
 def default_rerank(s: Settings, res: Resources | None) -> bool:
     """EVPR_DEFAULT_RERANK if set, else model.json's recommendation (re-ranking beat the
     retrieval order on val in training), else True (the paper's method)."""
@@ -267,6 +274,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "rerank": rerank,
                 "rerank_from": rerank_from,
                 "rerank_depth": default_rerank_depth(s, res),
+                "rerank_distance_weight": rerank_distance_weight(s, res),
             },
             "auth": bool(s.api_key),
         }
@@ -305,7 +313,14 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 decode_ms = (time.perf_counter() - t_dec) * 1e3
                 body_set = {k: v for k, v in body_opts.items() if v is not None}  # null: unset
                 opts, top_k, depth = _options({**q_opts, **body_set}, s, res)
-                out = localize(res, stream, opts, top_k=top_k, rerank_depth=depth)
+                out = localize(
+                    res,
+                    stream,
+                    opts,
+                    top_k=top_k,
+                    rerank_depth=depth,
+                    distance_weight=rerank_distance_weight(s, res),
+                )
                 out["timings_ms"] = {
                     "queue": (t_dec - t_read) * 1e3,
                     "decode": decode_ms,

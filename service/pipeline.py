@@ -18,6 +18,7 @@ from evpr.errors import IndexError_
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
+from evpr.scoring import rerank_order
 from service.resources import Resources
 from service.schemas import LocalizeOptions
 
@@ -69,9 +70,18 @@ def estimate_location(
 
 
 def localize(
-    res: Resources, stream: EventStream, opts: LocalizeOptions, *, top_k: int, rerank_depth: int
+    res: Resources,
+    stream: EventStream,
+    opts: LocalizeOptions,
+    *,
+    top_k: int,
+    rerank_depth: int,
+    distance_weight: float = 0.0,
 ) -> dict:
     """Run the pipeline; returns the response dict (see ``service.schemas.LocalizeOut``).
+
+    ``distance_weight``: re-ranked candidates are ordered by ``logit - distance_weight *
+    retrieval_distance`` (:func:`evpr.scoring.rerank_order`; 0: the classifier's order).
 
     Raises:
         evpr.errors.EmptyWindowError: the chosen window holds no usable events.
@@ -116,8 +126,9 @@ def localize(
     scores = None
     if opts.rerank and len(ids):
         cand = res.index.cls_features(ids)
-        scores = _sigmoid(np.asarray(res.models.rerank(cls[0], cand), dtype=np.float64))
-        order = np.argsort(-scores, kind="stable")
+        logits = np.asarray(res.models.rerank(cls[0], cand), dtype=np.float64)
+        scores = _sigmoid(logits)
+        order = rerank_order(logits, dist, distance_weight)
         dist, ids, scores = dist[order], ids[order], scores[order]
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3

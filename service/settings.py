@@ -48,4 +48,10 @@ class Settings(BaseSettings):
         description="re-rank when a request does not say; unset: as model.json recommends "
         "(re-ranking beat retrieval on val in training), else true",
     )
+    rerank_distance_weight: float | None = Field(
+        None,
+        ge=0,
+        description="re-ranked order by logit - w * squared descriptor distance; unset: "
+        "model.json's rerank_distance_weight (chosen on val), else 0 (the classifier order)",
+    )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")

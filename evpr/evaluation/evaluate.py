@@ -130,25 +130,40 @@ class _Runner:
         return db, qs
 
 
-def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict]:
+def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict]:
+    """The hybrid's depth K (classifier order) and the fused score's (depth, weight), each
+    with the best mean Recall@1 over the val scenarios (:func:`evpr.scoring.choose_fusion`)."""
+    from evpr.scoring import DISTANCE_WEIGHTS, choose_fusion
+
     db, qs = runner.embed(model, ckpt, val, "val")
     cands = [k for k in K_CANDIDATES if k <= len(val.db)] or [len(val.db)]
     retrieved = {t: M.retrieve(q.retr, db.retr, max(cands)) for t, q in qs.items()}
-    scores: dict[int, float] = {}
-    for k in cands:
-        ranked = {
-            t: M.hybrid_ranking(model, qs[t], db, r, k, runner.device) for t, r in retrieved.items()
-        }
+    logits = {
+        t: M.rerank_scores(model, qs[t].cls, db.cls[r], runner.device) for t, r in retrieved.items()
+    }
+    sq = {t: M.squared_distances(qs[t], db, r) for t, r in retrieved.items()}
+
+    def r1(k: int, w: float) -> float:
+        ranked = {t: M.reorder(r, logits[t][:, :k], sq[t], w) for t, r in retrieved.items()}
         res = _score(val, ranked)["scenarios"]
         vals = [v["recall"]["1"] for v in res.values() if v["n_queries"]]
-        scores[k] = float(np.mean(vals)) if vals else float("nan")
-    best = max(cands, key=lambda k: (np.nan_to_num(scores[k], nan=-1.0), -k))
-    log.info("rerank K chosen on val: %d (mean Recall@1 %s)", best, scores)
+        return float(np.mean(vals)) if vals else -1.0
+
+    pure = choose_fusion(r1, cands, (0.0,))
+    fused = choose_fusion(r1, cands, DISTANCE_WEIGHTS)
+    best = pure["depth"]
+    log.info("rerank K chosen on val: %d (mean Recall@1 %s)", best, pure["table"]["0.0"])
     sel = {
         "how": "chosen on val: best mean hybrid Recall@1 over scenarios",
-        "val_mean_recall_at_1": {str(k): v for k, v in scores.items()},
+        "val_mean_recall_at_1": pure["table"]["0.0"],
     }
-    return best, sel
+    fusion = {
+        "depth": fused["depth"],
+        "distance_weight": fused["distance_weight"],
+        "how": "depth and weight chosen on val: best mean Recall@1 over scenarios",
+        "val_mean_recall_at_1": fused["table"],
+    }
+    return best, sel, fusion
 
 
 def main(
@@ -244,14 +259,18 @@ def main(
             if rerank_k == "auto":
                 val = _Split(ds, "val") if split != "val" else sp
                 if val.db and val.queries:
-                    k, sel = _choose_k(runner, model, ckpt, val)
+                    k, sel, fusion = _choose_k(runner, model, ckpt, val)
                 else:
                     k, sel = FALLBACK_RERANK_K, {"how": "no val split: fallback default"}
+                    fusion = None
             else:
                 k, sel = int(rerank_k), {"how": "given"}
+                fusion = _model_fusion(ckpt, k)
             results["rerank_k"], results["rerank_k_selection"] = k, sel
+            results["fusion"] = fusion
         db, qs = runner.embed(model, ckpt, sp, role)
-        depth = max(max(ns), k or 0)
+        fu = results.get("fusion") if role == "cross_modal" else None
+        depth = max(max(ns), k or 0, (fu or {}).get("depth", 0))
         retrieved = {t: M.retrieve(q.retr, db.retr, depth) for t, q in qs.items()}
         keys = {"cross_modal": "retrieval"}.get(role, role)
         results["methods"][keys] = {"label": T.METHOD_LABELS[keys], **_score(sp, retrieved)}
@@ -263,6 +282,16 @@ def main(
                 "label": T.METHOD_LABELS["hybrid"],
                 **_score(sp, hybrid),
             }
+            if fu is not None:
+                fk, fw = int(fu["depth"]), float(fu["distance_weight"])
+                fused = {
+                    t: M.hybrid_ranking(model, qs[t], db, r, fk, dev, fw)
+                    for t, r in retrieved.items()
+                }
+                results["methods"]["fused"] = {
+                    "label": T.METHOD_LABELS["fused"],
+                    **_score(sp, fused),
+                }
         results["timing_s"][role] = round(time.perf_counter() - t0, 2)
         log.info("%s evaluated in %.1f s", role, results["timing_s"][role])
     results["empty_event_windows"] = runner.loader.n_empty
@@ -271,6 +300,15 @@ def main(
         k: results["methods"][k] for k in T.METHOD_LABELS if k in results["methods"]
     }
     return _write(results, out)
+
+
+def _model_fusion(ckpt: dict, k: int) -> dict | None:
+    """The fused score the checkpoint's training chose on val (its weight, at depth ``k``), or
+    None when it chose the classifier order."""
+    w = float((ckpt.get("metrics") or {}).get("rerank_distance_weight") or 0.0)
+    if not w:
+        return None
+    return {"depth": int(k), "distance_weight": w, "how": "weight from the checkpoint"}
 
 
 def _check_role(role: str, path: Path, q_mod: str, d_mod: str) -> None:

@@ -221,6 +221,27 @@ def rerank_scores(
     return np.concatenate(out)
 
 
+def squared_distances(
+    queries: Embeddings, database: Embeddings, retrieved: np.ndarray
+) -> np.ndarray:
+    """float32 (Q, L) squared L2 retrieval-descriptor distances of the ``retrieved`` ranking."""
+    diff = queries.retr[:, None, :] - database.retr[retrieved]
+    return np.einsum("qkd,qkd->qk", diff, diff).astype(np.float32)
+
+
+def reorder(
+    retrieved: np.ndarray, logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float
+) -> np.ndarray:
+    """``retrieved`` (Q, L) with its first K = ``logits.shape[1]`` re-ordered by
+    :func:`evpr.scoring.rerank_order` (``distance_weight`` 0: by logit), the rest unchanged."""
+    from evpr.scoring import rerank_order
+
+    k = logits.shape[1]
+    order = rerank_order(logits, sq_dist[:, :k], distance_weight)
+    top = np.take_along_axis(retrieved[:, :k], order, axis=1)
+    return np.concatenate([top, retrieved[:, k:]], axis=1)
+
+
 def hybrid_ranking(
     model: Any,
     queries: Embeddings,
@@ -228,21 +249,24 @@ def hybrid_ranking(
     retrieved: np.ndarray,
     rerank_k: int,
     device: Any,
+    distance_weight: float = 0.0,
 ) -> np.ndarray:
     """Re-rank the first ``rerank_k`` retrieved candidates by the classifier score.
 
     Args:
         retrieved: int64 (Q, L) retrieval ranking (:func:`retrieve`), L >= rerank_k ideally.
         rerank_k: K, the number of candidates re-ranked (clamped to L).
+        distance_weight: 0 (the paper's classifier order) or the weight of the fused score
+            ``logit - w * squared descriptor distance`` (:mod:`evpr.scoring`).
 
     Returns:
-        int64 (Q, L): the K re-ranked candidates (highest logit first; ties keep the
-        retrieval order), then the remaining retrieval ranks unchanged.
+        int64 (Q, L): the K re-ranked candidates (best first; ties keep the retrieval
+        order), then the remaining retrieval ranks unchanged.
     """
     k = min(int(rerank_k), retrieved.shape[1])
     if k <= 1 or retrieved.shape[0] == 0:
         return retrieved.copy()
-    from evpr.training.recall import rerank
-
     scores = rerank_scores(model, queries.cls, database.cls[retrieved[:, :k]], device)
-    return rerank(retrieved, scores)
+    return reorder(
+        retrieved, scores, squared_distances(queries, database, retrieved[:, :k]), distance_weight
+    )

@@ -31,9 +31,10 @@ METHOD_LABELS: dict[str, str] = {
     "events": "Event (DAVIS)",
     "retrieval": "Ours (retrieval)",
     "hybrid": "Ours (hybrid)",
+    "fused": "Ours (hybrid, fused score)",
 }
 TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid")
-TABLE_III_METHODS = ("retrieval", "hybrid")
+TABLE_III_METHODS = ("retrieval", "hybrid", "fused")
 
 
 def _fmt(v: float | None) -> str:
@@ -151,7 +152,16 @@ def markdown_report(results: dict[str, Any]) -> str:
     parts = [head, "", "### Table II: methods by scenario", "", table_ii(results), ""]
     if "retrieval" in results["methods"] or "hybrid" in results["methods"]:
         cap = "### Table III: cross-modal retrieval only against hybrid re-ranking"
-        parts += [cap + (f" ({k_txt})" if k_txt else ""), "", table_iii(results), ""]
+        parts += [cap + (f" ({k_txt})" if k_txt else ""), ""]
+        fu = results.get("fusion") or {}
+        if "fused" in results["methods"] and fu:
+            parts += [
+                f"The hybrid re-orders the top K by the classifier's logit (the paper); the fused "
+                f"score re-orders the top {fu['depth']} by logit - {fu['distance_weight']:g} x "
+                "the squared descriptor distance, depth and weight chosen on val.",
+                "",
+            ]
+        parts += [table_iii(results), ""]
     parts += ["### Per traverse", "", per_traverse_table(results), ""]
     return "\n".join(parts)
 

@@ -20,6 +20,26 @@ from evpr.model.config import MODALITY_CHANNELS, ModelConfig
 from evpr.model.heads import ClassificationHead, RetrievalHead
 
 
+@torch.no_grad()
+def calibrate_batchnorm(module: nn.Module, inputs: list[torch.Tensor]) -> None:
+    """Set the BatchNorm running statistics of ``module`` to the cumulative statistics of its
+    train-mode passes over ``inputs`` (a list of batches); restores the previous mode."""
+    bns = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns:
+        return
+    was = module.training
+    moms = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative moving average over the calibration batches
+    module.train()
+    for x in inputs:
+        module(x)
+    for m, mom in zip(bns, moms, strict=True):
+        m.momentum = mom
+    module.train(was)
+
+
 class Branch(nn.Module):
     """Backbone + retrieval head + classification head for one modality.
 
@@ -59,7 +79,6 @@ class Branch(nn.Module):
         f = self.retrieval.local_features(self.backbone(x))
         return f.permute(0, 2, 3, 1).reshape(-1, f.shape[1])
 
-    @torch.no_grad()
     def calibrate_batchnorm(self, inputs: list[torch.Tensor]) -> None:
         """Set BatchNorm running statistics to the (cumulative) statistics of ``inputs``.
 
@@ -67,20 +86,7 @@ class Branch(nn.Module):
         the batch-normalised features training sees, and NetVLAD's k-means initialisation would
         be fitted to the wrong distribution.
         """
-        bns = [m for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-        if not bns:
-            return
-        was = self.training
-        moms = [m.momentum for m in bns]
-        for m in bns:
-            m.reset_running_stats()
-            m.momentum = None  # cumulative moving average over the calibration batches
-        self.train()
-        for x in inputs:
-            self(x)
-        for m, mom in zip(bns, moms, strict=True):
-            m.momentum = mom
-        self.train(was)
+        calibrate_batchnorm(self, inputs)
 
     @torch.no_grad()
     def recalibrate(self, inputs: list[torch.Tensor]) -> None:

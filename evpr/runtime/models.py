@@ -238,6 +238,14 @@ class ModelBundle:
         return v if isinstance(v, bool) else None
 
     @property
+    def rerank_distance_weight(self) -> float:
+        """The fused-score weight chosen on val with the depth (model.json
+        ``rerank_distance_weight``; :mod:`evpr.scoring`); 0 (the paper's classifier order)
+        when absent."""
+        v = self.meta.get("rerank_distance_weight")
+        return float(v) if isinstance(v, (int, float)) and v >= 0 else 0.0
+
+    @property
     def identity(self) -> dict[str, Any]:
         """What identifies these models: preset, sha256 of every graph and of model.json, the
         precision in use, the checkpoint sha256, and the descriptor sizes."""

@@ -67,6 +67,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="KEY=VALUE",
         help="any ModelConfig / TrainConfig field (value parsed as JSON), e.g. --set n_neg=8",
     )
+    p.add_argument(
+        "--stage",
+        choices=["all", "retrieval", "rerank"],
+        default="all",
+        help="all: retrieval, then the re-ranker on its shortlists (default); retrieval: the "
+        "first alone; rerank: the re-ranker alone on --from CKPT (rerank_* --set options)",
+    )
+    p.add_argument(
+        "--from",
+        dest="from_checkpoint",
+        type=Path,
+        default=None,
+        metavar="CKPT",
+        help="with --stage rerank: the trained network whose re-ranker is trained",
+    )
     p.add_argument("--overwrite", action="store_true", help="discard a previous run in --out")
     p.set_defaults(func=_handler)
 
@@ -104,6 +119,8 @@ def _handler(args: argparse.Namespace) -> int:
         cache_dir=args.cache_dir,
         vgg_weights=args.vgg_weights,
         threads=args.threads,
+        stage=args.stage,
+        from_checkpoint=args.from_checkpoint,
         argv=["evpr", *sys.argv[1:]],
         **overrides,
     )

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import random
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -38,11 +40,19 @@ from evpr.preprocess import default_spec
 from evpr.training.config import TrainConfig, train_config
 from evpr.training.data import InputStore, build_eval_split, build_triplets
 from evpr.training.loop import Trainer
+from evpr.training.rerank.config import PREFIX as RERANK_PREFIX
+from evpr.training.rerank.config import RerankConfig, rerank_config
 from evpr.training.validate import validate
 
 log = logging.getLogger(__name__)
 
 RUN_FILES = ("best.pt", "last.pt", "metrics.jsonl", "train.log", "config.json", "args.json")
+#: ``stage``: both stages (retrieval, then the re-ranker on its shortlists), or one of them.
+STAGES = ("all", "retrieval", "rerank")
+#: With ``stage="all"`` the retrieval stage's best checkpoint; ``best.pt`` is the final network.
+RETRIEVAL_BEST = "retrieval.pt"
+#: The re-ranker stage's directory inside RUN_DIR.
+RERANK_DIR = "rerank"
 
 
 def _seed(seed: int) -> None:
@@ -51,18 +61,24 @@ def _seed(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+def _split_overrides(
+    overrides: dict[str, Any],
+) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+    """(model, training, re-ranker stage) options; ``rerank_<field>`` names a stage field."""
     model_fields = set(get_preset("tiny").to_dict())
     train_fields = TrainConfig.fields()
-    m, t = {}, {}
+    rerank_fields = RerankConfig.fields()
+    m, t, r = {}, {}, {}
     for k, v in overrides.items():
         if k in train_fields:
             t[k] = v
         elif k in model_fields:
             m[k] = v
+        elif k.startswith(RERANK_PREFIX) and k[len(RERANK_PREFIX) :] in rerank_fields:
+            r[k[len(RERANK_PREFIX) :]] = v
         else:
-            raise EvprError(f"unknown option {k!r}: not a model or training config field")
-    return m, t
+            raise EvprError(f"unknown option {k!r}: not a model, training or re-ranker field")
+    return m, t, r
 
 
 def _attach_log(out: Path) -> tuple[logging.Handler, int]:
@@ -86,12 +102,14 @@ def _check_limits(max_steps, max_minutes, threads) -> None:
         raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")
 
 
-def _prepare_out(out: Path, resume: bool, overwrite: bool) -> bool:
-    """Returns True when a finished run is already there (and nothing is to be done)."""
+def _prepare_out(out: Path, resume: bool, overwrite: bool, best: str = "best.pt") -> bool:
+    """Returns True when a finished retrieval stage is already there (its ``best`` and
+    ``done.json``): nothing is to be done for it."""
     if overwrite and not resume:
-        for name in (*RUN_FILES, "done.json"):
+        for name in (*RUN_FILES, RETRIEVAL_BEST, "done.json"):
             (out / name).unlink(missing_ok=True)
-    if (out / "done.json").is_file() and (out / "best.pt").is_file() and not resume:
+        shutil.rmtree(out / RERANK_DIR, ignore_errors=True)
+    if (out / "done.json").is_file() and (out / best).is_file() and not resume:
         return True
     if (out / "last.pt").is_file() and not resume:
         raise EvprError(f"{out} holds an unfinished run: pass --resume or --overwrite")
@@ -142,10 +160,19 @@ def main(
     cache_dir: Path | None = None,
     vgg_weights: Path | None = None,
     threads: int | None = None,
+    stage: str = "all",
+    from_checkpoint: Path | None = None,
     argv: list[str] | None = None,
     **overrides: Any,
 ) -> Path:
-    """Train a network on ``dataset``; returns the path of the best checkpoint (``out/best.pt``).
+    """Train a network on ``dataset``; returns the path of the final checkpoint
+    (``out/best.pt``).
+
+    ``stage="all"`` (default) trains retrieval (``L = L_triplet + L_cls``; its best checkpoint
+    is ``out/retrieval.pt``), then the re-ranker on the frozen retriever's shortlists
+    (:mod:`evpr.training.rerank.stage`, in ``out/rerank/``), and writes the result as
+    ``out/best.pt``. ``stage="retrieval"`` stops after the first (its best is ``out/best.pt``);
+    ``stage="rerank"`` runs the second alone on ``from_checkpoint``, into ``out``.
 
     Args:
         dataset: dataset directory (``docs/dataset-format.md``).
@@ -168,8 +195,12 @@ def main(
         threads: CPU threads for torch and OpenCV (None: torch's default). On a 2-core machine
             shared with other work, 1 thread was 1.3-5x faster per step than 2 (OpenMP threads
             spin while their partner is descheduled); see docs/training.md.
+        stage: ``all``, ``retrieval`` or ``rerank`` (see above).
+        from_checkpoint: the trained network whose re-ranker ``stage="rerank"`` trains.
         argv: the command line, recorded in ``args.json``.
-        overrides: further ModelConfig or TrainConfig fields (e.g. ``batch_size=16``).
+        overrides: further ModelConfig or TrainConfig fields (e.g. ``batch_size=16``), or
+            re-ranker stage fields prefixed ``rerank_`` (``rerank_epochs=20``; see
+            :class:`evpr.training.rerank.config.RerankConfig`).
     """
     t0 = time.monotonic()
     dataset, out = Path(dataset), Path(out)
@@ -177,9 +208,22 @@ def main(
     args.pop("overrides", None)
     args.update(overrides)
     _check_limits(max_steps, max_minutes, threads)
-    if _prepare_out(out, resume, overwrite):
+    if stage not in STAGES:
+        raise EvprError(f"stage={stage!r}: expected one of {', '.join(STAGES)}")
+    if (stage == "rerank") != (from_checkpoint is not None):
+        raise EvprError("--from CKPT goes with --stage rerank, and --stage rerank needs it")
+    r_over = _split_overrides(overrides)[2]
+    if stage == "rerank":
+        ck_preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
+        rerank_config(ck_preset, **r_over)  # bad options fail before anything is written
+    else:
+        rerank_config(preset, **r_over)
+    best = RETRIEVAL_BEST if stage == "all" else "best.pt"
+    finished = stage == "rerank" or _prepare_out(out, resume, overwrite, best)
+    if finished and stage == "retrieval":
         log.info("%s: finished run found, nothing to do (pass overwrite=True to retrain)", out)
         return out / "best.pt"
+    out.mkdir(parents=True, exist_ok=True)
     handler, old_level = _attach_log(out)
     old_threads = torch.get_num_threads()
     if threads:
@@ -188,7 +232,29 @@ def main(
         torch.set_num_threads(int(threads))
         cv2.setNumThreads(int(threads))
     try:
-        return _run(dict(args, dataset=dataset, out=out), overrides, t0)
+        store, dev = None, select_device(device)
+        if stage == "rerank":
+            return _rerank_stage(
+                from_checkpoint, dataset, out, r_over, dev, seed, resume, overwrite
+            )
+        if not finished:
+            _, store = _run(dict(args, dataset=dataset, out=out, best=best), overrides, t0)
+        if stage == "retrieval":
+            return out / "best.pt"
+        rdir = out / RERANK_DIR
+        if not finished:  # a new retrieval network: its re-ranker starts afresh
+            shutil.rmtree(rdir, ignore_errors=True)
+        elif (rdir / "done.json").is_file() and (out / "best.pt").is_file():
+            log.info("%s: finished run found, nothing to do (pass overwrite=True to retrain)", out)
+            return out / "best.pt"
+        resume_stage = (rdir / "last.pt").is_file()
+        rbest = _rerank_stage(
+            out / RETRIEVAL_BEST, dataset, rdir, r_over, dev, seed, resume_stage, False, store
+        )
+        tmp = out / f"best.pt.tmp-{os.getpid()}"
+        shutil.copyfile(rbest, tmp)
+        os.replace(tmp, out / "best.pt")
+        return out / "best.pt"
     finally:
         torch.set_num_threads(old_threads)
         logging.getLogger("evpr").removeHandler(handler)
@@ -196,14 +262,35 @@ def main(
         handler.close()
 
 
-def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
-    """The body of :func:`main` (``a``: its arguments)."""
+def _rerank_stage(
+    checkpoint: Path,
+    dataset: Path,
+    out: Path,
+    r_over: dict[str, Any],
+    dev: torch.device,
+    seed: int,
+    resume: bool,
+    overwrite: bool,
+    store: InputStore | None = None,
+) -> Path:
+    """The re-ranker stage on ``checkpoint`` with its preset's defaults and ``r_over``."""
+    from evpr.training.rerank.stage import main as stage_main
+
+    preset = read_checkpoint(checkpoint)["config"].get("name", "lite")
+    cfg = rerank_config(preset, **r_over)
+    return stage_main(checkpoint, dataset, out, cfg, dev, resume, overwrite, seed, store)
+
+
+def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path, InputStore]:
+    """The retrieval stage, the body of :func:`main` (``a``: its arguments, and ``best``: the
+    name of its best checkpoint); returns that checkpoint and the inputs it loaded."""
     out: Path = a["out"]
+    best_path = out / a.pop("best")
     preset, epochs, seed = a["preset"], a["epochs"], a["seed"]
     max_steps, max_minutes = a["max_steps"], a["max_minutes"]
     args = {k: v for k, v in a.items() if k not in ("dataset", "out")}
     args.update(dataset=str(a["dataset"]), out=str(out))
-    m_over, t_over = _split_overrides(overrides)
+    m_over, t_over, _ = _split_overrides(overrides)
     last = read_checkpoint(out / "last.pt") if a["resume"] else None
     if last is not None:
         cfg = ModelConfig.from_dict(last["config"])
@@ -356,14 +443,14 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
         if trainer.best_key is None or key > trainer.best_key:
             trainer.best_score, trainer.best_key = score, key
             save_checkpoint(
-                out / "best.pt",
+                best_path,
                 model,
                 trainer.epoch,
                 metrics,
                 preprocess=spec,
                 extra={"train": {"config": tcfg.to_dict(), "step": trainer.step}},
             )
-            log.info("new best (%s %.3f) -> %s", tcfg.select, score, out / "best.pt")
+            log.info("new best (%s %.3f) -> %s", tcfg.select, score, best_path)
         save_checkpoint(
             out / "last.pt",
             model,
@@ -406,4 +493,4 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> Path:
         trainer.best_score,
         (time.monotonic() - t0) / 60.0,
     )
-    return out / "best.pt"
+    return best_path, store

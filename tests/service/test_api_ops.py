@@ -7,6 +7,7 @@ import shutil
 import threading
 
 import httpx
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from svc_helpers import octet
@@ -246,3 +247,31 @@ def test_default_rerank_follows_model_json(make_app, resources, window, monkeypa
         defaults = c.get("/info").json()["defaults"]
         assert defaults["rerank"] is (not expect)
         assert defaults["rerank_from"] == "EVPR_DEFAULT_RERANK"
+
+
+def test_rerank_order_follows_the_distance_weight(make_app, resources, window, monkeypatch):
+    """Re-ranked matches are in the order of ``logit - w * retrieval_distance`` with model.json's
+    ``rerank_distance_weight`` (chosen on val) unless EVPR_RERANK_DISTANCE_WEIGHT says
+    otherwise: 0 is the classifier's order, a huge weight the retrieval order."""
+    from evpr.scoring import fused_scores
+
+    def order(c):
+        return c.post("/localize", **octet(window, rerank="true", top_k="5")).json()["matches"]
+
+    monkeypatch.setitem(resources.models.meta, "rerank_distance_weight", 0.0)
+    with TestClient(make_app()) as c:
+        assert c.get("/info").json()["defaults"]["rerank_distance_weight"] == 0.0
+        ms = order(c)
+        s = [m["rerank_score"] for m in ms]
+        assert s == sorted(s, reverse=True)
+    with TestClient(make_app(rerank_distance_weight=1e6)) as c:  # the operator's setting wins
+        assert c.get("/info").json()["defaults"]["rerank_distance_weight"] == 1e6
+        d = [m["retrieval_distance"] for m in order(c)]
+        assert d == sorted(d)
+    monkeypatch.setitem(resources.models.meta, "rerank_distance_weight", 2.0)
+    with TestClient(make_app()) as c:
+        ms = order(c)
+        p = np.clip([m["rerank_score"] for m in ms], 1e-12, 1 - 1e-12)
+        logit = np.log(p / (1 - p))
+        f = fused_scores(logit, [m["retrieval_distance"] for m in ms], 2.0)
+        assert np.all(np.diff(f) <= 1e-6)  # best fused score first

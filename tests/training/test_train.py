@@ -42,7 +42,10 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     assert (ev["frame_width"], ev["frame_height"]) == (w, h) and ev["frame"]["window_us"] == 25_000
     m = _metrics(run)
     assert m[0]["tag"] == "init" and m[-1]["step"] == 30
-    # best.pt is the best val among the checkpoints of the second half of the run (select_from)
+    # the retrieval stage's best (retrieval.pt; best.pt is the network after the re-ranker
+    # stage, tests/training/test_rerank.py) is the best val among the checkpoints of the
+    # second half of the run (select_from)
+    _, meta = load_checkpoint(run / "retrieval.pt", "cpu")
     late = [x for x in m if x["eligible"]]
     assert late and all(x["eligible"] == (x["step"] >= 15) for x in m if x["tag"] != "init")
     assert meta["metrics"]["score"] == max(x["score"] for x in late)
@@ -57,6 +60,18 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     for x in m:
         assert set(x["retrieval"]) == set(Dataset.open(tiny_dataset).traverses)
         assert 0.0 <= x["mean_r1"] <= 1.0 and 0.0 <= x["mean_hybrid_r1"] <= 1.0
+    # the final network: its re-ranker chosen on val by the gain of the best depth and weight
+    _, final = load_checkpoint(tiny_checkpoint, "cpu")
+    fm = final["metrics"]
+    fu = fm["fusion"]
+    assert (fu["depth"], fu["distance_weight"]) == (
+        fm["best_rerank_k"],
+        fm["rerank_distance_weight"],
+    )
+    assert fm["rerank_gain"] == pytest.approx(fu["r1"] - fm["mean_r1"])
+    assert fu["r1"] == max(v for row in fu["table"].values() for v in row.values())
+    assert fm["rerank_helps"] is (fm["rerank_gain"] > 0)
+    assert fm["mean_r1"] == pytest.approx(meta["metrics"]["mean_r1"])  # retrieval is frozen
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["model"]["name"] == "tiny" and cfg["train"]["margin"] == 0.1
     assert "training tiny" in (run / "train.log").read_text()

@@ -1,0 +1,118 @@
+"""Options of the re-ranker stage (``RerankConfig``) and their per-preset defaults."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from evpr.errors import EvprError
+
+#: ``evpr train --set rerank_<field>=...`` sets a field of :class:`RerankConfig`.
+PREFIX = "rerank_"
+
+
+@dataclass
+class RerankConfig:
+    """The re-ranker stage: frozen retrieval, cached backbone features, BCE on shortlists.
+
+    Attributes:
+        epochs: passes over the train queries.
+        max_minutes: wall-time bound of the stage (None: ``epochs`` alone).
+        batch_size: train queries per step.
+        shortlist_k: shortlist length per query (spans the serving depths, 5-30).
+        random_negatives: random database images per query and step, besides its shortlist
+            (a minority: the joint training's random negatives).
+        views: cached views per input: the evaluation view and ``views - 1`` random crops.
+        min_crop: crop side scale of the views (as in the retrieval stage).
+        radius_m: a candidate within this distance is the same place (paper: 35 m).
+        pos_radius_m: the positives the loss learns from lie within this distance (None:
+            ``radius_m``); candidates between the two are left out of the loss, neither
+            positive nor negative.
+        listwise_weight: weight of a listwise term added to the BCE: per query, minus the
+            log of the softmax mass of its positives among its candidates (0: BCE alone).
+        residual_weight: when set, the loss is on the fused score ``logit - w * squared
+            descriptor distance`` with ``w`` learnt from this start value: the classifier
+            learns what the descriptor misses (the val choice then scores the learnt ``w``
+            with the grid). None: on the logit alone (the paper).
+        lr, weight_decay: Adam (AdamW-style decoupled decay); warm-up then cosine to
+            ``final_lr * lr``.
+        warmup_steps, final_lr: see ``lr``.
+        fusion: also choose a fused score (logit - w * squared descriptor distance) on val,
+            besides the paper's classifier order; the service then uses the chosen weight.
+        val_every: validate every this many epochs (and after the last).
+        val_split: the split the choice is made on (``val``; another only for experiments on
+            a route whose val stretch is too short, like the tests' tiny one).
+        calib_batches: batches of cached train features over which the heads' BatchNorm
+            statistics are recomputed before each validation (precise BN; 0: momentum).
+        max_memory_gib: feature caches larger than this are memory-mapped from the stage
+            directory.
+        batch_embed: batch size of the feature extraction.
+    """
+
+    epochs: int = 40
+    max_minutes: float | None = None
+    batch_size: int = 32
+    shortlist_k: int = 30
+    random_negatives: int = 4
+    views: int = 4
+    min_crop: float = 0.8
+    radius_m: float = 35.0
+    pos_radius_m: float | None = None
+    listwise_weight: float = 0.0
+    residual_weight: float | None = None
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 20
+    final_lr: float = 0.02
+    fusion: bool = True
+    val_every: int = 1
+    val_split: str = "val"
+    calib_batches: int = 8
+    max_memory_gib: float = 2.0
+    batch_embed: int = 64
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise EvprError(f"rerank {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.random_negatives, int) or self.random_negatives < 0:
+            raise EvprError(f"rerank random_negatives must be >= 0, got {self.random_negatives!r}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise EvprError(f"rerank max_minutes must be positive, got {self.max_minutes!r}")
+        if not self.lr > 0:
+            raise EvprError(f"rerank lr must be positive, got {self.lr!r}")
+        if not self.radius_m > 0:
+            raise EvprError(f"rerank radius_m must be positive, got {self.radius_m!r}")
+        if self.val_split not in ("train", "val", "test"):
+            raise EvprError(f"rerank val_split={self.val_split!r}: expected train, val or test")
+        if not 0.1 <= self.min_crop <= 1.0:
+            raise EvprError(f"rerank min_crop must be in [0.1, 1], got {self.min_crop!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def fields(cls) -> set[str]:
+        return {f.name for f in dataclasses.fields(cls)}
+
+
+#: Per-preset defaults (the stage's epochs take seconds each for ``lite`` on a CPU).
+RERANK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "paper": {"batch_size": 16, "views": 2, "epochs": 20, "batch_embed": 16},
+    "lite": {},
+    "tiny": {"epochs": 6, "batch_size": 8, "shortlist_k": 10, "views": 2, "calib_batches": 2},
+}
+
+
+def rerank_config(preset: str, **options: Any) -> RerankConfig:
+    """The preset's stage defaults with ``options`` (field names, None ignored) applied."""
+    d = dict(RERANK_DEFAULTS.get(preset, {}))
+    d.update({k: v for k, v in options.items() if v is not None})
+    bad = sorted(set(d) - RerankConfig.fields())
+    if bad:
+        raise EvprError(
+            f"unknown re-ranker stage option(s) {bad}; fields are {sorted(RerankConfig.fields())}"
+        )
+    return RerankConfig(**d)

@@ -1,0 +1,245 @@
+"""The re-ranker stage: feature cache, shortlist mining, a tiny run, resume, the val choice."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from evpr.datasets.format import Dataset
+from evpr.errors import EvprError
+from evpr.model import load_checkpoint
+from evpr.training.rerank.shortlists import mine_shortlists, near_far_auc
+from evpr.training.train import main as train_main
+
+
+def _metrics(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+# --- feature cache -----------------------------------------------------------------------------
+@pytest.mark.parametrize("spill", [False, True])
+def test_feature_cache(tiny_checkpoint, tiny_dataset, tmp_path, spill):
+    """View 0 is the backbone of the serving view, the others random crops; the descriptors
+    are the branch's; a cache over the memory limit is a memory-mapped file, deleted on close."""
+    from evpr.events.frame import FrameConfig
+    from evpr.training.data import InputStore
+    from evpr.training.rerank.features import build_feature_cache
+
+    model, meta = load_checkpoint(tiny_checkpoint, "cpu")
+    ds = Dataset.open(tiny_dataset)
+    spec = meta["preprocess"]
+    store = InputStore(ds, spec, FrameConfig.from_dict(spec["event"]["frame"]))
+    samples = store.load(ds.samples("daytime", "train"), "rgb")
+    cache = build_feature_cache(
+        model.image_branch,
+        store,
+        samples,
+        "rgb",
+        torch.device("cpu"),
+        views=3,
+        rng=np.random.default_rng(0),
+        batch_size=4,
+        max_memory_bytes=1 if spill else 2 << 30,
+        spill_dir=tmp_path,
+        desc="db",
+    )
+    x = torch.from_numpy(store.batch(samples, "rgb"))
+    with torch.no_grad():
+        f = model.image_branch.backbone(x)
+        r, _ = model.image_branch(x)
+    assert cache.feats.shape == (len(samples), 3, *f.shape[1:])
+    assert cache.feats.dtype == np.float16
+    np.testing.assert_allclose(cache.get(np.arange(len(samples))).numpy(), f.numpy(), atol=2e-2)
+    np.testing.assert_allclose(cache.desc, r.numpy(), atol=1e-5)
+    crops = cache.get(np.arange(len(samples)), np.full(len(samples), 1)).numpy()
+    assert not np.allclose(crops, f.numpy(), atol=2e-2)  # a random crop, not the view
+    assert isinstance(cache.feats, np.memmap) == spill
+    if spill:
+        assert cache.path.is_file() and cache.path.parent == tmp_path
+        path = cache.path
+        cache.close()
+        assert not path.exists()
+
+
+# --- shortlists --------------------------------------------------------------------------------
+def _line(n: int, step_m: float) -> np.ndarray:
+    """n positions ``step_m`` apart along a meridian (lat, lon in degrees)."""
+    return np.stack([np.arange(n) * step_m / 111_195.0, np.zeros(n)], axis=1)
+
+
+def test_shortlists_are_labelled_by_gps():
+    rng = np.random.default_rng(0)
+    db_ll = _line(40, 10.0)
+    q_ll = db_ll[::3] + rng.normal(0, 2e-5, (14, 2))
+    db = rng.normal(size=(40, 8)).astype(np.float32)
+    q = db[::3] + rng.normal(0, 0.8, (14, 8)).astype(np.float32)
+    sh = mine_shortlists(q, db, q_ll, db_ll, k=12, radius_m=35.0)
+    assert sh.cand.shape == sh.label.shape == sh.sq_dist.shape == (14, 12)
+    from evpr.datasets.geo import pairwise_m
+
+    d = pairwise_m(q_ll, db_ll)
+    got = np.take_along_axis(d, sh.cand, axis=1)
+    assert (sh.label == (got <= 35.0)).all()  # no positive ever labelled negative
+    diff = q[:, None] - db[sh.cand]
+    np.testing.assert_allclose(sh.sq_dist, (diff**2).sum(-1), rtol=1e-5)
+    # the first candidates are the nearest descriptors (retrieval order), unless forced
+    full = ((q[:, None] - db[None]) ** 2).sum(-1)
+    for i in np.flatnonzero(~sh.forced):
+        assert list(sh.cand[i]) == list(np.argsort(full[i], kind="stable")[:12])
+    assert sh.weight.all()  # pos_radius_m = radius: every candidate counts
+
+
+def test_shortlists_force_a_positive_and_exclude_own_input():
+    db_ll = _line(30, 10.0)
+    q_ll = db_ll[[2, 20]]
+    db = np.eye(30, dtype=np.float32)
+    q = np.zeros((2, 30), np.float32)
+    q[0, 25:28] = q[1, 0:3] = 1.0  # both descriptors point far from the query's place
+    sh = mine_shortlists(q, db, q_ll, db_ll, k=3, radius_m=15.0)
+    assert sh.forced.all()
+    assert list(sh.cand[:, -1]) == [2, 20] and sh.label[:, -1].all()
+    # one modality: a query never meets its own input (row 2 for query 0)
+    sh = mine_shortlists(db[[2, 20]], db, q_ll, db_ll, k=5, exclude=np.array([2, -1]))
+    assert 2 not in sh.cand[0] and 20 in sh.cand[1]
+    assert sh.cand.shape == (2, 5)
+
+
+def test_shortlists_leave_the_gap_out_of_the_loss():
+    db_ll = _line(20, 10.0)
+    q_ll = db_ll[[10]]
+    db = np.eye(20, dtype=np.float32)
+    q = np.full((1, 20), 0.1, np.float32)
+    sh = mine_shortlists(q, db, q_ll, db_ll, k=20, radius_m=35.5, pos_radius_m=10.5)
+    d = np.abs(sh.cand[0] - 10) * 10.0  # metres, to within a few mm
+    assert (sh.label[0] == (d <= 35)).all()
+    assert (sh.weight[0] == ((d <= 10) | (d > 35))).all()  # 20-30 m: neither
+    assert sh.weight[0].sum() == 20 - 4
+
+
+def test_near_far_auc():
+    y = np.array([1, 1, 0, 0, 0], bool)
+    assert near_far_auc(np.array([5, 4, 3, 2, 1.0]), y) == 1.0
+    assert near_far_auc(np.array([1, 2, 3, 4, 5.0]), y) == 0.0
+    assert near_far_auc(np.ones(5), y) == 0.5  # ties count half
+    rng = np.random.default_rng(0)
+    s, yy = rng.normal(size=300), rng.random(300) < 0.3
+    brute = np.mean([(a > b) + 0.5 * (a == b) for a in s[yy] for b in s[~yy]])
+    assert near_far_auc(s, yy) == pytest.approx(brute)
+    assert np.isnan(near_far_auc(s, np.ones(300, bool)))
+
+
+# --- the stage ---------------------------------------------------------------------------------
+def test_the_default_run_has_both_stages(tiny_checkpoint):
+    """``evpr train`` trains retrieval, then the re-ranker: best.pt is the stage's network,
+    retrieval.pt the first stage's, and only the re-ranker's weights differ between them."""
+    run = tiny_checkpoint.parent
+    assert (run / "retrieval.pt").is_file() and (run / "rerank" / "done.json").is_file()
+    _, meta = load_checkpoint(tiny_checkpoint)
+    assert meta["metrics"]["stage"] == "rerank"
+    a = torch.load(run / "retrieval.pt", weights_only=False)["state_dict"]
+    b = torch.load(tiny_checkpoint, weights_only=False)["state_dict"]
+    trained = ("classification.", "reranker.mlp.")
+    for k in a:
+        same = torch.equal(a[k], b[k])
+        if not any(t in k for t in trained):
+            assert same, k  # frozen: backbones, retrieval heads, Count Sketch
+    assert any(not torch.equal(a[k], b[k]) for k in a if "classification." in k)
+
+
+def test_classifier_learns_on_the_shortlists(tiny_checkpoint, tiny_dataset, tmp_path):
+    """The stage's BCE on cached features must teach the classifier to tell the shortlists'
+    near candidates from the far ones: its near/far AUC rises clearly above chance. The
+    tiny route's val stretch (5 places) cannot measure generalisation, so the train split
+    is scored, as the retrieval stage's test does; the demo route's figures are in
+    docs/training.md."""
+    best = train_main(
+        dataset=tiny_dataset,
+        out=tmp_path / "stage",
+        stage="rerank",
+        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
+        device="cpu",
+        rerank_epochs=25,
+        rerank_val_split="train",
+        rerank_lr=3e-3,
+    )
+    m = _metrics(tmp_path / "stage" / "metrics.jsonl")
+    assert [x["epoch"] for x in m] == list(range(26))
+    assert m[-1]["train_auc"] >= 0.75 and m[-1]["train_auc"] > m[0]["train_auc"] + 0.1
+    assert m[-1]["val_auc"] >= 0.75
+    _, meta = load_checkpoint(best)
+    chosen = max(m, key=lambda x: (x["rerank_gain"], x["val_auc"]))
+    assert meta["metrics"]["epoch"] == chosen["epoch"]  # best.pt: the epoch val chose
+
+
+def test_stage_resumes(tiny_checkpoint, tiny_dataset, tmp_path):
+    out = tmp_path / "stage"
+    kw = dict(
+        dataset=tiny_dataset,
+        out=out,
+        stage="rerank",
+        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
+        device="cpu",
+    )
+    train_main(**kw, rerank_epochs=2)
+    (out / "done.json").unlink()
+    with pytest.raises(EvprError, match="--resume"):
+        train_main(**kw, rerank_epochs=4)
+    train_main(**kw, rerank_epochs=4, resume=True)
+    m = _metrics(out / "metrics.jsonl")
+    assert [x["epoch"] for x in m] == [0, 1, 2, 3, 4]
+    assert [x["step"] for x in m] == sorted(x["step"] for x in m) and m[-1]["step"] > m[2]["step"]
+    last = torch.load(out / "last.pt", weights_only=False)
+    assert last["rerank_stage"]["epoch"] == 4
+
+
+def test_stage_arguments_are_checked(tiny_checkpoint, tiny_dataset, tmp_path):
+    ck = tiny_checkpoint.parent / "retrieval.pt"
+    with pytest.raises(EvprError, match="--from"):
+        train_main(dataset=tiny_dataset, out=tmp_path / "a", stage="rerank")
+    with pytest.raises(EvprError, match="--from"):
+        train_main(dataset=tiny_dataset, out=tmp_path / "a", from_checkpoint=ck)
+    with pytest.raises(EvprError, match="stage"):
+        train_main(dataset=tiny_dataset, out=tmp_path / "a", stage="both")
+    with pytest.raises(EvprError, match="epochs"):
+        train_main(
+            dataset=tiny_dataset, out=tmp_path / "a", stage="rerank", from_checkpoint=ck,
+            rerank_epochs=0,
+        )  # fmt: skip
+    with pytest.raises(EvprError, match="rerank_nonsense"):
+        train_main(dataset=tiny_dataset, out=tmp_path / "a", rerank_nonsense=1)
+    assert not (tmp_path / "a").exists()  # refused before anything is written
+
+
+def test_retrieval_stage_alone(tiny_dataset, tmp_path):
+    best = train_main(
+        dataset=tiny_dataset, out=tmp_path / "r", preset="tiny", max_steps=2, device="cpu",
+        stage="retrieval",
+    )  # fmt: skip
+    assert best == tmp_path / "r" / "best.pt" and not (tmp_path / "r" / "rerank").exists()
+    _, meta = load_checkpoint(best)
+    assert meta["metrics"].get("stage") is None  # the retrieval stage's own checkpoint
+
+
+def test_model_json_follows_val(tiny_checkpoint, tiny_dataset, tmp_path):
+    """The export writes the stage's val choice: re-rank by default only when it won on val,
+    at its depth, with its fused-score weight."""
+    from model_export.export import main as export_main
+
+    _, meta = load_checkpoint(tiny_checkpoint)
+    m = meta["metrics"]
+    for helps in (True, False):
+        ck = torch.load(tiny_checkpoint, weights_only=False)
+        ck["metrics"].update(rerank_helps=helps, rerank_gain=0.1 if helps else -0.1)
+        ck["metrics"]["rerank_distance_weight"] = 4.0
+        path = tmp_path / f"ck-{helps}.pt"
+        torch.save(ck, path)
+        out = export_main(checkpoint=path, out=tmp_path / f"models-{helps}")
+        mj = json.loads((out / "model.json").read_text())
+        assert mj["rerank"] is helps
+        assert mj["rerank_depth"] == m["best_rerank_k"]
+        assert mj["rerank_distance_weight"] == 4.0
+    shutil.rmtree(tmp_path / "models-True")
