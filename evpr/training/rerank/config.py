@@ -26,15 +26,16 @@ class RerankConfig:
         views: cached views per input: the evaluation view and ``views - 1`` random crops.
         min_crop: crop side scale of the views (as in the retrieval stage).
         radius_m: a candidate within this distance is the same place (paper: 35 m).
-        pos_radius_m: the positives the loss learns from lie within this distance (None:
-            ``radius_m``); candidates between the two are left out of the loss, neither
-            positive nor negative.
+        pos_radius_m: the positives the loss learns from lie within this distance (default
+            10 m, the retrieval stage's positive radius; ``radius_m`` or more: all of them);
+            candidates between the two are left out of the loss, neither positive nor
+            negative.
         listwise_weight: weight of a listwise term added to the BCE: per query, minus the
             log of the softmax mass of its positives among its candidates (0: BCE alone).
-        residual_weight: when set, the loss is on the fused score ``logit - w * squared
+        residual_weight: when > 0, the loss is on the fused score ``logit - w * squared
             descriptor distance`` with ``w`` learnt from this start value: the classifier
             learns what the descriptor misses (the val choice then scores the learnt ``w``
-            with the grid). None: on the logit alone (the paper).
+            with the grid). 0: on the logit alone (the paper's loss).
         lr, weight_decay: Adam (AdamW-style decoupled decay); warm-up then cosine to
             ``final_lr * lr``.
         warmup_steps, final_lr: see ``lr``.
@@ -50,7 +51,7 @@ class RerankConfig:
         batch_embed: batch size of the feature extraction.
     """
 
-    epochs: int = 40
+    epochs: int = 30
     max_minutes: float | None = None
     batch_size: int = 32
     shortlist_k: int = 30
@@ -58,9 +59,9 @@ class RerankConfig:
     views: int = 4
     min_crop: float = 0.8
     radius_m: float = 35.0
-    pos_radius_m: float | None = None
-    listwise_weight: float = 0.0
-    residual_weight: float | None = None
+    pos_radius_m: float | None = 10.0
+    listwise_weight: float = 1.0
+    residual_weight: float = 8.0
     lr: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 20
@@ -81,6 +82,10 @@ class RerankConfig:
             raise EvprError(f"rerank random_negatives must be >= 0, got {self.random_negatives!r}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise EvprError(f"rerank max_minutes must be positive, got {self.max_minutes!r}")
+        if not self.residual_weight >= 0 or not self.listwise_weight >= 0:
+            raise EvprError("rerank residual_weight and listwise_weight must be >= 0")
+        if self.pos_radius_m is not None and not self.pos_radius_m > 0:
+            raise EvprError(f"rerank pos_radius_m must be positive, got {self.pos_radius_m!r}")
         if not self.lr > 0:
             raise EvprError(f"rerank lr must be positive, got {self.lr!r}")
         if not self.radius_m > 0:
