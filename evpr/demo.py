@@ -108,6 +108,8 @@ def format_report(report: dict) -> str:
     ret, hyb = report["retrieval"], report["hybrid"]
     cols = [f"R@{n}" for n in RECALL_N]
     depth = report.get("rerank_depth")
+    w = report.get("rerank_distance_weight") or 0.0
+    how = f"the top {depth}" + (f" by logit - {w:g} x distance" if w else " by logit")
     lines = [
         f"| traverse | queries | retrieval {' | '.join(cols)} | hybrid {' | '.join(cols)} "
         "| p50 ms | p95 ms |",
@@ -127,7 +129,7 @@ def format_report(report: dict) -> str:
     }
     lines.append(
         f"\nmean Recall@1: retrieval {mean['retrieval']:.2f}, hybrid {mean['hybrid']:.2f} "
-        f"(re-ranking the top {depth}); chance ~{report.get('chance_r1', float('nan')):.2f}"
+        f"(re-ranking {how}); chance ~{report.get('chance_r1', float('nan')):.2f}"
         f"\nhybrid queries over HTTP: latency p50 {hyb['latency_ms_p50']:.1f} ms, "
         f"p95 {hyb['latency_ms_p95']:.1f} ms; retrieval only: p50 {ret['latency_ms_p50']:.1f} ms "
         f"(a match is correct within {RADIUS_M:.0f} m)"
@@ -225,6 +227,7 @@ def main(
             "retrieval": replay(data, server.url, rerank=False),
             "hybrid": replay(data, server.url, rerank=True),
             "rerank_depth": depth,
+            "rerank_distance_weight": defaults.get("rerank_distance_weight"),
             "default_rerank": defaults.get("rerank"),
             "default_rerank_from": defaults.get("rerank_from"),
             "chance_r1": chance_r1(data),

@@ -5,8 +5,10 @@
 #
 # 1. generate the demo route (evpr simulate --preset demo --seed 0);
 # 2. train the four lite networks one after the other, each bounded by MINUTES of wall time
-#    (set-up and validation included): the cross-modal network (event -> RGB) and the Table II
-#    baselines RGB(camera) -> RGB, RGB(DAVIS APS) -> APS, events -> events, same code and seed;
+#    (set-up and validation included): the cross-modal network (event -> RGB; then its
+#    re-ranker stage, about 2 more minutes) and the Table II baselines RGB(camera) -> RGB,
+#    RGB(DAVIS APS) -> APS, events -> events (retrieval only: --stage retrieval), same code
+#    and seed;
 # 3. evaluate them with the paper's protocol (evpr evaluate; K of the re-ranking chosen on val).
 #
 # Every stage skips work already done (delete WORK_DIR, or a run directory in it, to redo it).
@@ -52,8 +54,10 @@ if [ "$JOBS" -gt 1 ]; then THREADS=(--threads 1); fi
 i=0
 for spec in cross_modal:event:rgb rgb:rgb:rgb aps:aps:aps events:event:event; do
     IFS=: read -r name q d <<<"$spec"
+    # the Table II baselines are scored by retrieval alone: no re-ranker stage for them
+    if [ "$name" = cross_modal ]; then STAGE=all; else STAGE=retrieval; fi
     stage "train_$name" "$EVPR" train --dataset "$DATA" --preset lite --out "$WORK/$name" \
-        --query-modality "$q" --database-modality "$d" --max-minutes "$MINUTES" \
+        --query-modality "$q" --database-modality "$d" --max-minutes "$MINUTES" --stage "$STAGE" \
         --seed "$SEED" --device "$DEVICE" --cache-dir "$WORK/cache/$name" "${THREADS[@]}" \
         >"$WORK/train_$name.out" 2>&1 &
     i=$((i + 1))

@@ -24,8 +24,11 @@ def test_format_report_shows_both_methods():
         {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "rerank_depth": 5, "chance_r1": 0.07}
     )
     assert "| night | 4 | 0.50 | 1.00 | 1.00 | 0.25 | 1.00 | 1.00 | 10.0 | 20.0 |" in text
-    assert "retrieval 0.50, hybrid 0.25 (re-ranking the top 5); chance ~0.07" in text
+    assert "retrieval 0.50, hybrid 0.25 (re-ranking the top 5 by logit); chance ~0.07" in text
     assert "service's default" not in text  # not known: not printed
+    fused = {"retrieval": _rep(0.5), "hybrid": _rep(0.6), "rerank_depth": 10, "chance_r1": 0.07}
+    text = format_report({**fused, "rerank_distance_weight": 8.0})
+    assert "hybrid 0.60 (re-ranking the top 10 by logit - 8 x distance)" in text
 
 
 def test_format_report_says_which_the_service_returns_by_default():

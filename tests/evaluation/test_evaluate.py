@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from evpr.datasets.format import Dataset
 from evpr.errors import EvprError, ModelError
@@ -16,8 +17,6 @@ from evpr.evaluation.evaluate import main, resolve_checkpoint
 @pytest.fixture(scope="module")
 def baselines(tmp_path_factory):
     """Untrained single-modality checkpoints of the tiny preset (only the plumbing is tested)."""
-    import torch
-
     from evpr.model.checkpoint import save_checkpoint
     from evpr.model.config import get_preset
     from evpr.model.network import CrossModalNet
@@ -66,8 +65,18 @@ def test_protocol_counts_and_values(evaluated, tiny_dataset):
     ds = Dataset.open(tiny_dataset)
     db = ds.samples("daytime", "test")
     assert res["protocol"]["database_size"] == len(db)
-    assert set(res["methods"]) == {"rgb", "aps", "events", "retrieval", "hybrid"}
+    assert set(res["methods"]) == {"rgb", "aps", "events", "retrieval", "hybrid", "fused"}
     assert res["rerank_k"] >= 1 and "val" in res["rerank_k_selection"]["how"]
+    # the fused score's depth and weight are chosen on val too, from the grid (w = 0: the
+    # classifier's order, then equal to the hybrid at that depth)
+    from evpr.scoring import DISTANCE_WEIGHTS
+
+    fu = res["fusion"]
+    assert fu["distance_weight"] in DISTANCE_WEIGHTS and "val" in fu["how"]
+    table = fu["val_mean_recall_at_1"]
+    assert table[str(fu["distance_weight"])][str(fu["depth"])] == max(
+        v for row in table.values() for v in row.values()
+    )
     db_ll = np.array([[s.lat, s.lon] for s in db])
     for t in ds.traverses:
         q = ds.samples(t, "test")
@@ -105,7 +114,12 @@ def test_skip_existing_then_cli_with_fixed_k(evaluated, tiny_dataset, tiny_check
     assert cli([*argv, "--out", str(out), "--rerank-k", "5", "--device", "cpu"]) == 0
     assert "Table III" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
-    assert res["rerank_k"] == 5 and set(res["methods"]) == {"retrieval", "hybrid"}
+    assert res["rerank_k"] == 5 and set(res["methods"]) - {"fused"} == {"retrieval", "hybrid"}
+    # a given K: the fused row uses the checkpoint's own weight, when it chose one
+    w = torch.load(tiny_checkpoint, weights_only=False)["metrics"]["rerank_distance_weight"]
+    assert ("fused" in res["methods"]) == (w > 0)
+    if w > 0:
+        assert res["fusion"]["depth"] == 5 and res["fusion"]["distance_weight"] == w
     # re-ranking the top 5 leaves the set of the first N >= 5 unchanged
     for sc, block in res["methods"]["hybrid"]["scenarios"].items():
         retr = res["methods"]["retrieval"]["scenarios"][sc]["recall"]

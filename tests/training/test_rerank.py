@@ -243,3 +243,42 @@ def test_model_json_follows_val(tiny_checkpoint, tiny_dataset, tmp_path):
         assert mj["rerank_depth"] == m["best_rerank_k"]
         assert mj["rerank_distance_weight"] == 4.0
     shutil.rmtree(tmp_path / "models-True")
+
+
+@pytest.mark.slow
+def test_paper_preset_stage_runs_one_step(tiny_dataset, tmp_path):
+    """The ``paper`` network (VGG16, 4096-d features, CBP to 1024) gets the same stage: one
+    step on CPU (its real training wants CUDA: ``--device auto`` takes it when present)."""
+    from evpr.events.frame import FrameConfig
+    from evpr.model.checkpoint import save_checkpoint
+    from evpr.model.config import get_preset
+    from evpr.model.network import CrossModalNet
+    from evpr.preprocess import default_spec
+
+    torch.manual_seed(0)
+    net = CrossModalNet(get_preset("paper"))
+    w, h = Dataset.open(tiny_dataset).sensor
+    spec = default_spec(346, 260, w, h, FrameConfig().to_dict())
+    ck = save_checkpoint(tmp_path / "paper.pt", net, preprocess=spec)
+    best = train_main(
+        dataset=tiny_dataset,
+        out=tmp_path / "stage",
+        stage="rerank",
+        from_checkpoint=ck,
+        device="cpu",
+        rerank_epochs=1,
+        rerank_batch_size=64,  # every train query in one step
+        rerank_views=1,
+        rerank_batch_embed=8,
+    )
+    m = _metrics(tmp_path / "stage" / "metrics.jsonl")
+    assert [(x["epoch"], x["step"]) for x in m] == [(0, 0), (1, 1)]
+    model, meta = load_checkpoint(best)
+    assert meta["config"]["name"] == "paper" and meta["metrics"]["stage"] == "rerank"
+    assert model.reranker.cbp.in_dim == 4096 and model.reranker.cbp.out_dim == 1024
+    # the network after the step (best.pt is whichever epoch, 0 or 1, won on val)
+    after = torch.load(tmp_path / "stage" / "last.pt", weights_only=False)["state_dict"]
+    before = torch.load(ck, weights_only=False)["state_dict"]
+    assert not torch.equal(after["reranker.mlp.0.weight"], before["reranker.mlp.0.weight"])
+    assert torch.equal(after["event_branch.backbone.features.0.weight"],
+                       before["event_branch.backbone.features.0.weight"])  # fmt: skip
