@@ -165,14 +165,20 @@ def test_classifier_learns_on_the_shortlists(tiny_checkpoint, tiny_dataset, tmp_
         rerank_epochs=25,
         rerank_val_split="train",
         rerank_lr=3e-3,
+        rerank_residual_weight=0.0,  # the paper's BCE on the logit: the AUC is the logit's
     )
     m = _metrics(tmp_path / "stage" / "metrics.jsonl")
     assert [x["epoch"] for x in m] == list(range(26))
     assert m[-1]["train_auc"] >= 0.75 and m[-1]["train_auc"] > m[0]["train_auc"] + 0.1
     assert m[-1]["val_auc"] >= 0.75
     _, meta = load_checkpoint(best)
-    chosen = max(m, key=lambda x: (x["rerank_gain"], x["val_auc"]))
-    assert meta["metrics"]["epoch"] == chosen["epoch"]  # best.pt: the epoch val chose
+    # best.pt: the epoch val chose, by its gain averaged with the two before it
+    for i, x in enumerate(m):
+        assert x["smoothed_gain"] == pytest.approx(
+            np.mean([y["rerank_gain"] for y in m[max(0, i - 2) : i + 1]])
+        )
+    chosen = max(m, key=lambda x: (x["smoothed_gain"], x["rerank_gain"], x["val_auc"]))
+    assert meta["metrics"]["epoch"] == chosen["epoch"]
 
 
 def test_stage_resumes(tiny_checkpoint, tiny_dataset, tmp_path):

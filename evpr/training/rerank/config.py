@@ -42,6 +42,8 @@ class RerankConfig:
         fusion: also choose a fused score (logit - w * squared descriptor distance) on val,
             besides the paper's classifier order; the service then uses the chosen weight.
         val_every: validate every this many epochs (and after the last).
+        select_window: the epoch kept is the one whose val gain averaged over it and the
+            ``select_window - 1`` validations before it is the highest (1: its gain alone).
         val_split: the split the choice is made on (``val``; another only for experiments on
             a route whose val stretch is too short, like the tests' tiny one).
         calib_batches: batches of cached train features over which the heads' BatchNorm
@@ -69,12 +71,16 @@ class RerankConfig:
     fusion: bool = True
     val_every: int = 1
     val_split: str = "val"
+    select_window: int = 3
     calib_batches: int = 8
     max_memory_gib: float = 2.0
     batch_embed: int = 64
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed"):
+        for name in (
+            "epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed",
+            "select_window",
+        ):  # fmt: skip
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise EvprError(f"rerank {name} must be an integer >= 1, got {v!r}")

@@ -362,6 +362,11 @@ def main(
         m = stage.validate()
         m.update(epoch=stage.epoch, step=stage.step, loss=loss, stage="rerank")
         m["minutes"] = (time.monotonic() - t0) / 60
+        # the val split is small (30 places a traverse on the demo route: one query moves a
+        # traverse's Recall@1 by 0.03), so an epoch is chosen by its gain averaged with the
+        # epochs just before it; ties: its own gain, then its AUC
+        gains = [h["rerank_gain"] for h in stage.history] + [m["rerank_gain"]]
+        m["smoothed_gain"] = float(np.mean(gains[-cfg.select_window :]))
         stage.history.append({k: v for k, v in m.items() if k not in ("retrieval", "hybrid")})
         with (out / "metrics.jsonl").open("a") as f:
             f.write(json.dumps(m) + "\n")
@@ -373,7 +378,7 @@ def main(
             m["rerank_distance_weight"], m["fusion"]["r1"], m["rerank_gain"], m["train_auc"],
             m["val_auc"],
         )  # fmt: skip
-        key = [m["rerank_gain"], m["val_auc"]]
+        key = [m["smoothed_gain"], m["rerank_gain"], m["val_auc"]]
         metrics = {**base, **m, "retrieval_stage": base}
         if stage.best_key is None or key > stage.best_key:
             stage.best_key = key
