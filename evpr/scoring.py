@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 #: Fused-score weights tried on val (0 is the paper's pure classifier order).
-DISTANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+DISTANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 
 
 def fused_scores(logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float) -> np.ndarray:

@@ -60,9 +60,14 @@ def test_shapes_of_every_module(tiny):
     assert [tuple(o.shape) for o in out] == [(2, 64), (2, 32), (2, 64), (2, 32), (2,)]
     rr = net.reranker(torch.randn(2, tiny.cls_dim), torch.randn(2, 5, tiny.cls_dim))
     assert rr.shape == (2, 5)
-    # forward(q, c)[:, k] is pair(q, c[:, k])
+    # forward(q, c)[:, k] is pair(q, c[:, k]), up to float32 rounding: the batched FFT and
+    # matmuls of 5 candidates round differently from those of one (1.2e-5 on a logit of 0.7
+    # was seen, over float32's default rtol of 1.3e-6)
+    torch.manual_seed(0)
     q, cand = torch.randn(2, tiny.cls_dim), torch.randn(2, 5, tiny.cls_dim)
-    torch.testing.assert_close(net.reranker(q, cand)[:, 3], net.reranker.pair(q, cand[:, 3]))
+    torch.testing.assert_close(
+        net.reranker(q, cand)[:, 3], net.reranker.pair(q, cand[:, 3]), rtol=1e-4, atol=1e-5
+    )
 
 
 def test_baseline_modalities(tiny):

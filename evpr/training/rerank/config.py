@@ -10,6 +10,11 @@ from evpr.errors import EvprError
 
 #: ``evpr train --set rerank_<field>=...`` sets a field of :class:`RerankConfig`.
 PREFIX = "rerank_"
+#: Model config fields ``RerankConfig.heads`` may change: the re-ranker's trainable part.
+HEAD_FIELDS = frozenset(
+    {"cls_channels", "cls_pool", "cls_dim", "cls_normalize", "sketch_dim", "sketch_seed",
+     "mlp_hidden", "mlp_init"}
+)  # fmt: skip
 
 
 @dataclass
@@ -51,6 +56,12 @@ class RerankConfig:
         max_memory_gib: feature caches larger than this are memory-mapped from the stage
             directory.
         batch_embed: batch size of the feature extraction.
+        heads: model config overrides of the classification heads and the re-ranker
+            (:data:`HEAD_FIELDS`, e.g. ``{"cls_pool": [4, 4]}``): those modules are built anew
+            (freshly initialised) to that shape; the rest of the network is the
+            checkpoint's. Empty (default): the checkpoint's heads, trained on.
+        train_heads: train the classification heads with the MLP (False: the MLP alone, on
+            the checkpoint's classification features).
     """
 
     epochs: int = 30
@@ -75,6 +86,8 @@ class RerankConfig:
     calib_batches: int = 8
     max_memory_gib: float = 2.0
     batch_embed: int = 64
+    heads: dict[str, Any] = dataclasses.field(default_factory=dict)
+    train_heads: bool = True
 
     def __post_init__(self) -> None:
         for name in (
@@ -88,6 +101,12 @@ class RerankConfig:
             raise EvprError(f"rerank random_negatives must be >= 0, got {self.random_negatives!r}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise EvprError(f"rerank max_minutes must be positive, got {self.max_minutes!r}")
+        if not isinstance(self.heads, dict) or set(self.heads) - HEAD_FIELDS:
+            bad = sorted(set(self.heads) - HEAD_FIELDS) if isinstance(self.heads, dict) else []
+            raise EvprError(
+                f"rerank heads must be a dict of {sorted(HEAD_FIELDS)}, got {self.heads!r}"
+                + (f" ({bad} cannot change)" if bad else "")
+            )
         if not self.residual_weight >= 0 or not self.listwise_weight >= 0:
             raise EvprError("rerank residual_weight and listwise_weight must be >= 0")
         if self.pos_radius_m is not None and not self.pos_radius_m > 0:

@@ -141,7 +141,8 @@ class RerankStage:
         self.steps_per_epoch = math.ceil(len(self.short) / cfg.batch_size)
 
     def _trainable(self) -> list[torch.nn.Module]:
-        return [self.q_head, self.d_head, self.model.reranker.mlp]
+        heads = [self.q_head, self.d_head] if self.cfg.train_heads else []
+        return [*heads, self.model.reranker.mlp]
 
     def close(self) -> None:
         for c in (self.db, self.q, self.val.db, self.val.queries):
@@ -269,6 +270,24 @@ class RerankStage:
         self.rng.bit_generator.state = st["rng"]
 
 
+def _is_head(key: str) -> bool:
+    """A state-dict key of the re-ranker's trainable part (or of its fixed Count Sketch)."""
+    return ".classification." in key or key.startswith("reranker.")
+
+
+def _load_model(cfg: ModelConfig, state: dict[str, Any], new_heads: bool) -> CrossModalNet:
+    """The network of ``cfg`` with the checkpoint's weights; with ``new_heads`` its heads and
+    re-ranker keep their fresh initialisation (they have another shape)."""
+    model = CrossModalNet(cfg)
+    if not new_heads:
+        model.load_state_dict(state)
+        return model
+    res = model.load_state_dict({k: v for k, v in state.items() if not _is_head(k)}, strict=False)
+    if res.unexpected_keys or not all(_is_head(k) for k in res.missing_keys):
+        raise EvprError(f"the checkpoint does not fit this network: {res}")
+    return model
+
+
 def _prepare(out: Path, resume: bool, overwrite: bool) -> bool:
     """True when a finished stage is already in ``out``."""
     if overwrite and not resume:
@@ -317,7 +336,7 @@ def main(
         log.info("%s: finished re-ranker stage found, nothing to do", out)
         return out / "best.pt"
     ckpt = read_checkpoint(checkpoint)
-    mcfg = ModelConfig.from_dict(ckpt["config"])
+    mcfg = ModelConfig.from_dict({**ckpt["config"], **cfg.heads})
     tcfg = (ckpt.get("train") or {}).get("config") or {}
     db_trav = tcfg.get("database_traverse", "daytime")
     amp = amp_enabled(dev, bool(tcfg.get("amp", False)))
@@ -329,8 +348,7 @@ def main(
     if store is None or store.spec != spec:
         frame = FrameConfig.from_dict(spec["event"].get("frame") or {})
         store = InputStore(ds, spec, frame, float(tcfg.get("cache_scale", 1.25)))
-    model = CrossModalNet(mcfg)
-    model.load_state_dict(ckpt["state_dict"])
+    model = _load_model(mcfg, ckpt["state_dict"], bool(cfg.heads))
     model.to(dev)
     (out / "config.json").write_text(
         json.dumps(

@@ -1,0 +1,118 @@
+"""What re-ranking adds to a request: ``service.pipeline.localize`` with and without it.
+
+In one process, on the same windows, models and index, requests are computed alternately
+without re-ranking and re-ranking the top K (K = 5, 10, 20, 30 by default), so that the
+machine's drift hits every row alike. The table gives the median request time of each, the
+median added time against the retrieval-only requests measured beside them (pair by pair), and
+the median of the pipeline's own ``rerank`` stage (candidate features from the memory-mapped
+index, the reranker graph, the fused order).
+
+Goal (issue 11): re-ranking adds < 2 ms to a ``lite`` request at depth 10.
+
+    .venv/bin/python benchmarks/bench_rerank.py --models demo/models --index demo/index
+        [--dataset demo/data] [--depths 5,10,20,30] [--requests 200]
+
+Without ``--models/--index`` a randomly initialised ``--preset`` (default lite) network is
+exported and a ``--db-size`` image index built in a scratch directory (weights do not change
+the speed; needs the train extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_service import _dataset_windows, _scratch_artifacts, _synthetic_windows  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--models", type=Path)
+    ap.add_argument("--index", type=Path)
+    ap.add_argument("--dataset", type=Path)
+    ap.add_argument("--preset", default="lite")
+    ap.add_argument("--db-size", type=int, default=500)
+    ap.add_argument("--depths", default="5,10,20,30")
+    ap.add_argument("--requests", type=int, default=200, help="requests per row")
+    ap.add_argument("--top-k", type=int, default=5)
+    ap.add_argument("--ort-threads", type=int, default=None)
+    args = ap.parse_args(argv)
+
+    from service.app import rerank_distance_weight
+    from service.pipeline import localize
+    from service.resources import load_resources
+    from service.schemas import LocalizeOptions
+    from service.settings import Settings
+
+    scratch = None
+    if args.models and args.index:
+        models, index = args.models, args.index
+    else:
+        scratch = tempfile.TemporaryDirectory(prefix="bench-rerank-")
+        print(f"building a random {args.preset} model and a {args.db_size}-image index ...")
+        models, index = _scratch_artifacts(args.preset, args.db_size, Path(scratch.name))
+    res = load_resources(models, index, ort_threads=args.ort_threads)
+    windows = (
+        _dataset_windows(args.dataset, 64)
+        if args.dataset
+        else _synthetic_windows(*res.frame_grid, 16)
+    )
+    depths = [int(d) for d in args.depths.split(",")]
+    w = rerank_distance_weight(Settings(), res)
+    print(
+        f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
+        f"{index} ({len(res.index)} images, {res.index.factory}); {len(windows)} windows; "
+        f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); fused weight {w:g}"
+    )
+    off = LocalizeOptions(rerank=False)
+    on = LocalizeOptions(rerank=True)
+
+    def run(opts, depth: int, i: int) -> tuple[float, float]:
+        t0 = time.perf_counter()
+        out = localize(
+            res, windows[i % len(windows)], opts, top_k=args.top_k, rerank_depth=depth,
+            distance_weight=w,
+        )  # fmt: skip
+        return (time.perf_counter() - t0) * 1e3, out["timings_ms"]["rerank"]
+
+    for d in depths:  # warm-up: every graph shape once
+        run(on, d, 0)
+    run(off, depths[0], 0)
+    base: list[float] = []
+    rows = {d: {"lat": [], "added": [], "stage": []} for d in depths}
+    for i in range(args.requests):
+        b, _ = run(off, depths[0], i)
+        base.append(b)
+        for d in depths:
+            t, st = run(on, d, i)
+            rows[d]["lat"].append(t)
+            rows[d]["added"].append(t - b)
+            rows[d]["stage"].append(st)
+
+    print("\n| request | n | p50 ms | added ms (p50, paired) | rerank stage ms (p50) |")
+    print("|---|---:|---:|---:|---:|")
+    print(f"| retrieval only | {len(base)} | {statistics.median(base):.2f} | - | - |")
+    for d, r in rows.items():
+        print(
+            f"| re-rank top {d} | {len(r['lat'])} | {statistics.median(r['lat']):.2f} | "
+            f"{statistics.median(r['added']):+.2f} | {statistics.median(r['stage']):.2f} |"
+        )
+    if 10 in rows:
+        added = statistics.median(rows[10]["added"])
+        print(
+            f"\nre-ranking the top 10 adds {added:.2f} ms -> {'PASS' if added < 2 else 'FAIL'} (< 2 ms)"
+        )
+    if scratch:
+        scratch.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
