@@ -23,13 +23,12 @@ import argparse
 import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_service import _dataset_windows, _scratch_artifacts, _synthetic_windows  # noqa: E402
+from bench_service import load_or_build  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -47,28 +46,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from service.app import rerank_distance_weight
     from service.pipeline import localize
-    from service.resources import load_resources
     from service.schemas import LocalizeOptions
     from service.settings import Settings
 
-    scratch = None
-    if args.models and args.index:
-        models, index = args.models, args.index
-    else:
-        scratch = tempfile.TemporaryDirectory(prefix="bench-rerank-")
-        print(f"building a random {args.preset} model and a {args.db_size}-image index ...")
-        models, index = _scratch_artifacts(args.preset, args.db_size, Path(scratch.name))
-    res = load_resources(models, index, ort_threads=args.ort_threads)
-    windows = (
-        _dataset_windows(args.dataset, 64)
-        if args.dataset
-        else _synthetic_windows(*res.frame_grid, 16)
-    )
+    models, index, res, windows, source, scratch = load_or_build(args, "bench-rerank-")
     depths = [int(d) for d in args.depths.split(",")]
     w = rerank_distance_weight(Settings(), res)
     print(
         f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
-        f"{index} ({len(res.index)} images, {res.index.factory}); {len(windows)} windows; "
+        f"{index} ({len(res.index)} images, {res.index.factory}); {source}; "
         f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); fused weight {w:g}"
     )
     off = LocalizeOptions(rerank=False)

@@ -93,6 +93,29 @@ def _dataset_windows(dataset: Path, n: int) -> list:
     return (wins * (n // max(len(wins), 1) + 1))[:n]
 
 
+def load_or_build(args: argparse.Namespace, prefix: str):
+    """(models dir, index dir, loaded resources, query windows, their source, scratch dir or
+    None): ``args.models``/``args.index`` when given, else a random ``args.preset`` network and
+    an ``args.db_size``-image index built in a scratch directory (the caller cleans it up)."""
+    from service.resources import load_resources
+
+    scratch = None
+    if args.models and args.index:
+        models, index = args.models, args.index
+    else:
+        scratch = tempfile.TemporaryDirectory(prefix=prefix)
+        print(f"building a random {args.preset} model and a {args.db_size}-image index ...")
+        models, index = _scratch_artifacts(args.preset, args.db_size, Path(scratch.name))
+    res = load_resources(models, index, ort_threads=args.ort_threads)
+    if args.dataset:
+        windows = _dataset_windows(args.dataset, 64)
+        source = f"daytime test windows of {args.dataset}"
+    else:
+        windows = _synthetic_windows(*res.frame_grid, 16)
+        source = f"synthetic 20k-event windows on the {res.frame_grid[0]}x{res.frame_grid[1]} grid"
+    return models, index, res, windows, source, scratch
+
+
 def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
@@ -210,23 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--top-k", type=int, default=10)
     args = ap.parse_args(argv)
 
-    from service.resources import load_resources
     from service.runner import start_server
 
-    scratch = None
-    if args.models and args.index:
-        models, index = args.models, args.index
-    else:
-        scratch = tempfile.TemporaryDirectory(prefix="bench-service-")
-        print(f"building a random {args.preset} model and a {args.db_size}-image index ...")
-        models, index = _scratch_artifacts(args.preset, args.db_size, Path(scratch.name))
-    res = load_resources(models, index, ort_threads=args.ort_threads)
-    if args.dataset:
-        windows = _dataset_windows(args.dataset, 64)
-        source = f"daytime test windows of {args.dataset}"
-    else:
-        windows = _synthetic_windows(*res.frame_grid, 16)
-        source = f"synthetic 20k-event windows on the {res.frame_grid[0]}x{res.frame_grid[1]} grid"
+    models, index, res, windows, source, scratch = load_or_build(args, "bench-service-")
     levels = [int(c) for c in args.concurrency.split(",")]
     print(
         f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), "

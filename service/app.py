@@ -29,8 +29,29 @@ from service.settings import Settings
 log = logging.getLogger(__name__)
 
 _OPTION_FIELDS = set(LocalizeOptions.model_fields)
+
+
+def _inline_defs(schema: dict) -> dict:
+    """``schema`` with its ``#/$defs/...`` references replaced by the definitions: pydantic's
+    local ``$defs`` do not resolve once the schema is embedded in the OpenAPI document (whose
+    root has no ``$defs``), so clients generated from it lost the body's types."""
+    defs = schema.pop("$defs", {})
+
+    def walk(node):
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return walk(dict(defs[ref.rsplit("/", 1)[1]]))
+            return {k: walk(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [walk(v) for v in node]
+        return node
+
+    return walk(schema)
+
+
 _BODY_DOC = {
-    "application/json": {"schema": LocalizeJsonIn.model_json_schema()},
+    "application/json": {"schema": _inline_defs(LocalizeJsonIn.model_json_schema())},
     **{ct: {"schema": {"type": "string", "format": "binary"}} for ct in CONTENT_TYPES[1:]},
 }
 _ERRORS = {s: {"model": ErrorOut} for s in (401, 408, 413, 415, 422, 503)}

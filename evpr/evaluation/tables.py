@@ -33,7 +33,7 @@ METHOD_LABELS: dict[str, str] = {
     "hybrid": "Ours (hybrid)",
     "fused": "Ours (hybrid, fused score)",
 }
-TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid")
+TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid", "fused")
 TABLE_III_METHODS = ("retrieval", "hybrid", "fused")
 
 

@@ -42,6 +42,7 @@ from evpr.training.data import InputStore, build_eval_split, build_triplets
 from evpr.training.loop import Trainer
 from evpr.training.rerank.config import PREFIX as RERANK_PREFIX
 from evpr.training.rerank.config import RerankConfig, rerank_config
+from evpr.training.rundir import prepare_stage_dir
 from evpr.training.validate import validate
 
 log = logging.getLogger(__name__)
@@ -104,19 +105,10 @@ def _check_limits(max_steps, max_minutes, threads) -> None:
 
 def _prepare_out(out: Path, resume: bool, overwrite: bool, best: str = "best.pt") -> bool:
     """Returns True when a finished retrieval stage is already there (its ``best`` and
-    ``done.json``): nothing is to be done for it."""
-    if overwrite and not resume:
-        for name in (*RUN_FILES, RETRIEVAL_BEST, "done.json"):
-            (out / name).unlink(missing_ok=True)
-        shutil.rmtree(out / RERANK_DIR, ignore_errors=True)
-    if (out / "done.json").is_file() and (out / best).is_file() and not resume:
-        return True
-    if (out / "last.pt").is_file() and not resume:
-        raise EvprError(f"{out} holds an unfinished run: pass --resume or --overwrite")
-    if resume and not (out / "last.pt").is_file():
-        raise EvprError(f"--resume: {out / 'last.pt'} does not exist")
-    out.mkdir(parents=True, exist_ok=True)
-    return False
+    ``done.json``): nothing is to be done for it. ``overwrite`` also discards the re-ranker
+    stage."""
+    files = (*RUN_FILES, RETRIEVAL_BEST)
+    return prepare_stage_dir(out, resume, overwrite, files, best, "run", (RERANK_DIR,))
 
 
 def _progress_fn(
@@ -219,7 +211,9 @@ def main(
     else:
         rerank_config(preset, **r_over)
     best = RETRIEVAL_BEST if stage == "all" else "best.pt"
-    finished = stage == "rerank" or _prepare_out(out, resume, overwrite, best)
+    # with both stages, --resume of a run whose retrieval stage finished resumes the re-ranker
+    done = stage == "all" and (out / "done.json").is_file() and (out / best).is_file()
+    finished = stage == "rerank" or _prepare_out(out, resume and not done, overwrite, best)
     if finished and stage == "retrieval":
         log.info("%s: finished run found, nothing to do (pass overwrite=True to retrain)", out)
         return out / "best.pt"

@@ -275,3 +275,31 @@ def test_rerank_order_follows_the_distance_weight(make_app, resources, window, m
         logit = np.log(p / (1 - p))
         f = fused_scores(logit, [m["retrieval_distance"] for m in ms], 2.0)
         assert np.all(np.diff(f) <= 1e-6)  # best fused score first
+
+
+def test_openapi_schema_has_no_dangling_references(make_app):
+    """Every ``$ref`` of /openapi.json resolves inside the document (pydantic's local
+    ``#/$defs`` did not: a client generated from it lost the JSON body's types)."""
+    with TestClient(make_app()) as c:
+        doc = c.get("/openapi.json").json()
+
+    def refs(node):
+        if isinstance(node, dict):
+            if "$ref" in node:
+                yield node["$ref"]
+            for v in node.values():
+                yield from refs(v)
+        elif isinstance(node, list):
+            for v in node:
+                yield from refs(v)
+
+    for ref in refs(doc):
+        assert ref.startswith("#/"), ref
+        target = doc
+        for part in ref[2:].split("/"):
+            assert part in target, f"{ref} does not resolve"
+            target = target[part]
+    body = doc["paths"]["/localize"]["post"]["requestBody"]["content"]["application/json"]
+    props = body["schema"]["properties"]
+    assert props["sensor"]["properties"]["width"]["type"] == "integer"
+    assert set(props["events"]["properties"]) == {"x", "y", "t", "p"}

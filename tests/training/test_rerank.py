@@ -288,3 +288,26 @@ def test_paper_preset_stage_runs_one_step(tiny_dataset, tmp_path):
     assert not torch.equal(after["reranker.mlp.0.weight"], before["reranker.mlp.0.weight"])
     assert torch.equal(after["event_branch.backbone.features.0.weight"],
                        before["event_branch.backbone.features.0.weight"])  # fmt: skip
+
+
+def test_an_interrupted_stage_resumes_after_a_finished_retrieval(tiny_checkpoint, tmp_path):
+    """Both stages: when retrieval finished and the re-ranker stage was interrupted, the next
+    run (with or without --resume) continues the stage and leaves retrieval alone."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint.parent, run)
+    dataset = json.loads((run / "args.json").read_text())["args"]["dataset"]
+    (run / "rerank" / "done.json").unlink()
+    (run / "best.pt").unlink()
+    before = (run / "retrieval.pt").stat().st_mtime_ns
+    n = len(_metrics(run / "rerank" / "metrics.jsonl"))
+    best = train_main(
+        dataset=dataset, out=run, preset="tiny", device="cpu", resume=True, rerank_epochs=8
+    )  # the stage (6 epochs) goes on to 8
+    assert best == run / "best.pt" and best.is_file()
+    assert (run / "retrieval.pt").stat().st_mtime_ns == before  # not retrained
+    assert len(_metrics(run / "metrics.jsonl")) == len(
+        _metrics(tiny_checkpoint.parent / "metrics.jsonl")
+    )
+    m = _metrics(run / "rerank" / "metrics.jsonl")
+    assert [x["epoch"] for x in m] == list(range(n)) + [n, n + 1]
+    assert (run / "rerank" / "done.json").is_file()

@@ -30,6 +30,8 @@ class RerankConfig:
             (a minority: the joint training's random negatives).
         views: cached views per input: the evaluation view and ``views - 1`` random crops.
         min_crop: crop side scale of the views (as in the retrieval stage).
+        feature_dropout: in training, zero each channel of a cached map with this
+            probability (``dropout2d``; 0: none).
         radius_m: a candidate within this distance is the same place (paper: 35 m).
         pos_radius_m: the positives the loss learns from lie within this distance (default
             10 m, the retrieval stage's positive radius; ``radius_m`` or more: all of them);
@@ -71,6 +73,7 @@ class RerankConfig:
     random_negatives: int = 4
     views: int = 4
     min_crop: float = 0.8
+    feature_dropout: float = 0.0
     radius_m: float = 35.0
     pos_radius_m: float | None = 10.0
     listwise_weight: float = 1.0
@@ -117,6 +120,10 @@ class RerankConfig:
             raise EvprError(f"rerank radius_m must be positive, got {self.radius_m!r}")
         if self.val_split not in ("train", "val", "test"):
             raise EvprError(f"rerank val_split={self.val_split!r}: expected train, val or test")
+        if not 0.0 <= self.feature_dropout < 1.0:
+            raise EvprError(
+                f"rerank feature_dropout must be in [0, 1), got {self.feature_dropout!r}"
+            )
         if not 0.1 <= self.min_crop <= 1.0:
             raise EvprError(f"rerank min_crop must be in [0.1, 1], got {self.min_crop!r}")
 

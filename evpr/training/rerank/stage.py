@@ -46,6 +46,7 @@ from evpr.training.rerank.config import RerankConfig
 from evpr.training.rerank.evaluate import ValSet, validate_rerank
 from evpr.training.rerank.features import FeatureCache, build_feature_cache
 from evpr.training.rerank.shortlists import Shortlists, mine_shortlists, near_far_auc
+from evpr.training.rundir import prepare_stage_dir
 from evpr.training.validate import RERANK_KS
 
 log = logging.getLogger(__name__)
@@ -168,8 +169,12 @@ class RerankStage:
         uniq, inv = np.unique(cand, return_inverse=True)
         for m in self._trainable():
             m.train()
-        q = self.q_head(self.q.get(rows, self.rng.integers(0, self.q.views, len(rows))).to(dev))
-        d = self.d_head(self.db.get(uniq, self.rng.integers(0, self.db.views, len(uniq))).to(dev))
+        fq = self.q.get(rows, self.rng.integers(0, self.q.views, len(rows))).to(dev)
+        fd = self.db.get(uniq, self.rng.integers(0, self.db.views, len(uniq))).to(dev)
+        if cfg.feature_dropout:  # whole channels of the cached maps (dropout2d)
+            fq = F.dropout2d(fq, cfg.feature_dropout)
+            fd = F.dropout2d(fd, cfg.feature_dropout)
+        q, d = self.q_head(fq), self.d_head(fd)
         logits = self.model.reranker(q, d[torch.from_numpy(inv.reshape(cand.shape)).to(dev)])
         if cfg.residual_weight:
             diff = self.q.desc[rows][:, None, :] - self.db.desc[cand]
@@ -288,21 +293,6 @@ def _load_model(cfg: ModelConfig, state: dict[str, Any], new_heads: bool) -> Cro
     return model
 
 
-def _prepare(out: Path, resume: bool, overwrite: bool) -> bool:
-    """True when a finished stage is already in ``out``."""
-    if overwrite and not resume:
-        for name in STAGE_FILES:
-            (out / name).unlink(missing_ok=True)
-    if (out / "done.json").is_file() and (out / "best.pt").is_file() and not resume:
-        return True
-    if (out / "last.pt").is_file() and not resume:
-        raise EvprError(f"{out} holds an unfinished re-ranker stage: pass --resume or --overwrite")
-    if resume and not (out / "last.pt").is_file():
-        raise EvprError(f"--resume: {out / 'last.pt'} does not exist")
-    out.mkdir(parents=True, exist_ok=True)
-    return False
-
-
 def main(
     checkpoint: Path,
     dataset: Path,
@@ -332,7 +322,7 @@ def main(
     cfg = cfg or RerankConfig()
     out, checkpoint = Path(out), Path(checkpoint)
     dev = device if isinstance(device, torch.device) else select_device(device)
-    if _prepare(out, resume, overwrite):
+    if prepare_stage_dir(out, resume, overwrite, STAGE_FILES, what="re-ranker stage"):
         log.info("%s: finished re-ranker stage found, nothing to do", out)
         return out / "best.pt"
     ckpt = read_checkpoint(checkpoint)
