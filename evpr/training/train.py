@@ -205,11 +205,9 @@ def main(
     if (stage == "rerank") != (from_checkpoint is not None):
         raise EvprError("--from CKPT goes with --stage rerank, and --stage rerank needs it")
     r_over = _split_overrides(overrides)[2]
-    if stage == "rerank":
-        ck_preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
-        rerank_config(ck_preset, **r_over)  # bad options fail before anything is written
-    else:
-        rerank_config(preset, **r_over)
+    if stage == "rerank":  # the stage's defaults are those of the checkpoint's preset
+        preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
+    rcfg = rerank_config(preset, **r_over)  # bad options fail before anything is written
     best = RETRIEVAL_BEST if stage == "all" else "best.pt"
     # with both stages, --resume of a run whose retrieval stage finished resumes the re-ranker
     done = stage == "all" and (out / "done.json").is_file() and (out / best).is_file()
@@ -228,9 +226,7 @@ def main(
     try:
         store, dev = None, select_device(device)
         if stage == "rerank":
-            return _rerank_stage(
-                from_checkpoint, dataset, out, r_over, dev, seed, resume, overwrite
-            )
+            return _rerank_stage(from_checkpoint, dataset, out, rcfg, dev, seed, resume, overwrite)
         if not finished:
             _, store = _run(dict(args, dataset=dataset, out=out, best=best), overrides, t0)
         if stage == "retrieval":
@@ -243,7 +239,7 @@ def main(
             return out / "best.pt"
         resume_stage = (rdir / "last.pt").is_file()
         rbest = _rerank_stage(
-            out / RETRIEVAL_BEST, dataset, rdir, r_over, dev, seed, resume_stage, False, store
+            out / RETRIEVAL_BEST, dataset, rdir, rcfg, dev, seed, resume_stage, False, store
         )
         tmp = out / f"best.pt.tmp-{os.getpid()}"
         shutil.copyfile(rbest, tmp)
@@ -260,18 +256,16 @@ def _rerank_stage(
     checkpoint: Path,
     dataset: Path,
     out: Path,
-    r_over: dict[str, Any],
+    cfg: RerankConfig,
     dev: torch.device,
     seed: int,
     resume: bool,
     overwrite: bool,
     store: InputStore | None = None,
 ) -> Path:
-    """The re-ranker stage on ``checkpoint`` with its preset's defaults and ``r_over``."""
+    """The re-ranker stage on ``checkpoint`` (imported here: only runs that have it)."""
     from evpr.training.rerank.stage import main as stage_main
 
-    preset = read_checkpoint(checkpoint)["config"].get("name", "lite")
-    cfg = rerank_config(preset, **r_over)
     return stage_main(checkpoint, dataset, out, cfg, dev, resume, overwrite, seed, store)
 
 
