@@ -37,6 +37,26 @@ def rerank_order(logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float
     return np.argsort(-fused_scores(logits, sq_dist, distance_weight), axis=-1, kind="stable")
 
 
+def candidate_sq_distances(
+    query: np.ndarray, database: np.ndarray, candidates: np.ndarray
+) -> np.ndarray:
+    """float32 (Q, K) squared L2 distances of each query's candidates: ``query`` (Q, D),
+    ``database`` (M, D), ``candidates`` int (Q, K) rows of ``database``."""
+    diff = np.asarray(query, np.float32)[:, None, :] - np.asarray(database, np.float32)[candidates]
+    return np.einsum("qkd,qkd->qk", diff, diff).astype(np.float32)
+
+
+def reorder_top(
+    ranked: np.ndarray, logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float
+) -> np.ndarray:
+    """``ranked`` (Q, L) with its first K = ``logits.shape[1]`` re-ordered by
+    :func:`rerank_order` (``sq_dist``: (Q, >= K) in ranked order), the rest unchanged."""
+    k = logits.shape[1]
+    order = rerank_order(logits, np.asarray(sq_dist)[:, :k], distance_weight)
+    top = np.take_along_axis(np.asarray(ranked)[:, :k], order, axis=1)
+    return np.concatenate([top, np.asarray(ranked)[:, k:]], axis=1)
+
+
 def choose_fusion(
     r1: Callable[[int, float], float],
     depths: Sequence[int],

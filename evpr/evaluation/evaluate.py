@@ -133,7 +133,7 @@ class _Runner:
 def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict]:
     """The hybrid's depth K (classifier order) and the fused score's (depth, weight), each
     with the best mean Recall@1 over the val scenarios (:func:`evpr.scoring.choose_fusion`)."""
-    from evpr.scoring import DISTANCE_WEIGHTS, choose_fusion
+    from evpr.scoring import DISTANCE_WEIGHTS, choose_fusion, reorder_top
 
     db, qs = runner.embed(model, ckpt, val, "val")
     cands = [k for k in K_CANDIDATES if k <= len(val.db)] or [len(val.db)]
@@ -144,7 +144,7 @@ def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dic
     sq = {t: M.squared_distances(qs[t], db, r) for t, r in retrieved.items()}
 
     def r1(k: int, w: float) -> float:
-        ranked = {t: M.reorder(r, logits[t][:, :k], sq[t], w) for t, r in retrieved.items()}
+        ranked = {t: reorder_top(r, logits[t][:, :k], sq[t], w) for t, r in retrieved.items()}
         res = _score(val, ranked)["scenarios"]
         vals = [v["recall"]["1"] for v in res.values() if v["n_queries"]]
         return float(np.mean(vals)) if vals else -1.0

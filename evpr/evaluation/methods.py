@@ -30,6 +30,7 @@ import numpy as np
 from evpr.datasets.format import Dataset, Sample
 from evpr.errors import DatasetError, EmptyWindowError, ModelError
 from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.scoring import candidate_sq_distances, reorder_top
 
 log = logging.getLogger(__name__)
 
@@ -225,21 +226,7 @@ def squared_distances(
     queries: Embeddings, database: Embeddings, retrieved: np.ndarray
 ) -> np.ndarray:
     """float32 (Q, L) squared L2 retrieval-descriptor distances of the ``retrieved`` ranking."""
-    diff = queries.retr[:, None, :] - database.retr[retrieved]
-    return np.einsum("qkd,qkd->qk", diff, diff).astype(np.float32)
-
-
-def reorder(
-    retrieved: np.ndarray, logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float
-) -> np.ndarray:
-    """``retrieved`` (Q, L) with its first K = ``logits.shape[1]`` re-ordered by
-    :func:`evpr.scoring.rerank_order` (``distance_weight`` 0: by logit), the rest unchanged."""
-    from evpr.scoring import rerank_order
-
-    k = logits.shape[1]
-    order = rerank_order(logits, sq_dist[:, :k], distance_weight)
-    top = np.take_along_axis(retrieved[:, :k], order, axis=1)
-    return np.concatenate([top, retrieved[:, k:]], axis=1)
+    return candidate_sq_distances(queries.retr, database.retr, retrieved)
 
 
 def hybrid_ranking(
@@ -267,6 +254,6 @@ def hybrid_ranking(
     if k <= 1 or retrieved.shape[0] == 0:
         return retrieved.copy()
     scores = rerank_scores(model, queries.cls, database.cls[retrieved[:, :k]], device)
-    return reorder(
+    return reorder_top(
         retrieved, scores, squared_distances(queries, database, retrieved[:, :k]), distance_weight
     )

@@ -41,15 +41,22 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Opti
     return torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
 
-def scheduled_lr(cfg: TrainConfig, step: int, progress: float) -> float:
+def warmup_cosine(
+    lr: float, warmup_steps: int, final_lr: float, step: int, progress: float, cosine: bool = True
+) -> float:
     """Learning rate at ``step`` with ``progress`` in [0, 1] of the run done: linear warm-up
-    over ``cfg.warmup_steps``, then cosine decay to ``cfg.lr * cfg.final_lr`` (or constant)."""
-    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
-    if cfg.schedule == "constant":
-        return cfg.lr * warm
+    over ``warmup_steps``, then cosine decay from ``lr`` to ``lr * final_lr`` (or constant)."""
+    warm = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
+    if not cosine:
+        return lr * warm
     p = min(1.0, max(0.0, progress))
-    lo = cfg.final_lr
-    return cfg.lr * warm * (lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * p)))
+    return lr * warm * (final_lr + (1.0 - final_lr) * 0.5 * (1.0 + math.cos(math.pi * p)))
+
+
+def scheduled_lr(cfg: TrainConfig, step: int, progress: float) -> float:
+    """:func:`warmup_cosine` with ``cfg``'s rate, warm-up, final rate and schedule."""
+    cosine = cfg.schedule != "constant"
+    return warmup_cosine(cfg.lr, cfg.warmup_steps, cfg.final_lr, step, progress, cosine)
 
 
 class Trainer:

@@ -228,7 +228,7 @@ def main(
         if stage == "rerank":
             return _rerank_stage(from_checkpoint, dataset, out, rcfg, dev, seed, resume, overwrite)
         if not finished:
-            _, store = _run(dict(args, dataset=dataset, out=out, best=best), overrides, t0)
+            _, store = _run(dict(args, dataset=dataset, out=out, best=best, dev=dev), overrides, t0)
         if stage == "retrieval":
             return out / "best.pt"
         rdir = out / RERANK_DIR
@@ -270,10 +270,12 @@ def _rerank_stage(
 
 
 def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path, InputStore]:
-    """The retrieval stage, the body of :func:`main` (``a``: its arguments, and ``best``: the
-    name of its best checkpoint); returns that checkpoint and the inputs it loaded."""
+    """The retrieval stage, the body of :func:`main` (``a``: its arguments, ``best``: the name
+    of its best checkpoint, ``dev``: the resolved device); returns that checkpoint and the
+    inputs it loaded."""
     out: Path = a["out"]
     best_path = out / a.pop("best")
+    dev: torch.device = a.pop("dev")
     preset, epochs, seed = a["preset"], a["epochs"], a["seed"]
     max_steps, max_minutes = a["max_steps"], a["max_minutes"]
     args = {k: v for k, v in a.items() if k not in ("dataset", "out")}
@@ -302,7 +304,6 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
         )
     if epochs is not None:
         tcfg.epochs = int(epochs)
-    dev = select_device(a["device"])
     amp = amp_enabled(dev, tcfg.amp)
     _seed(seed)
     ds = Dataset.open(a["dataset"])

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from evpr.datasets.geo import pairwise_m
-from evpr.scoring import choose_fusion, rerank_order
+from evpr.scoring import candidate_sq_distances, choose_fusion, reorder_top, rerank_order
 from evpr.training.data import latlon
 from evpr.training.recall import DEFAULT_NS, rank_by_distance, recall_at_n
 from evpr.training.rerank.features import FeatureCache
@@ -45,9 +45,8 @@ class ValSet:
         for t in dict.fromkeys(trav.tolist()):
             r = np.flatnonzero(trav == t)
             rk = rank_by_distance(queries.desc[r], db.desc, L)
-            diff = queries.desc[r][:, None, :] - db.desc[rk]
             rows[t], ranked[t] = r, rk
-            sq[t] = np.einsum("qkd,qkd->qk", diff, diff).astype(np.float32)
+            sq[t] = candidate_sq_distances(queries.desc[r], db.desc, rk)
             gt[t] = pairwise_m(latlon([queries.samples[i] for i in r]), db_ll) <= radius_m
         return cls(db, queries, rows, ranked, sq, gt, radius_m)
 
@@ -132,9 +131,8 @@ def validate_rerank(
     k, w = choice["depth"], choice["distance_weight"]
     for t, rows in val.rows.items():
         q_ll = latlon([val.queries.samples[i] for i in rows])
-        o = rerank_order(logits[t][:, :k], val.sq_dist[t][:, :k], w)
         rk = val.ranked[t]
-        hy = np.concatenate([np.take_along_axis(rk[:, :k], o, axis=1), rk[:, k:]], axis=1)
+        hy = reorder_top(rk, logits[t][:, :k], val.sq_dist[t], w)
         for name, ranking in (("retrieval", rk), ("hybrid", hy)):
             r = recall_at_n(ranking, q_ll, db_ll, DEFAULT_NS, val.radius_m)
             r["recall"] = {str(n): v for n, v in r["recall"].items()}

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
+from evpr.scoring import candidate_sq_distances
 from evpr.training.recall import rank_by_distance
 
 
@@ -86,8 +87,7 @@ def mine_shortlists(
     dm = np.take_along_axis(dist_m, ranked, axis=1)
     label = dm <= radius_m
     weight = (dm <= pr) | ~label
-    diff = q[:, None, :] - d[ranked]
-    sq = np.einsum("qkd,qkd->qk", diff, diff).astype(np.float32)
+    sq = candidate_sq_distances(q, d, ranked)
     return Shortlists(ranked.astype(np.int64), label, weight, sq, forced, dist_m)
 
 

@@ -40,8 +40,9 @@ from evpr.events.frame import FrameConfig
 from evpr.model.checkpoint import read_checkpoint, save_checkpoint
 from evpr.model.config import ModelConfig
 from evpr.model.network import CrossModalNet, calibrate_batchnorm
-from evpr.scoring import DISTANCE_WEIGHTS
+from evpr.scoring import DISTANCE_WEIGHTS, candidate_sq_distances
 from evpr.training.data import InputStore, latlon
+from evpr.training.loop import warmup_cosine
 from evpr.training.rerank.config import RerankConfig
 from evpr.training.rerank.evaluate import ValSet, validate_rerank
 from evpr.training.rerank.features import FeatureCache, build_feature_cache
@@ -150,12 +151,6 @@ class RerankStage:
             c.close()
 
     # --- one step ---------------------------------------------------------------------------
-    def _lr(self, progress: float) -> float:
-        c = self.cfg
-        warm = min(1.0, (self.step + 1) / c.warmup_steps) if c.warmup_steps > 0 else 1.0
-        p = min(1.0, max(0.0, progress))
-        return c.lr * warm * (c.final_lr + (1 - c.final_lr) * 0.5 * (1 + math.cos(math.pi * p)))
-
     def train_step(self, rows: np.ndarray, progress: float) -> float:
         """One BCE step over the shortlists (and random negatives) of queries ``rows``."""
         cfg, sh, dev = self.cfg, self.short, self.device
@@ -177,9 +172,8 @@ class RerankStage:
         q, d = self.q_head(fq), self.d_head(fd)
         logits = self.model.reranker(q, d[torch.from_numpy(inv.reshape(cand.shape)).to(dev)])
         if cfg.residual_weight:
-            diff = self.q.desc[rows][:, None, :] - self.db.desc[cand]
-            sq = torch.from_numpy(np.einsum("qkd,qkd->qk", diff, diff)).to(dev)
-            logits = logits - F.softplus(self.rho) * sq
+            sq = candidate_sq_distances(self.q.desc[rows], self.db.desc, cand)
+            logits = logits - F.softplus(self.rho) * torch.from_numpy(sq).to(dev)
         y = torch.from_numpy(label).to(dev)
         use = torch.from_numpy(weight).to(dev)
         bce = F.binary_cross_entropy_with_logits(logits.float(), y.float(), reduction="none")
@@ -192,7 +186,7 @@ class RerankStage:
             lg = logits.float()[has].masked_fill(~use[has], float("-inf"))
             top = lg.masked_fill(~pos[has], float("-inf")).logsumexp(dim=1)
             loss = loss + cfg.listwise_weight * (lg.logsumexp(dim=1) - top).mean()
-        lr = self._lr(progress)
+        lr = warmup_cosine(cfg.lr, cfg.warmup_steps, cfg.final_lr, self.step, progress)
         for g in self.opt.param_groups:
             g["lr"] = lr
         self.opt.zero_grad(set_to_none=True)
