@@ -42,12 +42,20 @@ def _stage(name: str, done: Path, overwrite: bool) -> bool:
 
 
 def replay(
-    dataset: Path, url: str, *, top_k: int = 10, window_us: int = 25_000, rerank: bool = True
+    dataset: Path,
+    url: str,
+    *,
+    top_k: int = 10,
+    window_us: int = 25_000,
+    rerank: bool = True,
+    sequence: int | None = None,
 ) -> dict:
     """Send every test-split event query of every traverse; Recall@N and latency per traverse.
 
     ``rerank``: the service re-ranks its retrieval candidates with the classifier (the hybrid
     method, at the service's default depth) or returns the retrieval order.
+    ``sequence``: each traverse is one session, its queries sent in time order, and the recall
+    is that of the sequence estimate over up to ``sequence`` queries (``docs/sequences.md``).
     """
     from evpr.client import Localizer, LocalizerError
 
@@ -60,18 +68,23 @@ def replay(
             archive = ds.events(trav)
             hits = np.zeros(len(RECALL_N))
             latency, server_ms, errors = [], [], 0
-            for s in samples:
+            session = f"demo-{trav}-{time.time_ns()}" if sequence else None
+            seq = {"session": session, "sequence": sequence} if sequence else {}
+            for s in sorted(samples, key=lambda s: s.t_us):
                 window = archive.event_window(s.t_us, window_us)
                 t0 = time.perf_counter()
                 try:
-                    res = client.localize(window, top_k=top_k, t_end_us=s.t_us, rerank=rerank)
+                    res = client.localize(
+                        window, top_k=top_k, t_end_us=s.t_us, rerank=rerank, **seq
+                    )
                 except LocalizerError as exc:
                     errors += 1
                     log.warning("%s sample %d: %s", trav, s.index, exc)
                     continue
                 latency.append((time.perf_counter() - t0) * 1e3)
                 server_ms.append(res.timings_ms.get("total", float("nan")))
-                d = np.array([distance_m(s.lat, s.lon, m.lat, m.lon) for m in res.matches])
+                ranked = res.sequence.matches if sequence else res.matches
+                d = np.array([distance_m(s.lat, s.lon, m.lat, m.lon) for m in ranked])
                 for i, n in enumerate(RECALL_N):
                     hits[i] += bool((d[:n] <= RADIUS_M).any())
             report["traverses"][trav] = {
@@ -87,6 +100,8 @@ def replay(
                 "answered": len(latency),
             }
             all_latency += latency
+    if sequence:
+        report["length"] = int(sequence)
     report["latency_ms_p50"] = float(np.percentile(all_latency, 50)) if all_latency else None
     report["latency_ms_p95"] = float(np.percentile(all_latency, 95)) if all_latency else None
     return report

@@ -46,7 +46,9 @@ CREATE TABLE images (
     lat REAL NOT NULL,         -- WGS84 degrees
     lon REAL NOT NULL,
     timestamp NUMERIC,         -- dataset: t_us (microseconds); CSV: as given
-    path TEXT                  -- source image
+    path TEXT,                 -- source image
+    route TEXT,                -- route (sequence) the image belongs to: dataset traverse, CSV route
+    position REAL              -- its position along that route (frame order); SeqSLAM uses both
 );
 """
 
@@ -130,7 +132,8 @@ def train_index(index: Any, sample: np.ndarray, factory: str) -> None:
 
 def _row(row: int, r: ImageRecord) -> tuple:
     ts = r.timestamp
-    return (row, r.id, r.lat, r.lon, ts, None if r.path is None else str(r.path))
+    path = None if r.path is None else str(r.path)
+    return (row, r.id, r.lat, r.lon, ts, path, r.route, r.position)
 
 
 def assemble(
@@ -185,7 +188,7 @@ def assemble(
             feats[row : row + n] = np.asarray(cls, dtype=np.float16)
             try:
                 con.executemany(
-                    "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?)",
+                    "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     [_row(row + j, r) for j, r in enumerate(records)],
                 )
             except sqlite3.IntegrityError as exc:

@@ -45,6 +45,10 @@ class ImageRecord:
         lat, lon: WGS84 degrees.
         timestamp: dataset: ``t_us`` (int, microseconds); CSV: the column's value (int, float
             or text), or None.
+        route: the route (sequence) the image was recorded on: a dataset's traverse, a CSV's
+            ``route`` column; None: no route order (sequence matching then uses GPS only).
+        position: the image's position along its route (dataset: frame row; CSV: the
+            ``position`` column, else the row order of the route's images in the file).
     """
 
     id: str
@@ -52,6 +56,8 @@ class ImageRecord:
     lat: float
     lon: float
     timestamp: int | float | str | None = None
+    route: str | None = None
+    position: float | None = None
 
 
 def dataset_records(
@@ -73,6 +79,8 @@ def dataset_records(
             lat=float(s.lat),
             lon=float(s.lon),
             timestamp=int(s.t_us),
+            route=s.traverse,
+            position=float(s.index),
         )
         for s in samples
     ]
@@ -91,7 +99,9 @@ def _timestamp(text: str | None) -> int | float | str | None:
 
 
 def csv_records(path: Path) -> list[ImageRecord]:
-    """Parse a database CSV: columns ``path, lat, lon`` and optional ``id, timestamp``.
+    """Parse a database CSV: columns ``path, lat, lon`` and optional ``id, timestamp, route,
+    position`` (the route order SeqSLAM matching uses; ``position`` defaults to the order of the
+    route's rows in the file).
 
     Relative image paths are relative to the CSV's directory. Raises :class:`SourceError` naming
     the file, line and value of the first problem.
@@ -104,6 +114,7 @@ def csv_records(path: Path) -> list[ImageRecord]:
         raise SourceError(f"{path}: cannot open the images CSV ({exc.strerror})") from None
     records: list[ImageRecord] = []
     seen: dict[str, int] = {}
+    route_rows: dict[str, int] = {}  # rows seen per route: the default position
     with f:
         reader = csv.reader(f)
         try:
@@ -124,7 +135,7 @@ def csv_records(path: Path) -> list[ImageRecord]:
                     continue
                 if len(row) < len(header):
                     row = row + [""] * (len(header) - len(row))
-                records.append(_parse_row(path, line, row, col, base, seen))
+                records.append(_parse_row(path, line, row, col, base, seen, route_rows))
         except (csv.Error, UnicodeDecodeError) as exc:
             raise SourceError(f"{path}: line {reader.line_num}: not valid CSV ({exc})") from None
     if not records:
@@ -133,7 +144,13 @@ def csv_records(path: Path) -> list[ImageRecord]:
 
 
 def _parse_row(
-    path: Path, line: int, row: list[str], col: dict[str, int], base: Path, seen: dict[str, int]
+    path: Path,
+    line: int,
+    row: list[str],
+    col: dict[str, int],
+    base: Path,
+    seen: dict[str, int],
+    route_rows: dict[str, int],
 ) -> ImageRecord:
     where = f"{path}: line {line}"
     img = row[col["path"]].strip()
@@ -155,15 +172,35 @@ def _parse_row(
         raise SourceError(f"{where}: id {rid!r} already used on line {seen[rid]}")
     seen[rid] = line
     ts = _timestamp(row[col["timestamp"]]) if "timestamp" in col else None
+    route = (row[col["route"]].strip() or None) if "route" in col else None
+    position = None
+    text = row[col["position"]].strip() if "position" in col else ""
+    if text:
+        try:
+            position = float(text)
+        except ValueError:
+            raise SourceError(f"{where}: position {text!r} is not a number") from None
+        if not math.isfinite(position):
+            raise SourceError(f"{where}: position {text!r} is not finite")
+        if route is None:
+            raise SourceError(f"{where}: a position needs a route")
+    elif route is not None:
+        position = float(route_rows.get(route, 0))
+    if route is not None:
+        route_rows[route] = route_rows.get(route, 0) + 1
     p = Path(img).expanduser()
-    return ImageRecord(rid, p if p.is_absolute() else base / p, coords[0], coords[1], ts)
+    path_ = p if p.is_absolute() else base / p
+    return ImageRecord(rid, path_, coords[0], coords[1], ts, route, position)
 
 
 def fingerprint(records: list[ImageRecord]) -> str:
     """sha256 over the records (ids, paths, positions, timestamps): the database's identity."""
     h = hashlib.sha256()
     for r in records:
-        h.update(json.dumps([r.id, str(r.path), r.lat, r.lon, r.timestamp]).encode())
+        fields = [r.id, str(r.path), r.lat, r.lon, r.timestamp]
+        if r.route is not None:  # indices without route order keep their fingerprint
+            fields += [r.route, r.position]
+        h.update(json.dumps(fields).encode())
         h.update(b"\n")
     return h.hexdigest()
 

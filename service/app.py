@@ -18,13 +18,18 @@ from starlette.exceptions import HTTPException
 
 from evpr import __version__
 from evpr.errors import EmptyWindowError, EvprError
+from evpr.sequence import SequenceParams
 from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
 from service.metrics import Metrics, MetricsMiddleware
-from service.pipeline import localize
+from service.pipeline import localize_with_shortlist
 from service.resources import ResourceHolder, Resources, load_resources
 from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeOut
+from service.sessions import SessionStore
+from service.sessions_api import SessionCollector
+from service.sessions_api import router as sessions_router
 from service.settings import Settings
+from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +59,7 @@ _BODY_DOC = {
     "application/json": {"schema": _inline_defs(LocalizeJsonIn.model_json_schema())},
     **{ct: {"schema": {"type": "string", "format": "binary"}} for ct in CONTENT_TYPES[1:]},
 }
-_ERRORS = {s: {"model": ErrorOut} for s in (401, 408, 413, 415, 422, 503)}
+_ERRORS = {s: {"model": ErrorOut} for s in (401, 408, 409, 413, 415, 422, 503)}
 
 
 class ReloadIn(BaseModel):
@@ -99,7 +104,9 @@ def _query_options(request: Request) -> tuple[dict, int | None, int | None]:
             f"unknown query parameter(s): {', '.join(sorted(unknown))} (known: "
             f"{', '.join(sorted(_OPTION_FIELDS | {'width', 'height'}))})",
         )
-    opts = {k: v for k, v in q.items() if k in _OPTION_FIELDS}
+    opts: dict = {k: v for k, v in q.items() if k in _OPTION_FIELDS}
+    if "windows_ms" in opts:  # a comma-separated list in the query string
+        opts["windows_ms"] = [v.strip() for v in opts["windows_ms"].split(",")]
     try:
         LocalizeOptions.model_validate(opts)
     except ValidationError as exc:
@@ -161,6 +168,14 @@ def _options(
         v = getattr(opts, name)
         if v is not None and v > s.max_top_k:
             raise _error(422, f"invalid option {name!r}: {v} exceeds the limit of {s.max_top_k}")
+    if opts.session is None and (opts.sequence is not None or opts.sequence_method):
+        raise _error(422, "sequence and sequence_method need a session")
+    if opts.sequence is not None and opts.sequence > s.session_history:
+        raise _error(
+            422,
+            f"invalid option 'sequence': {opts.sequence} exceeds the session history of "
+            f"{s.session_history} (EVPR_SESSION_HISTORY)",
+        )
     if opts.rerank is None:
         opts = opts.model_copy(update={"rerank": default_rerank(s, res)})
     return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
@@ -191,6 +206,9 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     holder = ResourceHolder()
     metrics = Metrics()
     admission = Admission(settings.max_queue)
+    sequence_params = SequenceParams.from_dict(settings.sequence_params)  # EvprError if bad
+    sessions = SessionStore(settings.max_sessions, settings.session_history, settings.session_ttl_s)
+    metrics.registry.register(SessionCollector(sessions))
     if resources is not None:
         holder.set(resources)
         metrics.loaded(resources)
@@ -224,8 +242,10 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     app.state.holder = holder
     app.state.metrics = metrics
     app.state.admission = admission
+    app.state.sessions = sessions
     app.state.limiter = None
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.include_router(sessions_router)
 
     def limiter() -> anyio.CapacityLimiter:
         if app.state.limiter is None:  # the app runs without its lifespan (ASGITransport)
@@ -289,6 +309,9 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "max_queue": s.max_queue,
                 "workers": s.workers,
                 "max_top_k": s.max_top_k,
+                "max_sessions": s.max_sessions,
+                "session_history": s.session_history,
+                "session_ttl_s": s.session_ttl_s,
             },
             "defaults": {
                 "top_k": s.default_top_k,
@@ -296,6 +319,11 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "rerank_from": rerank_from,
                 "rerank_depth": default_rerank_depth(s, res),
                 "rerank_distance_weight": rerank_distance_weight(s, res),
+                "sequence_length": s.sequence_length,
+                "sequence_depth": s.sequence_depth,
+                "sequence_method": s.sequence_method,
+                "sequence_resolved": resolve_method(s.sequence_method, res) if res else None,
+                "sequence_params": sequence_params.to_dict(),
             },
             "auth": bool(s.api_key),
         }
@@ -334,14 +362,32 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 decode_ms = (time.perf_counter() - t_dec) * 1e3
                 body_set = {k: v for k, v in body_opts.items() if v is not None}  # null: unset
                 opts, top_k, depth = _options({**q_opts, **body_set}, s, res)
-                out = localize(
+                method = None
+                if opts.session is not None:
+                    method = resolve_method(opts.sequence_method or s.sequence_method, res)
+                out, short_dist, short_ids = localize_with_shortlist(
                     res,
                     stream,
                     opts,
                     top_k=top_k,
                     rerank_depth=depth,
                     distance_weight=rerank_distance_weight(s, res),
+                    shortlist=s.sequence_depth if method else 0,
                 )
+                if method is not None:
+                    t_seq = time.perf_counter()
+                    obs = observation(res, out["window"]["t_end_us"], short_dist, short_ids)
+                    out["sequence"] = sequence_step(
+                        res,
+                        sessions,
+                        opts.session,
+                        obs,
+                        length=opts.sequence or s.sequence_length,
+                        method=method,
+                        params=sequence_params,
+                        top_k=top_k,
+                    )
+                    out["timings_ms"]["sequence"] = (time.perf_counter() - t_seq) * 1e3
                 out["timings_ms"] = {
                     "queue": (t_dec - t_read) * 1e3,
                     "decode": decode_ms,
@@ -355,6 +401,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 raise _error(exc.status, exc.detail) from None
             except EmptyWindowError as exc:
                 raise _error(422, f"no usable events in the window: {exc}") from None
+            except SessionOrderError as exc:
+                raise _error(409, str(exc)) from None
             except EvprError as exc:
                 raise _error(422, str(exc)) from None
             out["timings_ms"]["total"] = (time.perf_counter() - t0) * 1e3

@@ -86,27 +86,76 @@ def localize(
     Raises:
         evpr.errors.EmptyWindowError: the chosen window holds no usable events.
     """
+    return localize_with_shortlist(
+        res, stream, opts, top_k=top_k, rerank_depth=rerank_depth, distance_weight=distance_weight
+    )[0]
+
+
+def _frames(
+    res: Resources, stream: EventStream, opts: LocalizeOptions
+) -> tuple[np.ndarray, int, list[int], int]:
+    """Event frames of the request's windows, all ending at the same time.
+
+    Returns:
+        ``(frames uint8 (W, H, W_px), t_end_us, lengths_us, events)``: one frame per window
+        length (``windows_ms``, else ``window_ms``, else the model's 25 ms), and the events in
+        the longest window (after sensor mapping).
+    """
+    if opts.windows_ms:
+        lengths = [max(1, int(round(w * 1000))) for w in opts.windows_ms]
+    elif opts.window_ms is not None:
+        lengths = [max(1, int(round(opts.window_ms * 1000)))]
+    else:
+        lengths = [int(res.frame_config.window_us)]
+    t_end = int(opts.t_end_us) if opts.t_end_us is not None else int(stream.t_last_us)
+    longest = max(lengths)
+    events = stream.window(t_end - longest, t_end).events
+    fw, fh = res.frame_grid
+    if (stream.width, stream.height) != (fw, fh):
+        events = map_to_grid(events, stream.width, stream.height, fw, fh)
+    frames = []
+    for length in lengths:
+        ev = events if length == longest else events[events["t"] > t_end - length]
+        cfg = replace(res.frame_config, window_us=length)
+        frames.append(event_frame(ev, fw, fh, config=cfg, t_end_us=t_end))
+    return np.stack(frames), t_end, lengths, int(len(events))
+
+
+def localize_with_shortlist(
+    res: Resources,
+    stream: EventStream,
+    opts: LocalizeOptions,
+    *,
+    top_k: int,
+    rerank_depth: int,
+    distance_weight: float = 0.0,
+    shortlist: int = 0,
+) -> tuple[dict, np.ndarray, np.ndarray]:
+    """:func:`localize`, also returning the retrieval shortlist for sequence matching.
+
+    Several window lengths (``opts.windows_ms``) are a temporal-window ensemble: the descriptor
+    distance of a database image is the mean of its squared distances to the windows'
+    descriptors (searched exactly as one query, the windows' mean descriptor, plus the
+    descriptors' variance), and the re-rank logit is the mean of the windows' logits.
+
+    Args:
+        shortlist: also retrieve at least this many candidates (0: only what ranking needs).
+
+    Returns:
+        ``(response dict, distances float32 (S,), ids int64 (S,))``: the retrieval shortlist
+        in retrieval order, before re-ranking (S = the candidates retrieved).
+    """
     if opts.rerank is None:  # service.app._options resolves it (request, settings, model.json)
         raise ValueError("localize: opts.rerank must be resolved to true or false")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-
-    if opts.window_ms is not None:
-        window_us = max(1, int(round(opts.window_ms * 1000)))
-    else:
-        window_us = int(res.frame_config.window_us)
-    t_end = int(opts.t_end_us) if opts.t_end_us is not None else int(stream.t_last_us)
-    win = stream.window(t_end - window_us, t_end)
-    events = win.events
-    fw, fh = res.frame_grid
-    if (stream.width, stream.height) != (fw, fh):
-        events = map_to_grid(events, stream.width, stream.height, fw, fh)
-    cfg = replace(res.frame_config, window_us=window_us)
-    frame = event_frame(events, fw, fh, config=cfg, t_end_us=t_end)
+    frames, t_end, lengths, n_events = _frames(res, stream, opts)
     t1 = time.perf_counter()
     timings["frame"] = (t1 - t0) * 1e3
 
-    retr, cls = res.models.embed_event_frames(frame[None])
+    retr, cls = res.models.embed_event_frames(frames)
+    query = retr.mean(axis=0, keepdims=True) if len(frames) > 1 else retr
+    spread = float(((retr - query) ** 2).sum(axis=1).mean()) if len(frames) > 1 else 0.0
     t2 = time.perf_counter()
     timings["embed"] = (t2 - t1) * 1e3
 
@@ -114,19 +163,25 @@ def localize(
     if n == 0:
         raise IndexError_(f"the index {res.index_dir} is empty")
     depth = min(max(top_k, rerank_depth) if opts.rerank else top_k, n)
-    dist, ids = res.index.search(retr, depth)
-    dist, ids = dist[0], ids[0]
+    depth = min(max(depth, shortlist), n)
+    dist, ids = res.index.search(np.ascontiguousarray(query, dtype=np.float32), depth)
+    dist, ids = dist[0] + np.float32(spread), ids[0]
     keep = ids >= 0
     dist, ids = dist[keep], ids[keep]
     if len(ids) == 0:
         raise IndexError_(f"the index {res.index_dir} returned no candidates")
+    short_dist, short_ids = dist, ids
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3
 
     scores = None
     if opts.rerank and len(ids):
+        k = min(len(ids), max(top_k, rerank_depth))
+        dist, ids = dist[:k], ids[:k]
         cand = res.index.cls_features(ids)
-        logits = np.asarray(res.models.rerank(cls[0], cand), dtype=np.float64)
+        logits = np.mean(
+            [np.asarray(res.models.rerank(c, cand), dtype=np.float64) for c in cls], axis=0
+        )
         scores = _sigmoid(logits)
         order = rerank_order(logits, dist, distance_weight)
         dist, ids, scores = dist[order], ids[order], scores[order]
@@ -160,20 +215,23 @@ def localize(
     location = estimate_location(lat, lon, weights, evidence)
     timings["pipeline"] = (time.perf_counter() - t0) * 1e3
 
+    window = {
+        "t_start_us": t_end - max(lengths),
+        "t_end_us": t_end,
+        "events": n_events,
+        "events_received": int(len(stream)),
+    }
+    if len(lengths) > 1:
+        window["lengths_ms"] = [v / 1e3 for v in lengths]
     out = {
         "matches": matches,
         "location": location,
-        "window": {
-            "t_start_us": t_end - window_us,
-            "t_end_us": t_end,
-            "events": int(len(events)),
-            "events_received": int(len(stream)),
-        },
+        "window": window,
         "timings_ms": timings,
         "model": res.model_info(),
         "index": res.index_info(),
     }
-    if opts.return_frame:
-        ok, png = cv2.imencode(".png", frame)
+    if opts.return_frame:  # the frame of the first window length
+        ok, png = cv2.imencode(".png", frames[0])
         out["frame_png_base64"] = base64.b64encode(png.tobytes()).decode("ascii") if ok else None
-    return out
+    return out, short_dist, short_ids

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
+
+#: Most window lengths in one temporal-window ensemble.
+MAX_WINDOWS = 8
 
 
 class SensorIn(BaseModel):
@@ -38,6 +43,31 @@ class LocalizeOptions(BaseModel):
         None, ge=0.001, le=10_000, description="window length in ms; default the model's (25)"
     )
     return_frame: bool = Field(False, description="include the event frame as a base64 PNG")
+    windows_ms: list[float] | None = Field(
+        None,
+        min_length=1,
+        max_length=MAX_WINDOWS,
+        description="temporal-window ensemble: several window lengths in ms ending at the same "
+        "time (e.g. [10, 25, 50]; query string: 10,25,50), their descriptor distances fused; "
+        "overrides window_ms",
+    )
+    session: str | None = Field(
+        None,
+        pattern=r"^[A-Za-z0-9._-]{1,64}$",
+        description="sequence matching: the robot's session id (1-64 of A-Z a-z 0-9 . _ -); an "
+        "unknown or expired one starts afresh. The answer gains a `sequence` block",
+    )
+    sequence: int | None = Field(
+        None,
+        ge=1,
+        description="queries of the session the sequence estimate rests on at most (this one "
+        "included); default EVPR_SEQUENCE_LENGTH, at most EVPR_SESSION_HISTORY",
+    )
+    sequence_method: Literal["auto", "hmm", "seqslam"] | None = Field(
+        None,
+        description="hmm (GPS only, any index), seqslam (the index's route order), auto: "
+        "seqslam where the index has a route order, else hmm",
+    )
 
 
 class LocalizeJsonIn(LocalizeOptions):
@@ -72,6 +102,30 @@ class Window(BaseModel):
     events_received: int
 
 
+class SequenceMatch(BaseModel):
+    rank: int
+    id: str
+    lat: float
+    lon: float
+    probability: float = Field(..., ge=0, le=1, description="belief of the sequence in it")
+
+
+class SequenceLocation(BaseModel):
+    lat: float
+    lon: float
+    confidence: float = Field(..., ge=0, le=1, description="belief within 35 m of the estimate")
+
+
+class SequenceOut(BaseModel):
+    session: str
+    new: bool = Field(..., description="this request started the session (unknown or expired)")
+    method: Literal["hmm", "seqslam"]
+    length: int = Field(..., description="queries the estimate rests on (this one included)")
+    queries: int = Field(..., description="queries the session has received")
+    location: SequenceLocation
+    matches: list[SequenceMatch] = Field(..., description="this query's candidates by belief")
+
+
 class LocalizeOut(BaseModel):
     matches: list[Match]
     location: Location
@@ -80,6 +134,7 @@ class LocalizeOut(BaseModel):
     model: dict
     index: dict
     frame_png_base64: str | None = None
+    sequence: SequenceOut | None = Field(None, description="present when a session was named")
 
 
 class ErrorOut(BaseModel):

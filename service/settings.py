@@ -6,6 +6,7 @@ Example: ``EVPR_INDEX_DIR=demo/index EVPR_MODELS_DIR=demo/models EVPR_API_KEY=s3
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -55,3 +56,24 @@ class Settings(BaseSettings):
         "model.json's rerank_distance_weight (chosen on val), else 0 (the classifier order)",
     )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")
+
+    max_sessions: int = Field(
+        1000, ge=1, description="sessions kept at once; the least recently used is evicted"
+    )
+    session_history: int = Field(
+        50, ge=1, le=1000, description="shortlists kept per session (the longest sequence)"
+    )
+    session_ttl_s: float = Field(600.0, gt=0, description="a session idle this long expires")
+    sequence_length: int = Field(
+        10, ge=1, description="queries a sequence estimate rests on when a request does not say"
+    )
+    sequence_depth: int = Field(
+        30, ge=1, le=1000, description="candidates per query kept for sequence matching"
+    )
+    sequence_method: Literal["auto", "hmm", "seqslam"] = Field(
+        "auto", description="when a request does not say (auto: seqslam with a route order)"
+    )
+    sequence_params: dict[str, float | int] = Field(
+        default_factory=dict,
+        description='evpr.sequence.SequenceParams fields as JSON, e.g. {"max_speed_mps": 15}',
+    )

@@ -13,6 +13,21 @@ from evpr.client.localizer import (
     LocalizeResult,
     Location,
     Match,
+    SequenceEstimate,
+    SequenceMatch,
 )
+from evpr.client.track import TrackPoint, write_csv, write_geojson
 
-__all__ = ["AsyncLocalizer", "LocalizeResult", "Localizer", "LocalizerError", "Location", "Match"]
+__all__ = [
+    "AsyncLocalizer",
+    "LocalizeResult",
+    "Localizer",
+    "LocalizerError",
+    "Location",
+    "Match",
+    "SequenceEstimate",
+    "SequenceMatch",
+    "TrackPoint",
+    "write_csv",
+    "write_geojson",
+]

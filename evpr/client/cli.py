@@ -15,12 +15,26 @@ def _sensor(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(f"--sensor must be WIDTHxHEIGHT, got {text!r}") from None
 
 
+def _windows(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--windows-ms must be comma-separated numbers, got {text!r}"
+        ) from None
+    if not vals or any(not v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"--windows-ms needs positive lengths, got {text!r}")
+    return vals
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "localize",
         help="localise a recording's event window with a running service",
         description="Reads FILE (any format `evpr events info` knows), takes the window ending "
-        "at --at (default: the last event), sends it to POST /localize, prints the ranked matches.",
+        "at --at (default: the last event), sends it to POST /localize, prints the ranked matches. "
+        "With --every-ms (or --sequence), streams the whole recording in one session instead and "
+        "writes the track as CSV and GeoJSON (docs/sequences.md).",
     )
     p.add_argument("file", type=Path)
     p.add_argument("--url", default="http://127.0.0.1:8000")
@@ -34,6 +48,30 @@ def register(subparsers) -> None:
         default=None,
         help="re-rank with the classifier (--no-rerank: retrieval order; default: the service's)",
     )
+    p.add_argument(
+        "--windows-ms",
+        type=_windows,
+        help="temporal-window ensemble: comma-separated window lengths, e.g. 10,25,50",
+    )
+    p.add_argument(
+        "--every-ms", type=float, help="track: send the window ending every EVERY_MS of FILE"
+    )
+    p.add_argument(
+        "--sequence",
+        type=int,
+        help="track: queries each sequence estimate rests on (default 10 with --every-ms)",
+    )
+    p.add_argument(
+        "--sequence-method",
+        choices=("auto", "hmm", "seqslam"),
+        help="track: sequence matching (default: the service's)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="track: write OUT.csv and OUT.geojson (default: FILE's name + .track, here)",
+    )
+    p.add_argument("--session", help="track: session id (default: a fresh random one)")
     p.add_argument("--api-key", help="Bearer key (default: env EVPR_API_KEY)")
     p.add_argument("--json", action="store_true", help="print the whole response as JSON")
     p.set_defaults(func=_run)
@@ -54,8 +92,11 @@ def _run(args: argparse.Namespace) -> int:
     stream, _fmt = read_events(args.file, sensor=args.sensor)
     if len(stream) == 0:
         raise EvprError(f"{args.file}: no events")
+    if args.every_ms is not None or args.sequence is not None:
+        return _track(args, stream)
     t_end = args.t_end_us if args.t_end_us is not None else stream.t_last_us
-    window = stream.window(t_end - int(args.window_ms * 1000), t_end)
+    longest = max(args.windows_ms) if args.windows_ms else args.window_ms
+    window = stream.window(t_end - int(longest * 1000), t_end)
     if len(window) == 0:
         raise EvprError(f"{args.file}: no events in the {args.window_ms} ms before t={t_end} us")
     api_key = args.api_key or os.environ.get("EVPR_API_KEY")
@@ -66,7 +107,8 @@ def _run(args: argparse.Namespace) -> int:
                 top_k=args.top_k,
                 rerank=args.rerank,
                 t_end_us=t_end,
-                window_ms=args.window_ms,
+                window_ms=None if args.windows_ms else args.window_ms,
+                windows_ms=args.windows_ms,
             )
         except Exception as exc:  # httpx transport errors
             if isinstance(exc, EvprError):
@@ -87,4 +129,50 @@ def _run(args: argparse.Namespace) -> int:
             f"{m.rank:>4}  {m.id:<24} {m.lat:>11.6f} {m.lon:>11.6f} "
             f"{m.retrieval_distance:>9.4f} {score:>6}"
         )
+    return 0
+
+
+def _track(args: argparse.Namespace, stream) -> int:
+    """``--every-ms``: the whole recording through one session; the track as CSV + GeoJSON."""
+    import os
+
+    from evpr.client.localizer import Localizer
+    from evpr.client.track import write_csv, write_geojson
+    from evpr.errors import EvprError
+
+    every = args.every_ms if args.every_ms is not None else 100.0
+    sequence = args.sequence if args.sequence is not None else 10
+    if not every > 0:
+        raise EvprError(f"--every-ms must be positive, got {every}")
+    if sequence < 1:
+        raise EvprError(f"--sequence must be at least 1, got {sequence}")
+    out = args.out or Path(args.file.name + ".track")
+    api_key = args.api_key or os.environ.get("EVPR_API_KEY")
+    with Localizer(args.url, api_key=api_key) as loc:
+        try:
+            points = loc.track(
+                stream,
+                every_ms=every,
+                sequence=sequence,
+                window_ms=args.window_ms,
+                windows_ms=args.windows_ms,
+                session=args.session,
+                top_k=args.top_k,
+                rerank=args.rerank,
+                sequence_method=args.sequence_method,
+            )
+        except Exception as exc:  # httpx transport errors
+            if isinstance(exc, EvprError):
+                raise
+            raise EvprError(f"cannot reach {args.url}: {exc}") from None
+    if not points:
+        raise EvprError(f"{args.file}: no window with events every {every:g} ms")
+    csv_path = write_csv(points, out.with_name(out.name + ".csv"))
+    geo_path = write_geojson(points, out.with_name(out.name + ".geojson"))
+    last = points[-1]
+    print(
+        f"{len(points)} estimates every {every:g} ms (sequences of up to {sequence}); last: "
+        f"lat {last.lat:.6f} lon {last.lon:.6f} confidence {last.confidence:.2f}"
+    )
+    print(f"track: {csv_path}, {geo_path}")
     return 0

@@ -17,7 +17,18 @@ import numpy as np
 from evpr.errors import EvprError
 from evpr.events.types import EVENT_DTYPE, EventStream, validate_events
 
-_OPTIONS = ("top_k", "rerank", "rerank_depth", "t_end_us", "window_ms", "return_frame")
+_OPTIONS = (
+    "top_k",
+    "rerank",
+    "rerank_depth",
+    "t_end_us",
+    "window_ms",
+    "return_frame",
+    "windows_ms",
+    "session",
+    "sequence",
+    "sequence_method",
+)
 
 
 class LocalizerError(EvprError):
@@ -50,6 +61,45 @@ class Location:
 
 
 @dataclass(frozen=True)
+class SequenceMatch:
+    rank: int
+    id: str
+    lat: float
+    lon: float
+    probability: float
+
+
+@dataclass(frozen=True)
+class SequenceEstimate:
+    """The ``sequence`` block of an answer in a session (``docs/sequences.md``)."""
+
+    session: str
+    new: bool
+    method: str
+    length: int
+    queries: int
+    lat: float
+    lon: float
+    confidence: float
+    matches: list[SequenceMatch]
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> SequenceEstimate:
+        loc = data["location"]
+        return cls(
+            session=data["session"],
+            new=bool(data["new"]),
+            method=data["method"],
+            length=int(data["length"]),
+            queries=int(data["queries"]),
+            lat=float(loc["lat"]),
+            lon=float(loc["lon"]),
+            confidence=float(loc["confidence"]),
+            matches=[_known(SequenceMatch, m) for m in data["matches"]],
+        )
+
+
+@dataclass(frozen=True)
 class LocalizeResult:
     matches: list[Match]
     location: Location
@@ -58,6 +108,7 @@ class LocalizeResult:
     model: dict[str, Any] = field(default_factory=dict)
     index: dict[str, Any] = field(default_factory=dict)
     frame_png: bytes | None = None
+    sequence: SequenceEstimate | None = None
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> LocalizeResult:
@@ -71,6 +122,7 @@ class LocalizeResult:
             model=data.get("model", {}),
             index=data.get("index", {}),
             frame_png=base64.b64decode(png) if png else None,
+            sequence=SequenceEstimate.from_json(data["sequence"]) if data.get("sequence") else None,
         )
 
 
@@ -94,8 +146,14 @@ def _request_parts(
         raise EvprError(f"unknown localize options: {', '.join(sorted(unknown))}")
     params: dict[str, Any] = {"width": width, "height": height}
     for k, v in options.items():
-        if v is not None:
-            params[k] = str(v).lower() if isinstance(v, bool) else v
+        if v is None:
+            continue
+        if isinstance(v, bool):
+            params[k] = str(v).lower()
+        elif isinstance(v, (list, tuple)):
+            params[k] = ",".join(f"{float(x):g}" for x in v)
+        else:
+            params[k] = v
     body = np.ascontiguousarray(events, dtype=EVENT_DTYPE).tobytes()
     return body, params
 
@@ -126,7 +184,9 @@ def _headers(api_key: str | None) -> dict[str, str]:
 class Localizer:
     """Blocking client. ``Localizer(url, api_key=None).localize(events, sensor, **options)``.
 
-    Options: ``top_k``, ``rerank``, ``rerank_depth``, ``t_end_us``, ``window_ms``, ``return_frame``.
+    Options: ``top_k``, ``rerank``, ``rerank_depth``, ``t_end_us``, ``window_ms``, ``return_frame``,
+    ``windows_ms`` (a list: a temporal-window ensemble), ``session``, ``sequence`` and
+    ``sequence_method`` (sequence matching; :meth:`track` streams a whole recording).
     ``client`` is an ``httpx.Client`` to use instead of a new one (e.g. a FastAPI ``TestClient``);
     other keyword arguments go to ``httpx.Client`` (``transport``, ``verify``, ``trust_env``...).
 
@@ -157,6 +217,22 @@ class Localizer:
             self.url + "/localize", content=body, params=params, headers=_headers(self.api_key)
         )
         return _result(resp)
+
+    def track(self, stream: EventStream, **kw: Any) -> list:
+        """Stream a whole recording through one session: a list of
+        :class:`evpr.client.track.TrackPoint` (arguments: :func:`evpr.client.track.track`)."""
+        from evpr.client.track import track
+
+        return track(self, stream, **kw)
+
+    def reset_session(self, session: str) -> bool:
+        """``DELETE /sessions/{session}``: True if it existed."""
+        h = _headers(self.api_key)
+        resp = self._client.delete(f"{self.url}/sessions/{session}", headers=h)
+        if resp.status_code == 404:
+            return False
+        _json(resp)
+        return True
 
     def health(self) -> dict[str, Any]:
         """``GET /healthz``."""

@@ -4,7 +4,7 @@ Layout of INDEX_DIR (written by ``index_builder``, see ``docs/index.md``)::
 
     index.faiss            FAISS index of the retrieval descriptors (ids = row numbers 0..N-1)
     cls_features.f16.npy   float16 (N, F) classification features for re-ranking, memory-mapped
-    metadata.sqlite        table ``images(row, id, lat, lon, timestamp, path)``
+    metadata.sqlite        table ``images(row, id, lat, lon, timestamp, path[, route, position])``
     manifest.json          models, factory string, dims, count, sha256 of every file, ...
 
 The retrieval descriptors are L2-normalised by the network (NetVLAD, Sec. III-B of the paper),
@@ -95,6 +95,9 @@ class IndexStore:
         self._cls = cls
         self._local = threading.local()
         self._db_uri = (index_dir / META_FILE).resolve().as_uri() + "?mode=ro&immutable=1"
+        self._cache_lock = threading.Lock()
+        self._locations: np.ndarray | None = None
+        self._route_order: tuple[np.ndarray, np.ndarray] | None | bool = False  # False: unread
 
     # -- loading ---------------------------------------------------------------------------
     @classmethod
@@ -272,10 +275,43 @@ class IndexStore:
         return [dict(found[int(i)]) for i in arr]
 
     def locations(self) -> np.ndarray:
-        """(N, 2) float64 latitude, longitude of every row, in row order."""
-        cur = self._db().execute("SELECT lat, lon FROM images ORDER BY row")
-        out = np.asarray(cur.fetchall(), dtype=np.float64)
-        return out.reshape(len(self), 2)
+        """(N, 2) float64 latitude, longitude of every row, in row order (read once, 16 bytes
+        a row; read-only)."""
+        with self._cache_lock:
+            if self._locations is None:
+                cur = self._db().execute("SELECT lat, lon FROM images ORDER BY row")
+                out = np.asarray(cur.fetchall(), dtype=np.float64).reshape(len(self), 2)
+                out.setflags(write=False)
+                self._locations = out
+            return self._locations
+
+    def route_order(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The database's route order, for SeqSLAM matching: ``(routes, positions)``, int64
+        (N,) route numbers (-1: no route; numbered in order of first appearance) and float64
+        (N,) positions along them (NaN: none). None when no image has a route (indices built
+        before route order was recorded, or a CSV without a ``route`` column). Read once."""
+        with self._cache_lock:
+            if self._route_order is False:
+                self._route_order = self._read_route_order()
+            return self._route_order
+
+    def _read_route_order(self) -> tuple[np.ndarray, np.ndarray] | None:
+        con = self._db()
+        cols = {r[1] for r in con.execute("PRAGMA table_info(images)")}
+        if not {"route", "position"} <= cols:
+            return None
+        rows = con.execute("SELECT route, position FROM images ORDER BY row").fetchall()
+        if not any(r[0] is not None for r in rows):
+            return None
+        names: dict[str, int] = {}
+        routes = np.array(
+            [-1 if r is None else names.setdefault(r, len(names)) for r, _ in rows], np.int64
+        )
+        positions = np.array([np.nan if p is None else p for _, p in rows], np.float64)
+        positions[routes < 0] = np.nan
+        routes.setflags(write=False)
+        positions.setflags(write=False)
+        return routes, positions
 
     # -- checks ----------------------------------------------------------------------------
     def verify_checksums(self) -> list[str]:

@@ -96,19 +96,19 @@ def test_readyz_503_when_the_index_does_not_match_the_models(models_dir, mismatc
 
 
 class _Gate:
-    """Holds ``service.app.localize`` in its worker thread until released."""
+    """Holds ``service.app.localize_with_shortlist`` in its worker thread until released."""
 
     def __init__(self, monkeypatch) -> None:
         self.entered = threading.Event()
         self.release = threading.Event()
-        real = service_app.localize
+        real = service_app.localize_with_shortlist
 
         def held(*args, **kw):
             self.entered.set()
             assert self.release.wait(30), "test gate never released"
             return real(*args, **kw)
 
-        monkeypatch.setattr(service_app, "localize", held)
+        monkeypatch.setattr(service_app, "localize_with_shortlist", held)
 
     async def wait_entered(self) -> None:
         for _ in range(3000):
@@ -199,7 +199,7 @@ def test_a_bug_is_a_logged_json_500_and_counted(make_app, window, monkeypatch):
     def broken(*args, **kw):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(service_app, "localize", broken)
+    monkeypatch.setattr(service_app, "localize_with_shortlist", broken)
     with TestClient(make_app(), raise_server_exceptions=False) as c:
         r = c.post("/localize", **octet(window))
         assert r.status_code == 500

@@ -1,0 +1,109 @@
+"""A session's sequence estimate: one query's shortlist added to its history, then matched.
+
+Runs in the request's worker thread, under the session's lock (requests to one session are
+serialised). The costs are the squared retrieval-descriptor distances of the shortlist (the
+fused ones for a temporal-window ensemble); see ``docs/sequences.md``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evpr.errors import EvprError
+from evpr.sequence import Observation, SequenceParams, estimate, rank_last
+from service.resources import Resources
+from service.sessions import SessionStore
+
+
+class SessionOrderError(EvprError):
+    """A query older than the session's last one (answered 409)."""
+
+
+def resolve_method(method: str, res: Resources) -> str:
+    """``auto`` -> ``seqslam`` where the index records a route order, else ``hmm``; an explicit
+    ``seqslam`` on an index without one is an error (422)."""
+    has_order = res.index.route_order() is not None
+    if method == "auto":
+        return "seqslam" if has_order else "hmm"
+    if method == "seqslam" and not has_order:
+        raise EvprError(
+            "sequence_method 'seqslam' needs an index with a route order (built from a dataset, "
+            "or from a CSV with a route column); use 'hmm' or 'auto'"
+        )
+    return method
+
+
+def observation(res: Resources, t_end_us: int, dist: np.ndarray, ids: np.ndarray) -> Observation:
+    """The shortlist as an :class:`Observation` (positions from the index's route order)."""
+    ids = np.asarray(ids, dtype=np.int64)
+    order = res.index.route_order()
+    routes = positions = None
+    if order is not None:
+        routes, positions = order[0][ids], order[1][ids]
+    return Observation(
+        t_s=t_end_us / 1e6,
+        ids=ids,
+        latlon=res.index.locations()[ids],
+        cost=np.asarray(dist, dtype=np.float64),
+        positions=positions,
+        routes=routes,
+    )
+
+
+def sequence_step(
+    res: Resources,
+    store: SessionStore,
+    session_id: str,
+    obs: Observation,
+    *,
+    length: int,
+    method: str,
+    params: SequenceParams,
+    top_k: int,
+) -> dict:
+    """Add ``obs`` to the session and match its last ``length`` queries; the ``sequence`` block
+    of the answer (``service.schemas.SequenceOut``).
+
+    Raises:
+        SessionOrderError: ``obs`` is older than the session's last query.
+    """
+    index_id = res.index_info()["id"]
+    session, new = store.acquire(session_id)
+    with session.lock:
+        if session.index_id != index_id:  # a reload to another index: rows mean other images
+            session.history.clear()
+            session.index_id = index_id
+        if session.history and obs.t_s < session.history[-1].t_s:
+            last_us = int(round(session.history[-1].t_s * 1e6))
+            raise SessionOrderError(
+                f"session {session_id!r}: t_end_us {int(round(obs.t_s * 1e6))} is before its "
+                f"last query ({last_us}); send queries in time order, or reset the session "
+                f"(DELETE /sessions/{session_id})"
+            )
+        session.history.append(obs)
+        session.queries += 1
+        queries = session.queries
+        history = list(session.history)[-length:]
+    order, prob = rank_last(history, params, method)
+    loc = estimate(obs.latlon, prob)
+    top = order[:top_k]
+    meta = res.index.metadata(obs.ids[top])
+    matches = [
+        {
+            "rank": r,
+            "id": str(m["id"]),
+            "lat": float(m["lat"]),
+            "lon": float(m["lon"]),
+            "probability": float(min(1.0, prob[i])),
+        }
+        for r, (i, m) in enumerate(zip(top, meta, strict=True), start=1)
+    ]
+    return {
+        "session": session_id,
+        "new": bool(new and queries == 1),
+        "method": method,
+        "length": len(history),
+        "queries": queries,
+        "location": loc,
+        "matches": matches,
+    }
