@@ -5,9 +5,10 @@
 3. export the branches to ONNX (parity-checked; int8 when its Recall@1 change is < 0.01);
 4. build the index of the daytime test-split RGB images;
 5. start ``evpr serve`` on 127.0.0.1, replay the held-out (test-split) event queries of every
-   traverse over HTTP with :class:`evpr.client.Localizer`, print Recall@1/5/10 per scenario and
-   the latency p50/p95, write ``report.json``; then stop the server (``--keep-serving`` leaves
-   it up).
+   traverse over HTTP with :class:`evpr.client.Localizer` (retrieval order, hybrid re-ranking,
+   and sequence matching over 5 queries in one session per traverse), print Recall@1/5/10 per
+   scenario and the latency p50/p95, write ``report.json``; then stop the server
+   (``--keep-serving`` leaves it up).
 
 Every stage skips work already done (delete ``demo/`` or pass ``--overwrite`` to redo it).
 """
@@ -49,6 +50,7 @@ def replay(
     window_us: int = 25_000,
     rerank: bool = True,
     sequence: int | None = None,
+    **options,
 ) -> dict:
     """Send every test-split event query of every traverse; Recall@N and latency per traverse.
 
@@ -56,6 +58,7 @@ def replay(
     method, at the service's default depth) or returns the retrieval order.
     ``sequence``: each traverse is one session, its queries sent in time order, and the recall
     is that of the sequence estimate over up to ``sequence`` queries (``docs/sequences.md``).
+    Other ``options`` (e.g. ``windows_ms``) go to every request.
     """
     from evpr.client import Localizer, LocalizerError
 
@@ -70,8 +73,10 @@ def replay(
             latency, server_ms, errors = [], [], 0
             session = f"demo-{trav}-{time.time_ns()}" if sequence else None
             seq = {"session": session, "sequence": sequence} if sequence else {}
+            seq.update(options)
             for s in sorted(samples, key=lambda s: s.t_us):
-                window = archive.event_window(s.t_us, window_us)
+                longest = max(options.get("windows_ms") or [window_us / 1e3])
+                window = archive.event_window(s.t_us, max(window_us, int(longest * 1000)))
                 t0 = time.perf_counter()
                 try:
                     res = client.localize(
@@ -102,6 +107,7 @@ def replay(
             all_latency += latency
     if sequence:
         report["length"] = int(sequence)
+        report["session"] = "one per traverse, queries in time order"
     report["latency_ms_p50"] = float(np.percentile(all_latency, 50)) if all_latency else None
     report["latency_ms_p95"] = float(np.percentile(all_latency, 95)) if all_latency else None
     return report
@@ -120,31 +126,41 @@ def format_report(report: dict) -> str:
     """Per traverse: Recall@N of retrieval (``report["retrieval"]``) and of the hybrid
     re-ranking (``report["hybrid"]``), the latency of the hybrid requests, and which of the two
     the service returns by default (``report["default_rerank"]``, from ``/info``)."""
-    ret, hyb = report["retrieval"], report["hybrid"]
+    ret, hyb, seq = report["retrieval"], report["hybrid"], report.get("sequence")
     cols = [f"R@{n}" for n in RECALL_N]
     depth = report.get("rerank_depth")
     w = report.get("rerank_distance_weight") or 0.0
     how = f"the top {depth}" + (f" by logit - {w:g} x distance" if w else " by logit")
+    groups = [("retrieval", ret), ("hybrid", hyb)]
+    if seq:
+        groups.append((f"sequence {seq.get('length')}", seq))
+    head = " | ".join(f"{name} {' | '.join(cols)}" for name, _ in groups)
     lines = [
-        f"| traverse | queries | retrieval {' | '.join(cols)} | hybrid {' | '.join(cols)} "
-        "| p50 ms | p95 ms |",
-        "|---|---:|" + "---:|" * (2 * len(cols)) + "---:|---:|",
+        f"| traverse | queries | {head} | p50 ms | p95 ms |",
+        "|---|---:|" + "---:|" * (len(groups) * len(cols)) + "---:|---:|",
     ]
     for trav, h in hyb["traverses"].items():
-        r = ret["traverses"][trav]
-        rr = " | ".join(f"{r[f'recall@{n}']:.2f}" for n in RECALL_N)
-        rh = " | ".join(f"{h[f'recall@{n}']:.2f}" for n in RECALL_N)
+        cells = " | ".join(
+            f"{rep['traverses'][trav][f'recall@{n}']:.2f}" for _, rep in groups for n in RECALL_N
+        )
         lines.append(
-            f"| {trav} | {h['queries']} | {rr} | {rh} | {h['latency_ms_p50'] or float('nan'):.1f} "
+            f"| {trav} | {h['queries']} | {cells} | {h['latency_ms_p50'] or float('nan'):.1f} "
             f"| {h['latency_ms_p95'] or float('nan'):.1f} |"
         )
     mean = {
         name: float(np.mean([t["recall@1"] for t in rep["traverses"].values()]))
-        for name, rep in (("retrieval", ret), ("hybrid", hyb))
+        for name, rep in groups
     }
+    seq_txt = ""
+    if seq:
+        name = groups[-1][0]
+        seq_txt = (
+            f"; {name} (one session per traverse, {seq.get('method', 'auto')}) "
+            f"{mean[name]:.2f}, p50 {seq['latency_ms_p50']:.1f} ms"
+        )
     lines.append(
         f"\nmean Recall@1: retrieval {mean['retrieval']:.2f}, hybrid {mean['hybrid']:.2f} "
-        f"(re-ranking {how}); chance ~{report.get('chance_r1', float('nan')):.2f}"
+        f"(re-ranking {how}){seq_txt}; chance ~{report.get('chance_r1', float('nan')):.2f}"
         f"\nhybrid queries over HTTP: latency p50 {hyb['latency_ms_p50']:.1f} ms, "
         f"p95 {hyb['latency_ms_p95']:.1f} ms; retrieval only: p50 {ret['latency_ms_p50']:.1f} ms "
         f"(a match is correct within {RADIUS_M:.0f} m)"
@@ -176,8 +192,13 @@ def main(
     overwrite: bool = False,
     keep_serving: bool = False,
     device: str = "auto",
+    sequence: int = 5,
 ) -> Path:
-    """Run the demo into ``out``; returns the path of ``report.json``."""
+    """Run the demo into ``out``; returns the path of ``report.json``.
+
+    ``sequence``: the length of the sequence-matching replay (the retrieval order's candidates
+    of up to that many consecutive queries, one session per traverse).
+    """
     from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
     from evpr.training.train import main as train_main
@@ -238,9 +259,12 @@ def main(
             defaults = client.info()["defaults"]
         depth = defaults["rerank_depth"]
         log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
+        seq = replay(data, server.url, rerank=False, sequence=sequence)
+        seq["method"] = defaults.get("sequence_resolved")
         report = {
             "retrieval": replay(data, server.url, rerank=False),
             "hybrid": replay(data, server.url, rerank=True),
+            "sequence": seq,
             "rerank_depth": depth,
             "rerank_distance_weight": defaults.get("rerank_distance_weight"),
             "default_rerank": defaults.get("rerank"),
@@ -270,6 +294,7 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--keep-serving", action="store_true")
     p.add_argument("--device", default="auto")
+    p.add_argument("--sequence", type=int, default=5, help="length of the sequence-matching replay")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per replayed query otherwise
@@ -283,6 +308,7 @@ def cli(argv: list[str] | None = None) -> int:
             overwrite=a.overwrite,
             keep_serving=a.keep_serving,
             device=a.device,
+            sequence=a.sequence,
         )
     except EvprError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)

@@ -9,7 +9,9 @@
 #    re-ranker stage, about 2 more minutes) and the Table II baselines RGB(camera) -> RGB,
 #    RGB(DAVIS APS) -> APS, events -> events (retrieval only: --stage retrieval), same code
 #    and seed;
-# 3. evaluate them with the paper's protocol (evpr evaluate; K of the re-ranking chosen on val).
+# 3. evaluate them with the paper's protocol (evpr evaluate; K of the re-ranking chosen on val),
+#    with sequence matching over 1, 2, 5 and 10 queries; then the cross-modal network again with
+#    the temporal-window ensemble of 10/25/50 ms windows (WORK_DIR/eval-windows).
 #
 # Every stage skips work already done (delete WORK_DIR, or a run directory in it, to redo it).
 # Environment: MINUTES (default 10), DEVICE (default auto: CUDA when present), SEED (default 0),
@@ -70,6 +72,10 @@ done
 
 stage evaluate "$EVPR" evaluate --dataset "$DATA" --out "$WORK/eval" --device "$DEVICE" \
     --cross-modal "$WORK/cross_modal/best.pt" --rgb "$WORK/rgb/best.pt" \
-    --aps "$WORK/aps/best.pt" --events "$WORK/events/best.pt"
+    --aps "$WORK/aps/best.pt" --events "$WORK/events/best.pt" --sequence 1,2,5,10
+# the temporal-window ensemble, alone and under sequence matching (docs/sequences.md)
+stage evaluate_windows "$EVPR" evaluate --dataset "$DATA" --out "$WORK/eval-windows" \
+    --device "$DEVICE" --cross-modal "$WORK/cross_modal/best.pt" --windows 10,25,50 \
+    --sequence 1,2,5,10
 
-echo "tables: $WORK/eval/tables.md; timings: $TIMINGS"
+echo "tables: $WORK/eval/tables.md, $WORK/eval-windows/tables.md; timings: $TIMINGS"

@@ -220,9 +220,8 @@ def localize_with_shortlist(
         "t_end_us": t_end,
         "events": n_events,
         "events_received": int(len(stream)),
+        "lengths_ms": [v / 1e3 for v in lengths],
     }
-    if len(lengths) > 1:
-        window["lengths_ms"] = [v / 1e3 for v in lengths]
     out = {
         "matches": matches,
         "location": location,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -43,7 +43,7 @@ class LocalizeOptions(BaseModel):
         None, ge=0.001, le=10_000, description="window length in ms; default the model's (25)"
     )
     return_frame: bool = Field(False, description="include the event frame as a base64 PNG")
-    windows_ms: list[float] | None = Field(
+    windows_ms: list[Annotated[float, Field(ge=0.001, le=10_000)]] | None = Field(
         None,
         min_length=1,
         max_length=MAX_WINDOWS,
@@ -100,6 +100,9 @@ class Window(BaseModel):
     t_end_us: int
     events: int = Field(..., description="events inside the window (after sensor mapping)")
     events_received: int
+    lengths_ms: list[float] = Field(
+        ..., description="window length(s) in ms: one, or a temporal-window ensemble's"
+    )
 
 
 class SequenceMatch(BaseModel):

@@ -49,3 +49,31 @@ def test_format_report_says_which_the_service_returns_by_default():
 def test_chance_r1(tiny_dataset):
     c = chance_r1(tiny_dataset)
     assert 0.0 < c < 1.0 and np.isfinite(c)
+
+
+def test_format_report_shows_the_sequence_block():
+    seq = {**_rep(0.75), "length": 5, "method": "seqslam"}
+    rep = {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "sequence": seq, "rerank_depth": 5}
+    text = format_report({**rep, "chance_r1": 0.07})
+    assert "| hybrid R@1 | R@5 | R@10 | sequence 5 R@1 | R@5 | R@10 | p50 ms |" in text
+    assert "| night | 4 | 0.50 | 1.00 | 1.00 | 0.25 | 1.00 | 1.00 | 0.75 | 1.00 | 1.00 |" in text
+    assert "sequence 5 (one session per traverse, seqslam) 0.75, p50 10.0 ms" in text
+
+
+def test_replay_in_a_session_scores_the_sequence(tiny_dataset, tiny_models, tiny_index):
+    """The demo's replay over HTTP, in one session per traverse: the sequence block's figures
+    are the sequence estimates' (length 1: exactly the single-burst figures)."""
+    from evpr.demo import replay
+    from service.runner import start_server
+
+    data, models, index = tiny_dataset, tiny_models, tiny_index
+    with start_server(index, models, env={"EVPR_ORT_THREADS": "1"}) as server:
+        single = replay(data, server.url, rerank=False)
+        one = replay(data, server.url, rerank=False, sequence=1)
+        three = replay(data, server.url, rerank=False, sequence=3)
+    assert one["length"] == 1 and three["length"] == 3
+    for trav, block in single["traverses"].items():
+        for n in (1, 5, 10):
+            assert one["traverses"][trav][f"recall@{n}"] == block[f"recall@{n}"]
+        assert three["traverses"][trav]["errors"] == 0
+        assert three["traverses"][trav]["answered"] == block["answered"]

@@ -9,6 +9,26 @@ import argparse
 from pathlib import Path
 
 
+def _ints(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers like 1,2,5,10, got {text!r}") from None
+    if not vals or min(vals) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return vals
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers like 10,25,50, got {text!r}") from None
+    if not vals or min(vals) <= 0:
+        raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
+    return vals
+
+
 def register(subparsers) -> None:
     """Add ``evpr evaluate`` to the top-level subparsers."""
     p = subparsers.add_parser(
@@ -47,6 +67,24 @@ def register(subparsers) -> None:
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument(
+        "--sequence",
+        type=_ints,
+        metavar="L[,L...]",
+        help="sequence-matching rows for these lengths, e.g. 1,2,5,10 (docs/sequences.md)",
+    )
+    p.add_argument(
+        "--windows",
+        type=_floats,
+        metavar="MS[,MS...]",
+        help="temporal-window ensemble of these window lengths in ms, e.g. 10,25,50",
+    )
+    p.add_argument(
+        "--sequence-method",
+        default="auto",
+        choices=("auto", "hmm", "seqslam"),
+        help="sequence matching (auto: seqslam, the database being an ordered traverse)",
+    )
     p.add_argument("--overwrite", action="store_true", help="redo an existing --out")
     p.set_defaults(func=_run)
 
@@ -75,6 +113,9 @@ def _run(args: argparse.Namespace) -> int:
         device=args.device,
         overwrite=args.overwrite,
         batch_size=args.batch_size,
+        sequence=args.sequence,
+        windows_ms=args.windows,
+        sequence_method=args.sequence_method,
     )
     import json
 

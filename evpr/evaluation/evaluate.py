@@ -29,6 +29,7 @@ from evpr.datasets.format import Dataset, Sample
 from evpr.errors import DatasetError, EvprError, ModelError, is_int_at_least
 from evpr.evaluation import methods as M
 from evpr.evaluation import protocol as P
+from evpr.evaluation import sequences as S
 from evpr.evaluation import tables as T
 
 log = logging.getLogger(__name__)
@@ -129,6 +130,75 @@ class _Runner:
         }
         return db, qs
 
+    def embed_windows(self, model, ckpt: dict, sp: _Split, windows_ms) -> dict[str, list]:
+        """Per traverse: the query descriptors (Q, D) of each window length (ms)."""
+        import copy
+
+        q_mod, _ = M.checkpoint_modalities(ckpt)
+        out: dict[str, list] = {t: [] for t in sp.queries}
+        kw = dict(loader=self.loader, device=self.device, batch_size=self.batch_size)
+        for w in windows_ms:
+            spec = copy.deepcopy(ckpt["preprocess"])
+            frame = dict(spec["event"].get("frame") or {})
+            frame["window_us"] = int(round(float(w) * 1000))
+            spec["event"]["frame"] = frame
+            for t, q in sp.queries.items():
+                e = M.embed_samples(model, "query", q, q_mod, spec, desc=f"{w:g} ms {t}", **kw)
+                out[t].append(e.retr)
+        return out
+
+
+def _sequence_methods(
+    runner: _Runner,
+    model,
+    ckpt: dict,
+    sp: _Split,
+    db,
+    qs,
+    retrieved: dict[str, np.ndarray],
+    lengths,
+    windows_ms,
+    method: str,
+) -> tuple[dict[str, dict], dict]:
+    """The temporal-window ensemble and sequence-matching methods: ``({key: method}, info)``."""
+    from evpr.sequence import SequenceParams
+
+    method = "seqslam" if method == "auto" else method  # the database is an ordered traverse
+    params = SequenceParams()
+    methods: dict[str, dict] = {}
+    q_retr = {t: q.retr for t, q in qs.items()}
+    spread = None
+    if windows_ms:
+        by_window = runner.embed_windows(model, ckpt, sp, windows_ms)
+        fused = {t: S.fused_queries(v) for t, v in by_window.items()}
+        q_retr = {t: f[0] for t, f in fused.items()}
+        spread = {t: f[1] for t, f in fused.items()}
+        depth = max(P.RECALL_NS)
+        retrieved = {t: M.retrieve(q, db.retr, depth) for t, q in q_retr.items()}
+        methods["windows"] = {
+            "label": f"Ours (retrieval, windows {'/'.join(f'{w:g}' for w in windows_ms)} ms)",
+            **_score(sp, retrieved),
+        }
+    short = {t: r[:, : S.SEQUENCE_DEPTH] for t, r in retrieved.items()}
+    for length in lengths:
+        ranked = S.sequence_rankings(
+            sp.queries, q_retr, short, sp.db, db.retr, int(length), method, params, spread
+        )
+        methods[S.method_key(length, windows_ms)] = {
+            "label": S.method_label(length, method, windows_ms),
+            "length": int(length),
+            **_score(sp, ranked),
+        }
+    info = {
+        "method": method,
+        "lengths": [int(v) for v in lengths],
+        "windows_ms": [float(w) for w in windows_ms] if windows_ms else None,
+        "depth": S.SEQUENCE_DEPTH,
+        "params": params.to_dict(),
+        "how": "each traverse's queries in time order; query n ranked over queries n-L+1..n",
+    }
+    return methods, info
+
 
 def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict]:
     """The hybrid's depth K (classifier order) and the fused score's (depth, weight), each
@@ -175,6 +245,9 @@ def main(
     device: str = "auto",
     overwrite: bool = False,
     batch_size: int = 32,
+    sequence: list[int] | tuple[int, ...] | None = None,
+    windows_ms: list[float] | tuple[float, ...] | None = None,
+    sequence_method: str = "auto",
 ) -> Path:
     """Evaluate checkpoints with the paper's protocol and write the tables.
 
@@ -190,6 +263,12 @@ def main(
         device: ``auto`` / ``cpu`` / ``cuda``.
         overwrite: redo an existing ``out``.
         batch_size: inference batch size.
+        sequence: sequence lengths L (e.g. ``[1, 2, 5, 10]``): a "sequence L" row each
+            (:mod:`evpr.evaluation.sequences`); None: none.
+        windows_ms: window lengths of a temporal-window ensemble (e.g. ``[10, 25, 50]``): a
+            "windows" row, and the sequence rows use its fused distances; None: none.
+        sequence_method: ``auto`` (= ``seqslam``: the database is an ordered traverse),
+            ``seqslam`` or ``hmm``.
 
     Returns:
         ``out``.
@@ -209,6 +288,18 @@ def main(
         raise EvprError(f"rerank_k must be a positive integer or 'auto', got {rerank_k!r}")
     if not is_int_at_least(batch_size, 1):
         raise EvprError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+    if sequence is not None and (
+        not sequence or not all(is_int_at_least(v, 1) and v <= 1000 for v in sequence)
+    ):
+        raise EvprError(f"sequence lengths must be integers in 1..1000, got {sequence!r}")
+    if windows_ms is not None and (
+        not windows_ms
+        or len(windows_ms) > 8
+        or not all(isinstance(w, (int, float)) and 0 < w <= 10_000 for w in windows_ms)
+    ):
+        raise EvprError(f"windows_ms must be 1-8 lengths in (0, 10000] ms, got {windows_ms!r}")
+    if sequence_method not in ("auto", "hmm", "seqslam"):
+        raise EvprError(f"sequence_method must be auto, hmm or seqslam, got {sequence_method!r}")
     paths = {r: resolve_checkpoint(p) for r, p in checkpoints.items()}
 
     from evpr.model import load_checkpoint
@@ -292,13 +383,26 @@ def main(
                     "label": T.METHOD_LABELS["fused"],
                     **_score(sp, fused),
                 }
+            if sequence or windows_ms:
+                extra, info = _sequence_methods(
+                    runner,
+                    model,
+                    ckpt,
+                    sp,
+                    db,
+                    qs,
+                    retrieved,
+                    list(sequence or []),
+                    list(windows_ms or []),
+                    sequence_method,
+                )
+                results["methods"].update(extra)
+                results["sequence"] = info
         results["timing_s"][role] = round(time.perf_counter() - t0, 2)
         log.info("%s evaluated in %.1f s", role, results["timing_s"][role])
     results["empty_event_windows"] = runner.loader.n_empty
     # keep the method order of the tables regardless of the order checkpoints were given
-    results["methods"] = {
-        k: results["methods"][k] for k in T.METHOD_LABELS if k in results["methods"]
-    }
+    results["methods"] = {k: results["methods"][k] for k in T.method_order(results["methods"])}
     return _write(results, out)
 
 

@@ -37,6 +37,19 @@ TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid", "fused")
 TABLE_III_METHODS = ("retrieval", "hybrid", "fused")
 
 
+def method_order(methods) -> list[str]:
+    """Method keys in table order: the paper's (:data:`METHOD_LABELS`), then the others
+    (windows, sequence rows: ``evpr.evaluation.sequences``) in the order they were added."""
+    known = [k for k in METHOD_LABELS if k in methods]
+    return known + [k for k in methods if k not in METHOD_LABELS]
+
+
+def sequence_methods(results: dict[str, Any]) -> list[str]:
+    """Retrieval, the windows ensemble and the sequence rows, in order (those present)."""
+    extra = [k for k in results["methods"] if k == "windows" or k.startswith("sequence_")]
+    return (["retrieval"] if extra else []) + extra
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
 
@@ -126,8 +139,7 @@ def table_iii(results: dict[str, Any]) -> str:
 
 def per_traverse_table(results: dict[str, Any]) -> str:
     """Every method, one column per traverse (``sunset1`` and ``sunset2`` separately)."""
-    order = [k for k in METHOD_LABELS if k in results["methods"]]
-    return recall_table(results, order, level="traverses")
+    return recall_table(results, method_order(results["methods"]), level="traverses")
 
 
 def markdown_report(results: dict[str, Any]) -> str:
@@ -162,6 +174,20 @@ def markdown_report(results: dict[str, Any]) -> str:
                 "",
             ]
         parts += [table_iii(results), ""]
+    seq = sequence_methods(results)
+    if seq:
+        info = results.get("sequence") or {}
+        parts += [
+            "### Sequence matching and temporal-window ensembles",
+            "",
+            f"Each traverse's queries in time order; a sequence-L row ranks query n by "
+            f"{info.get('method', 'sequence')} matching over queries n-L+1..n (fewer at the "
+            f"traverse's start), over each query's top {info.get('depth', '-')} retrieval "
+            "candidates (docs/sequences.md).",
+            "",
+            recall_table(results, seq),
+            "",
+        ]
     parts += ["### Per traverse", "", per_traverse_table(results), ""]
     return "\n".join(parts)
 
@@ -198,7 +224,7 @@ def plot_curves(results: dict[str, Any], path: Path) -> Path:
     cols = min(3, max(1, len(scenarios)))
     rows = math.ceil(len(scenarios) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
-    keys = [k for k in METHOD_LABELS if k in results["methods"]]
+    keys = method_order(results["methods"])
     for ax, sc in zip(axes.flat, scenarios, strict=False):
         for key in keys:
             m = results["methods"][key]

@@ -137,3 +137,36 @@ def test_wrong_checkpoint_role(tiny_dataset, tiny_checkpoint, baselines, tmp_pat
         resolve_checkpoint(tmp_path / "nope.pt")
     with pytest.raises(EvprError, match="batch_size"):
         main(tiny_dataset, {"cross_modal": tiny_checkpoint}, tmp_path / "z", batch_size=0)
+
+
+def test_sequence_and_window_rows(tiny_dataset, tiny_checkpoint, tmp_path, capsys):
+    """--sequence 1,3 and --windows 10,25: one row each; sequence 1 with one window is the
+    retrieval order; the tables have the section; bad values are CLI errors."""
+    from evpr.cli import main as cli
+
+    argv = ["evaluate", "--dataset", str(tiny_dataset), "--cross-modal", str(tiny_checkpoint)]
+    argv += ["--rerank-k", "5", "--device", "cpu"]
+    out = tmp_path / "seq"
+    assert cli([*argv, "--out", str(out), "--sequence", "1,3"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["sequence"]["method"] == "seqslam" and res["sequence"]["lengths"] == [1, 3]
+    assert {"sequence_1", "sequence_3"} <= set(res["methods"])
+    assert res["methods"]["sequence_3"]["label"] == "Ours (retrieval, sequence 3, seqslam)"
+    m = res["methods"]
+    for sc, block in m["sequence_1"]["scenarios"].items():
+        for n, r in block["recall"].items():  # one query: the retrieval order itself
+            assert r == pytest.approx(m["retrieval"]["scenarios"][sc]["recall"][n])
+        assert m["sequence_3"]["scenarios"][sc]["n_queries"] == block["n_queries"]
+    assert "### Sequence matching" in (out / "tables.md").read_text()
+    assert "Ours (retrieval, sequence 3, seqslam)" in capsys.readouterr().out
+
+    out = tmp_path / "win"
+    assert cli([*argv, "--out", str(out), "--windows", "10,25", "--sequence", "2"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert "windows" in res["methods"] and "sequence_2_w10-25" in res["methods"]
+    assert res["sequence"]["windows_ms"] == [10.0, 25.0]
+    for bad in (["--sequence", "0"], ["--sequence", "a"], ["--windows", "-5"]):
+        with pytest.raises(SystemExit):
+            cli([*argv, "--out", str(tmp_path / "bad"), *bad])
+    with pytest.raises(EvprError, match="sequence_method"):
+        main(tiny_dataset, tiny_checkpoint, tmp_path / "m", sequence=[2], sequence_method="x")

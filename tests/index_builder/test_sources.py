@@ -97,3 +97,38 @@ def test_dataset_records(tmp_path):
         dataset_records(root, "daytime", "test", "depth")
     with pytest.raises(Exception, match="no traverse 'dusk'"):
         dataset_records(root, "dusk", "test", "rgb")
+
+
+def test_csv_route_order(tmp_path):
+    """route/position columns: positions default to the row order within each route."""
+    p = tmp_path / "db.csv"
+    p.write_text(
+        "path,lat,lon,route,position\n"
+        "a.png,1,2,north,\n"
+        "b.png,1,2,south,7.5\n"
+        "c.png,1,2,north,\n"
+        "d.png,1,2,,\n"
+    )
+    recs = csv_records(p)
+    assert [(r.route, r.position) for r in recs] == [
+        ("north", 0.0),
+        ("south", 7.5),
+        ("north", 1.0),
+        (None, None),
+    ]
+    p.write_text("path,lat,lon,position\na.png,1,2,3\n")
+    with pytest.raises(SourceError, match="line 2: a position needs a route"):
+        csv_records(p)
+    p.write_text("path,lat,lon,route,position\na.png,1,2,r,first\n")
+    with pytest.raises(SourceError, match="line 2: position 'first' is not a number"):
+        csv_records(p)
+    # records without a route keep the fingerprint they had before route order existed
+    plain = [ImageRecord("a", Path("/a.png"), 1.0, 2.0, None)]
+    routed = [ImageRecord("a", Path("/a.png"), 1.0, 2.0, None, "r", 0.0)]
+    assert fingerprint(plain) != fingerprint(routed)
+
+
+def test_dataset_records_carry_the_traverse_order(tmp_path):
+    recs = dataset_records(small_dataset(tmp_path / "ds"), "daytime", "all")
+    assert {r.route for r in recs} == {"daytime"}
+    assert [r.position for r in recs] == sorted(r.position for r in recs)

@@ -212,3 +212,21 @@ def test_real_tiny_index(tiny_index, tiny_models):
     _, ids = store.search(retr, 1)
     assert ids[0, 0] == 0  # a database image retrieves itself
     np.testing.assert_allclose(store.cls_features([0])[0], cls[0], rtol=1e-2, atol=1e-2)
+
+
+def test_route_order(flat_dir, tmp_path):
+    """Records without routes: no route order; with routes: numbered by first appearance."""
+    assert IndexStore.load(flat_dir).route_order() is None
+    retr, cls, recs = _data()
+    routed = [
+        ImageRecord(r.id, r.path, r.lat, r.lon, r.timestamp, ("a", "b", None)[i % 3], float(i))
+        for i, r in enumerate(recs)
+    ]
+    dest = tmp_path / "routed"
+    dest.mkdir()
+    assemble(dest, lambda: [(retr, cls, routed)], N, DR, F, "Flat", train_sample=retr)
+    store = IndexStore.load(dest, verify=True)
+    routes, positions = store.route_order()
+    assert routes[:4].tolist() == [0, 1, -1, 0] and positions[3] == 3.0
+    assert np.isnan(positions[2]) and store.route_order()[0] is routes  # read once
+    assert not routes.flags.writeable and not store.locations().flags.writeable

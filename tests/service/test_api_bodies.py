@@ -98,6 +98,7 @@ def test_window_options_pick_the_window(client, window, resources):
         "t_end_us": t_end,
         "events": inside,
         "events_received": len(window),
+        "lengths_ms": [5.0],
     }
 
 

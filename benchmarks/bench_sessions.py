@@ -1,0 +1,145 @@
+"""What a session adds to a request, and what a session keeps in memory.
+
+In one process, on the same windows, models and index, ``POST /localize`` requests (packed
+body, through the real app with FastAPI's ``TestClient``, no socket) are sent alternately as a
+single burst and in a session, so that the machine's drift hits every row alike. Each row: the
+median request time and the median added time against the single-burst requests measured
+beside it (pair by pair). Then the memory of a session's history, in bytes per entry
+(``tracemalloc`` over 1,000 entries of ``EVPR_SEQUENCE_DEPTH`` candidates, as the service keeps
+them).
+
+Goal (issue 12): a request in a session costs within 1 ms of a single-burst request.
+
+    .venv/bin/python benchmarks/bench_sessions.py --models demo/models --index demo/index \
+        [--dataset demo/data] [--requests 200]
+
+Without ``--models/--index`` a randomly initialised ``--preset`` (default lite) network is
+exported and a ``--db-size`` image index built in a scratch directory (needs the train extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_service import load_or_build  # noqa: E402
+
+OCTET = "application/octet-stream"
+
+
+def _history_bytes(res, depth: int, entries: int = 1000) -> float:
+    """Bytes per history entry: ``entries`` observations of ``depth`` candidates in a session."""
+    from service.sessions import SessionStore
+    from service.tracking import observation
+
+    n = len(res.index)
+    rng = np.random.default_rng(0)
+    res.index.locations(), res.index.route_order()  # cached once per index, not per entry
+    store = SessionStore(1, entries, 600.0)
+    session, _ = store.acquire("mem")
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for i in range(entries):
+        ids = rng.choice(n, size=min(depth, n), replace=False)
+        dist = np.sort(rng.random(len(ids))).astype(np.float32)
+        session.history.append(observation(res, 1000 * i, dist, ids))
+    after = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    total = sum(s.size_diff for s in after.compare_to(before, "filename"))
+    return total / entries
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--models", type=Path)
+    ap.add_argument("--index", type=Path)
+    ap.add_argument("--dataset", type=Path)
+    ap.add_argument("--preset", default="lite")
+    ap.add_argument("--db-size", type=int, default=500)
+    ap.add_argument("--requests", type=int, default=200, help="requests per row")
+    ap.add_argument("--top-k", type=int, default=5)
+    ap.add_argument("--ort-threads", type=int, default=None)
+    args = ap.parse_args(argv)
+
+    from fastapi.testclient import TestClient
+
+    from evpr.events.types import EVENT_DTYPE
+    from service.app import create_app
+    from service.settings import Settings
+
+    models, index, res, windows, source, scratch = load_or_build(args, "bench-sessions-")
+    settings = Settings(models_dir=models, index_dir=index, default_rerank=False)
+    app = create_app(settings, resources=res)
+    order = res.index.route_order() is not None
+    print(
+        f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
+        f"{index} ({len(res.index)} images, {res.index.factory}, route order: {order}); "
+        f"{source}; {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); "
+        f"sequence depth {settings.sequence_depth}, retrieval order (no re-ranking)"
+    )
+    bodies = []
+    for w in windows:
+        body = np.ascontiguousarray(w.events, EVENT_DTYPE).tobytes()
+        bodies.append((body, int(w.t_last_us), w.width, w.height))
+    rows = [
+        ("session, hmm, sequence 10", {"sequence_method": "hmm", "sequence": 10}),
+        ("session, seqslam, sequence 10", {"sequence_method": "seqslam", "sequence": 10}),
+        ("session, seqslam, sequence 50", {"sequence_method": "seqslam", "sequence": 50}),
+    ]
+    if not order:
+        rows = [r for r in rows if "seqslam" not in r[0]]
+    with TestClient(app) as c:
+
+        def post(i: int, extra: dict) -> float:
+            body, t_end, w, h = bodies[i % len(bodies)]
+            params = {"width": w, "height": h, "top_k": args.top_k, "t_end_us": t_end, **extra}
+            t0 = time.perf_counter()
+            r = c.post("/localize", content=body, params=params, headers={"content-type": OCTET})
+            dt = (time.perf_counter() - t0) * 1e3
+            if r.status_code != 200:
+                raise SystemExit(f"request failed: {r.status_code} {r.text}")
+            return dt
+
+        for i in range(10):  # warm-up
+            post(i, {})
+        table = []
+        for name, extra in rows:
+            single, sess, added = [], [], []
+            session = f"bench-{len(table)}"
+            for i in range(args.requests):
+                if i % len(bodies) == 0:  # the windows start over: time goes back, start afresh
+                    c.delete(f"/sessions/{session}")
+                a = post(i, {})
+                b = post(i, {"session": session, **extra})
+                single.append(a)
+                sess.append(b)
+                added.append(b - a)
+            table.append((name, statistics.median(single), statistics.median(sess), added))
+    print(f"\n{args.requests} request pairs per row, top_k {args.top_k}\n")
+    print("| request | single burst ms (median) | in a session ms (median) | added ms (median) |")
+    print("|---|---:|---:|---:|")
+    for name, a, b, added in table:
+        print(f"| {name} | {a:.2f} | {b:.2f} | {statistics.median(added):+.2f} |")
+    per = _history_bytes(res, settings.sequence_depth)
+    print(
+        f"\nmemory: {per:,.0f} bytes per history entry ({settings.sequence_depth} candidates); "
+        f"a session at EVPR_SESSION_HISTORY={settings.session_history} keeps "
+        f"{per * settings.session_history / 1024:,.1f} KiB, EVPR_MAX_SESSIONS="
+        f"{settings.max_sessions} full sessions {per * settings.session_history * settings.max_sessions / 2**20:,.1f} MiB"
+    )
+    if scratch is not None:
+        scratch.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

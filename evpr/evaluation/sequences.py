@@ -1,0 +1,101 @@
+"""Sequence matching and temporal-window ensembles in ``evpr evaluate`` (``docs/sequences.md``).
+
+- ``--sequence L``: each traverse's queries in time order; query ``n`` is ranked by sequence
+  matching (:mod:`evpr.sequence`) over queries ``n-L+1 .. n`` of its traverse (fewer at the
+  traverse's start), over each query's top :data:`SEQUENCE_DEPTH` retrieval candidates. The
+  database's route order is its traverse's frame order. Ranks beyond the shortlist are not
+  given (Recall@N for N <= the depth).
+- ``--windows W1,W2,...``: each query embedded with every window length (ms) ending at its
+  time; a database image's distance is the mean of its squared distances to the windows'
+  descriptors, i.e. the squared distance to their mean plus their spread, so one exact search
+  with the mean descriptor ranks by it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from evpr.datasets.format import Sample
+from evpr.scoring import candidate_sq_distances
+from evpr.sequence import Observation, SequenceParams, rank_last
+
+#: Retrieval candidates per query that sequence matching sees (the service's default depth).
+SEQUENCE_DEPTH = 30
+#: Sequence lengths of the evaluation's default ``--sequence``.
+DEFAULT_LENGTHS = (1, 2, 5, 10)
+
+
+def method_key(length: int, windows: Sequence[float] | None = None) -> str:
+    """``sequence_5`` or ``sequence_5_w10-25-50``: the results' method key."""
+    w = "_w" + "-".join(f"{v:g}" for v in windows) if windows else ""
+    return f"sequence_{int(length)}{w}"
+
+
+def method_label(length: int, method: str, windows: Sequence[float] | None = None) -> str:
+    w = f", windows {'/'.join(f'{v:g}' for v in windows)} ms" if windows else ""
+    return f"Ours (retrieval, sequence {int(length)}, {method}{w})"
+
+
+def fused_queries(retr_by_window: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The windows' mean descriptor and spread: float32 (Q, D) and float64 (Q,).
+
+    For any database descriptor ``d``: ``mean_w |q_w - d|^2 = |mean - d|^2 + spread``.
+    """
+    stack = np.stack([np.asarray(r, dtype=np.float64) for r in retr_by_window])  # (W, Q, D)
+    mean = stack.mean(axis=0)
+    spread = ((stack - mean) ** 2).sum(axis=2).mean(axis=0)
+    return mean.astype(np.float32), spread
+
+
+def sequence_rankings(
+    queries: Mapping[str, list[Sample]],
+    query_retr: Mapping[str, np.ndarray],
+    retrieved: Mapping[str, np.ndarray],
+    db: list[Sample],
+    db_retr: np.ndarray,
+    length: int,
+    method: str,
+    params: SequenceParams = SequenceParams(),
+    spread: Mapping[str, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """Per traverse: int64 (Q, S) database indices ranked by sequence matching, in the order of
+    ``queries[t]`` (S = the shortlist, ``retrieved[t]``'s width).
+
+    Args:
+        queries: the query samples of each traverse (any order: matched in time order).
+        query_retr: their descriptors (Q, D) (the windows' mean for an ensemble).
+        retrieved: their retrieval shortlists, int (Q, S) database indices, nearest first.
+        db: the database samples; db_retr: their descriptors (M, D).
+        spread: optional per-traverse (Q,) spread of a window ensemble, added to the costs.
+    """
+    routes: dict[str, int] = {}
+    db_route = np.array([routes.setdefault(s.traverse, len(routes)) for s in db], np.int64)
+    db_pos = np.array([s.index for s in db], np.float64)
+    db_ll = np.array([[s.lat, s.lon] for s in db], np.float64).reshape(-1, 2)
+    out: dict[str, np.ndarray] = {}
+    for t, samples in queries.items():
+        short = np.asarray(retrieved[t], dtype=np.int64)
+        cost = candidate_sq_distances(query_retr[t], db_retr, short).astype(np.float64)
+        if spread is not None:
+            cost = cost + spread[t][:, None]
+        order = np.argsort([s.t_us for s in samples], kind="stable")
+        obs: list[Observation] = []
+        ranked = np.empty_like(short)
+        for i in order:
+            ids = short[i]
+            obs.append(
+                Observation(
+                    t_s=samples[i].t_us / 1e6,
+                    ids=ids,
+                    latlon=db_ll[ids],
+                    cost=cost[i],
+                    positions=db_pos[ids],
+                    routes=db_route[ids],
+                )
+            )
+            rank, _ = rank_last(obs[-length:], params, method)
+            ranked[i] = ids[rank]
+        out[t] = ranked
+    return out
