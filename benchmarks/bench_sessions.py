@@ -36,8 +36,11 @@ from bench_service import load_or_build  # noqa: E402
 OCTET = "application/octet-stream"
 
 
-def _history_bytes(res, depth: int, entries: int = 1000) -> float:
-    """Bytes per history entry: ``entries`` observations of ``depth`` candidates in a session."""
+def _history_bytes(res, depth: int, method: str, entries: int = 1000) -> float:
+    """Bytes per history entry: ``entries`` observations of ``depth`` candidates appended to a
+    session and matched (sequence 10) as the service does, so the caches that ``method`` fills
+    (unit vectors, transitions, SeqSLAM's lookup tables) are counted."""
+    from evpr.sequence import SequenceParams, rank_last
     from service.sessions import SessionStore
     from service.tracking import observation
 
@@ -46,12 +49,14 @@ def _history_bytes(res, depth: int, entries: int = 1000) -> float:
     res.index.locations(), res.index.route_order()  # cached once per index, not per entry
     store = SessionStore(1, entries, 600.0)
     session, _ = store.acquire("mem")
+    params = SequenceParams()
     tracemalloc.start()
     before = tracemalloc.take_snapshot()
     for i in range(entries):
         ids = rng.choice(n, size=min(depth, n), replace=False)
         dist = np.sort(rng.random(len(ids))).astype(np.float32)
         session.history.append(observation(res, 1000 * i, dist, ids))
+        rank_last(list(session.history)[-10:], params, method)
     after = tracemalloc.take_snapshot()
     tracemalloc.stop()
     total = sum(s.size_diff for s in after.compare_to(before, "filename"))
@@ -77,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
     from service.settings import Settings
 
     models, index, res, windows, source, scratch = load_or_build(args, "bench-sessions-")
-    settings = Settings(models_dir=models, index_dir=index, default_rerank=False)
+    defaults = Settings()
+    settings = Settings(
+        models_dir=models, index_dir=index, default_rerank=False, session_history=50
+    )  # room for the sequence-50 row
     app = create_app(settings, resources=res)
     order = res.index.route_order() is not None
     print(
@@ -129,13 +137,17 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|")
     for name, a, b, added in table:
         print(f"| {name} | {a:.2f} | {b:.2f} | {statistics.median(added):+.2f} |")
-    per = _history_bytes(res, settings.sequence_depth)
-    print(
-        f"\nmemory: {per:,.0f} bytes per history entry ({settings.sequence_depth} candidates); "
-        f"a session at EVPR_SESSION_HISTORY={settings.session_history} keeps "
-        f"{per * settings.session_history / 1024:,.1f} KiB, EVPR_MAX_SESSIONS="
-        f"{settings.max_sessions} full sessions {per * settings.session_history * settings.max_sessions / 2**20:,.1f} MiB"
-    )
+    hist, most = defaults.session_history, defaults.max_sessions
+    print(f"\nmemory per history entry ({settings.sequence_depth} candidates), and at the defaults")
+    print(f"(EVPR_SESSION_HISTORY={hist}, EVPR_MAX_SESSIONS={most}):\n")
+    print("| method | bytes per entry | a full session | all sessions full |")
+    print("|---|---:|---:|---:|")
+    for method in ("hmm", "seqslam") if order else ("hmm",):
+        per = _history_bytes(res, settings.sequence_depth, method)
+        print(
+            f"| {method} | {per:,.0f} | {per * hist / 1024:,.1f} KiB "
+            f"| {per * hist * most / 2**20:,.1f} MiB |"
+        )
     if scratch is not None:
         scratch.cleanup()
     return 0

@@ -61,7 +61,7 @@ class Settings(BaseSettings):
         1000, ge=1, description="sessions kept at once; the least recently used is evicted"
     )
     session_history: int = Field(
-        50, ge=1, le=1000, description="shortlists kept per session (the longest sequence)"
+        20, ge=1, le=1000, description="shortlists kept per session (the longest sequence)"
     )
     session_ttl_s: float = Field(600.0, gt=0, description="a session idle this long expires")
     sequence_length: int = Field(

@@ -18,12 +18,12 @@ several shortlisted images gathers their belief, as a density would.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from evpr.datasets.geo import pairwise_m
 from evpr.sequence.observation import Observation
 from evpr.sequence.params import SequenceParams
 
@@ -47,15 +47,32 @@ def emission(cost: np.ndarray, temperature: float) -> np.ndarray:
     return np.exp(-(c - c.min()) / float(temperature))
 
 
+def _emission(ob: Observation, temperature: float) -> np.ndarray:
+    key = ("emission", float(temperature))
+    e = ob.cache.get(key)
+    if e is None:
+        e = ob.cache[key] = emission(ob.cost, temperature)
+    return e
+
+
 def transition_weights(
     prev: Observation, cur: Observation, params: SequenceParams = SequenceParams()
 ) -> np.ndarray:
-    """(K_prev, K_cur) weights ``k(i, j)`` in (0, 1 + ε] from GPS distance and elapsed time."""
+    """(K_prev, K_cur) weights ``k(i, j)`` in (0, 1 + ε] from GPS distance and elapsed time.
+
+    Cached on ``cur`` (float32, one matrix per ``params``, for its latest ``prev``): in a
+    session, each request computes only the transition to its new query.
+    """
+    hit = cur.cache.get(("transition", params))
+    if hit is not None and hit[0]() is prev:
+        return hit[1]
     dt = abs(cur.t_s - prev.t_s)
     reach = params.max_speed_mps * dt
-    g = pairwise_m(prev.latlon, cur.latlon)
+    g = prev.distances_m(cur)
     over = np.maximum(0.0, g - reach) / params.position_sigma_m
-    return np.exp(-0.5 * over**2) + params.jump_probability
+    w = (np.exp(-0.5 * over**2) + params.jump_probability).astype(np.float32)
+    cur.cache[("transition", params)] = (weakref.ref(prev), w)
+    return w
 
 
 def forward_filter(
@@ -72,11 +89,11 @@ def forward_filter(
     """
     if not observations:
         raise ValueError("forward_filter needs at least one observation")
-    b = emission(observations[0].cost, params.temperature)
+    b = _emission(observations[0], params.temperature)
     b = b / b.sum()
     for prev, cur in zip(observations[:-1], observations[1:], strict=True):
         pred = b @ transition_weights(prev, cur, params)
-        b = pred * emission(cur.cost, params.temperature)
+        b = pred * _emission(cur, params.temperature)
         total = b.sum()
         b = b / total if total > 0 else np.full(len(cur), 1.0 / len(cur))
     return Posterior(prob=b, length=len(observations))

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
+from evpr.datasets.geo import EARTH_RADIUS_M
 from evpr.errors import EvprError
+
+_SHIFT = np.int64(1) << np.int64(40)
+
+
+def route_keys(routes: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """One int64 per (route, rounded position): ``route * 2**40 + round(position)``."""
+    return routes.astype(np.int64) * _SHIFT + np.round(positions).astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -30,6 +39,9 @@ class Observation:
     cost: np.ndarray
     positions: np.ndarray | None = None
     routes: np.ndarray | None = None
+    #: Matching's per-entry caches (emissions, the transition from the previous entry), so a
+    #: session's next request computes only what its new query adds.
+    cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
@@ -58,6 +70,32 @@ class Observation:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @cached_property
+    def unit_xyz(self) -> np.ndarray:
+        """float64 (K, 3) the candidates on the unit sphere (for fast great-circle distances)."""
+        lat, lon = np.radians(self.latlon[:, 0]), np.radians(self.latlon[:, 1])
+        c = np.cos(lat)
+        return np.stack([c * np.cos(lon), c * np.sin(lon), np.sin(lat)], axis=1)
+
+    def distances_m(self, other: Observation) -> np.ndarray:
+        """float64 (K, K_other) great-circle distances to ``other``'s candidates, metres."""
+        dot = np.clip(self.unit_xyz @ other.unit_xyz.T, -1.0, 1.0)
+        chord = np.sqrt(np.maximum(0.0, 2.0 - 2.0 * dot))
+        return 2.0 * EARTH_RADIUS_M * np.arcsin(np.minimum(chord / 2.0, 1.0))
+
+    @cached_property
+    def route_table(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """SeqSLAM's lookup: sorted route keys (:func:`route_keys`) of the candidates with a
+        position, and their costs relative to the best candidate; None without positions."""
+        if self.positions is None:
+            return None
+        ok = np.isfinite(self.positions)
+        r = self.routes if self.routes is not None else np.zeros(len(self), dtype=np.int64)
+        keys = route_keys(r[ok], self.positions[ok])
+        rel = (self.cost - self.cost.min())[ok]
+        order = np.argsort(keys, kind="stable")
+        return keys[order], rel[order]
 
     @property
     def nbytes(self) -> int:

@@ -22,14 +22,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from evpr.sequence.observation import Observation
+from evpr.sequence.observation import Observation, route_keys
 from evpr.sequence.params import SequenceParams
-
-_SHIFT = np.int64(1) << np.int64(40)
-
-
-def _keys(routes: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    return routes.astype(np.int64) * _SHIFT + np.round(positions).astype(np.int64)
 
 
 def seqslam_scores(
@@ -50,21 +44,16 @@ def seqslam_scores(
     vel = np.linspace(-params.seqslam_max_step, params.seqslam_max_step, params.seqslam_steps)
     pos = np.where(has, last.positions, 0.0)
     total = np.repeat(own[:, None], len(vel), axis=1)  # (K, V)
+    route_grid = np.repeat(routes[:, None], len(vel), 1)
     for k, ob in enumerate(reversed(observations[:-1]), start=1):
-        rel = ob.cost - ob.cost.min()
-        fill = float(rel.max())
-        if ob.positions is None:
+        fill = float(ob.cost.max() - ob.cost.min())
+        table = ob.route_table
+        if table is None or len(table[0]) == 0:
             total += fill
             continue
-        ok = np.isfinite(ob.positions)
-        r = ob.routes if ob.routes is not None else np.zeros(len(ob), dtype=np.int64)
-        keys = _keys(r[ok], ob.positions[ok])
-        vals = rel[ok]
-        order = np.argsort(keys, kind="stable")
-        keys, vals = keys[order], vals[order]
-        want = _keys(np.repeat(routes[:, None], len(vel), 1), pos[:, None] - vel[None, :] * k)
-        at = np.clip(np.searchsorted(keys, want), 0, max(len(keys) - 1, 0))
-        hit = (keys[at] == want) if len(keys) else np.zeros_like(want, dtype=bool)
-        total += np.where(hit, vals[at] if len(keys) else fill, fill)
+        keys, vals = table
+        want = route_keys(route_grid, pos[:, None] - vel[None, :] * k)
+        at = np.minimum(np.searchsorted(keys, want), len(keys) - 1)
+        total += np.where(keys[at] == want, vals[at], fill)
     scores = total.min(axis=1) / len(observations)
     return np.where(has, scores, own)

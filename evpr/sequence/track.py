@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
+from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
 from evpr.sequence.hmm import forward_filter
 from evpr.sequence.observation import Observation
 from evpr.sequence.params import METHODS, SequenceParams
@@ -54,7 +54,7 @@ def estimate(
     latlon = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
     p = np.clip(np.asarray(prob, dtype=np.float64), 0.0, None)
     best = int(np.argmax(p))
-    near = pairwise_m(latlon[best : best + 1], latlon)[0] <= radius_m
+    near = distance_m(latlon[best, 0], latlon[best, 1], latlon[:, 0], latlon[:, 1]) <= radius_m
     w = p[near]
     if w.sum() > 0:
         lat, lon = np.average(latlon[near], axis=0, weights=w)

@@ -120,7 +120,7 @@ def test_hmm_on_request_and_json_bodies(make_app, windows):
         ({"sequence": 3}, 422, "need a session"),
         ({"sequence_method": "hmm"}, 422, "need a session"),
         ({"session": "a", "sequence": 0}, 422, "sequence"),
-        ({"session": "a", "sequence": 51}, 422, "EVPR_SESSION_HISTORY"),
+        ({"session": "a", "sequence": 21}, 422, "EVPR_SESSION_HISTORY"),
         ({"session": "a", "sequence_method": "viterbi"}, 422, "sequence_method"),
         ({"windows_ms": "10,abc"}, 422, "windows_ms"),
         ({"windows_ms": ",".join(["5"] * 9)}, 422, "windows_ms"),
