@@ -5,7 +5,7 @@
 | ``application/json`` | ``{"sensor": {"width", "height"}, "events": {"x", "y", "t", "p"}, ...options}`` | in the body |
 | ``application/x-npy`` | a ``.npy`` structured array with fields x, y, t, p | query ``width``, ``height`` |
 | ``application/octet-stream`` | packed little-endian 13-byte records: ``u16 x, u16 y, i64 t [us], u8 p`` (no padding; numpy ``evpr.events.EVENT_DTYPE``) | query ``width``, ``height`` |
-| ``application/x-evt3``, ``application/x-evt2`` | a Prophesee RAW chunk, ``%`` header optional | header, else query |
+| ``application/x-evt3``, ``application/x-evt2`` | a Prophesee RAW chunk, ``%`` header optional | query, else header (geometry line, plugin name, system ID), else event bounds |
 
 Every failure raises :class:`DecodeError` with the HTTP status to answer (413, 415 or 422).
 """
@@ -159,16 +159,6 @@ def decode_packed(
     return _validated(np.frombuffer(body, dtype=EVENT_DTYPE), w, h, max_events)
 
 
-def _header_geometry(header: dict) -> tuple[int | None, int | None]:
-    """``(width, height)`` from :func:`evpr.events.readers.parse_raw_header`'s dict: it parses
-    ``% geometry WxH``, ``% format EVT3;width=W;height=H`` and ``% width`` / ``% height`` into
-    the int entries ``"width"`` and ``"height"`` (unparsable values stay strings: ignored)."""
-    w, h = header.get("width"), header.get("height")
-    if isinstance(w, int) and isinstance(h, int) and w > 0 and h > 0:
-        return w, h
-    return None, None
-
-
 def decode_raw(
     body: bytes,
     kind: str,
@@ -178,22 +168,18 @@ def decode_raw(
 ) -> EventStream:
     """Prophesee EVT 3.0 / 2.0 chunk, with or without its ``%`` header.
 
-    The geometry comes from the query parameters, else from the header; when both give it they
-    must agree (the decoder checks).
+    The geometry comes from the query parameters, else from the header (its geometry line, else
+    the sensor its plugin name or system ID names), else from the events' bounds (logged as a
+    warning); when the query and the header both give it they must agree (the decoder checks).
     """
-    from evpr.events import readers
+    from evpr.events.readers.prophesee_raw import decode_raw_chunk
 
+    if (width is None) != (height is None):
+        raise DecodeError(422, "give both query parameters width and height, or neither")
+    if width is not None:
+        _geometry(width, height, f"application/x-{kind}")
     try:
-        header, _offset = readers.parse_raw_header(body)
-    except EvprError as exc:
-        raise DecodeError(422, f"invalid RAW header: {exc}") from None
-    hw, hh = _header_geometry(header)
-    width = width if width is not None else hw
-    height = height if height is not None else hh
-    w, h = _geometry(width, height, f"application/x-{kind} (no geometry in its header)")
-    decoder = readers.decode_evt3 if kind == "evt3" else readers.decode_evt2
-    try:
-        events = decoder(body, w, h)
+        events, w, h, _how = decode_raw_chunk(kind, body, width, height)
     except EvprError as exc:
         raise DecodeError(422, f"invalid {kind.upper()} data: {exc}") from None
     _check_limit(len(events), max_events)

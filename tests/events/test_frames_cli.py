@@ -172,3 +172,20 @@ def test_real_recording(tmp_path, real_events_dir):
     f = cv2.imread(str(out / doc["frames"][0]["file"]), cv2.IMREAD_UNCHANGED)
     assert f.shape == (180, 240) and (f == 0).sum() > 100 and f.max() == 255
     assert doc["skipped_empty"] == 0 and doc["events_read"] == 20_000
+
+
+@pytest.mark.parametrize(
+    ("name", "geometry"),
+    [
+        ("rpg_shapes_rotation_davis240c.txt", (240, 180)),  # no header: the events' bounds
+        ("evt2_sparklers_gen3_640x480.raw", (640, 480)),  # % plugin_name hal_plugin_gen3_fx3
+        ("dvxplorer_320x240.aedat4", (320, 240)),
+        ("ros1_event_packets_evt3_640x480.bag", (640, 480)),
+    ],
+)
+def test_every_real_recording_without_flags(tmp_path, real_events_dir, name, geometry):
+    """``events frames`` with no --sensor: each real recording on its own sensor's grid."""
+    out = frames_cli.main(real_events_dir / name, tmp_path / "f", max_frames=2)
+    doc = json.loads((out / "frames.json").read_text())
+    f = cv2.imread(str(out / doc["frames"][0]["file"]), cv2.IMREAD_UNCHANGED)
+    assert f.shape == geometry[::-1]

@@ -179,8 +179,8 @@ def test_evt3_chunk_api_header_and_geometry():
     bare = encode_evt3(ev, 640, 480, header=False)
     got = decode_evt3(bare, 640, 480)  # sensor clock: t modulo 2**24
     np.testing.assert_array_equal(got["t"], ev["t"] - (5_000_000 >> 24 << 24))
-    with pytest.raises(EventFormatError, match="geometry"):
-        decode_evt3(bare)
+    # no geometry anywhere: the events' bounds, rounded up to a Prophesee sensor
+    np.testing.assert_array_equal(decode_evt3(bare)["x"], got["x"])
     with pytest.raises(EventFormatError, match="not 320x240"):
         decode_evt3(data, 320, 240)
     with pytest.raises(EventFormatError, match="half a 16-bit word"):

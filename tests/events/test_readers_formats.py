@@ -16,6 +16,7 @@ from evpr.events.readers import (
     encode_evt3,
     iter_window_bounds,
     iter_windows,
+    open_events,
     read_events,
 )
 from evpr.events.readers.rosbag1 import EVENT_ARRAY, EVENT_PACKET, typestore
@@ -369,19 +370,42 @@ def test_missing_file(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["npy", "text"])
-def test_geometry_required(written, name):
-    with pytest.raises(EventFormatError, match="--sensor"):
-        read_events(written[name])
+def test_geometry_from_bounds_with_a_warning(written, name, caplog):
+    """No geometry in the file: the smallest common sensor holding the events, said loudly."""
+    stream, _ = read_events(written[name])
+    assert (stream.width, stream.height) == (W, H)  # 346x260: a DAVIS346's events
+    assert "inferred from the events' bounds" in caplog.text
+    stream, _ = read_events(written[name], sensor="400x300")  # --sensor still decides
+    assert (stream.width, stream.height) == (400, 300)
 
 
-def test_raw_without_geometry(events, tmp_path):
-    path = tmp_path / "gen3.raw"
+@pytest.mark.parametrize(
+    ("lines", "geometry", "how"),
+    [
+        (b"% plugin_name hal_plugin_gen41_evk3\n% system_ID 48\n", (1280, 720), "plugin_name"),
+        (b"% plugin_name hal_plugin_imx636_evk4\n", (1280, 720), "plugin_name"),
+        (b"% plugin_name hal_plugin_genx320_mp\n", (320, 320), "plugin_name"),
+        (b"% plugin_name hal_plugin_gen3_fx3\n", (640, 480), "plugin_name"),
+        (b"% system_ID 48\n", (1280, 720), "system_ID"),
+        (b"% system_ID 0x34\n", (640, 512), "system_ID"),  # IMX637
+        (b"% sensor_name IMX646\n", (1280, 720), "sensor_name"),
+        (b"% system_ID 9999\n", (640, 480), "event bounds"),  # unknown: 346x260 -> VGA
+        (b"", (640, 480), "event bounds"),
+    ],
+)
+def test_raw_without_geometry_line(events, tmp_path, lines, geometry, how):
+    """A RAW header without a geometry line (older Metavision): the sensor its plugin name,
+    system ID or sensor name names, else the events' bounds; --sensor overrides both."""
+    path = tmp_path / "old.raw"
+    events = events[(events["x"] < geometry[0]) & (events["y"] < geometry[1])]
     data = encode_evt3(events, W, H)
-    path.write_bytes(b"% evt 3.0\n" + data[data.index(b"% end\n") + 6 :])
-    with pytest.raises(EventFormatError, match="pass --sensor"):
-        read_events(path)
-    stream, fmt = read_events(path, sensor="346x260")
-    assert fmt == "evt3" and len(stream) == len(events)
+    path.write_bytes(lines + b"% evt 3.0\n" + data[data.index(b"% end\n") + 6 :])
+    src = open_events(path)
+    assert (src.width, src.height) == geometry and how in src.extra["geometry_from"]
+    stream, fmt = read_events(path)
+    assert fmt == "evt3" and len(stream) == len(events) and stream.width == geometry[0]
+    stream, _ = read_events(path, sensor="346x260")
+    assert (stream.width, stream.height) == (346, 260) and len(stream) == len(events)
 
 
 def test_outside_sensor(written):

@@ -9,18 +9,17 @@ import numpy as np
 import pytest
 
 from evpr.cli import main as cli_main
-from evpr.errors import EventFormatError
 from evpr.events.readers import iter_window_bounds, open_events, read_events
 
 # file, --sensor, format, events, t_first_us, t_last_us, ON count, width, height (README.md)
 REAL = [
-    ("evt2_sparklers_gen3_640x480.raw", "640x480", "evt2",
+    ("evt2_sparklers_gen3_640x480.raw", None, "evt2",
      521_252, 913_716_224, 913_812_095, 185_861, 640, 480),
     ("ros1_event_packets_evt3_640x480.bag", None, "rosbag1-evt3",
      343_474, 7_139_845, 9_218_023, 125_183, 640, 480),
     ("dvxplorer_320x240.aedat4", None, "aedat4",
      111_954, 1_605_537_493_718_345, 1_605_537_494_308_262, 55_023, 320, 240),
-    ("rpg_shapes_rotation_davis240c.txt", "240x180", "text",
+    ("rpg_shapes_rotation_davis240c.txt", None, "text",
      20_000, 2_097_134, 2_195_729, 8_560, 240, 180),
 ]  # fmt: skip
 IDS = [r[2] for r in REAL]
@@ -51,13 +50,16 @@ def test_real_cli_info(real_events_dir, capsys, fname, sensor, fmt, n, t_first, 
     }  # fmt: skip
 
 
-def test_real_raw_needs_sensor(real_events_dir, capsys):
+def test_real_raw_geometry_from_its_plugin_name(real_events_dir, capsys):
+    """The Gen3 sample's header has no geometry line, only ``% plugin_name hal_plugin_gen3_fx3``
+    and ``% system_ID 21``: they name a 640x480 sensor, with no flags."""
     path = real_events_dir / "evt2_sparklers_gen3_640x480.raw"
-    with pytest.raises(EventFormatError, match="pass --sensor"):
-        read_events(path)
-    assert cli_main(["events", "info", str(path)]) == 2
-    err = capsys.readouterr().err
-    assert "--sensor" in err and str(path) in err and "Traceback" not in err
+    src = open_events(path)
+    assert (src.width, src.height) == (640, 480)
+    assert src.extra["geometry_from"] == "% plugin_name hal_plugin_gen3_fx3"
+    assert cli_main(["events", "info", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["width"], info["height"], info["events"]) == (640, 480, 521_252)
 
 
 def test_real_bag_triggers_are_not_cd_events(real_events_dir):

@@ -136,3 +136,12 @@ def test_a_sensor_of_another_aspect_is_cropped_onto_the_grid(client, window, res
     png = base64.b64decode(out["frame_png_base64"])
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     np.testing.assert_array_equal(img, reference_frame(resources, other))
+
+
+def test_a_real_raw_file_without_a_geometry_line(client, real_events_dir):
+    """The Gen3 sample as one EVT 2.0 body, no query geometry: its header names a 640x480
+    sensor (``% plugin_name hal_plugin_gen3_fx3``), mapped onto the model's grid (#15)."""
+    body = (real_events_dir / "evt2_sparklers_gen3_640x480.raw").read_bytes()
+    r = client.post("/localize", content=body, headers={"content-type": "application/x-evt2"})
+    assert r.status_code == 200, r.text
+    assert r.json()["window"]["events_received"] == 521_252

@@ -168,8 +168,14 @@ def test_422_bad_raw_chunks(client, window):
     w, h = window.width, window.height
     ev = window.events
     no_header = encode_evt3(ev, w, h, header=False)
-    r = client.post("/localize", content=no_header, headers={"content-type": "application/x-evt3"})
-    _detail(r, 422, "geometry")
+    # half a geometry in the query
+    r = client.post(
+        "/localize",
+        content=no_header,
+        params={"width": w},
+        headers={"content-type": "application/x-evt3"},
+    )
+    _detail(r, 422, "both")
     # an EVT 2.0 chunk sent as EVT 3.0
     r = client.post(
         "/localize", content=encode_evt2(ev, w, h), headers={"content-type": "application/x-evt3"}
@@ -183,13 +189,22 @@ def test_422_bad_raw_chunks(client, window):
         headers={"content-type": "application/x-evt3"},
     )
     _detail(r, 422, f"{w}x{h}")
-    # a header without geometry and no query geometry
+
+
+def test_raw_chunks_without_geometry_are_answered(client, window):
+    """No geometry in the query or a geometry line (#15): the sensor the header's plugin name
+    names, else the events' bounds (a 346x260 sensor's events: 640x480, the smallest Prophesee
+    sensor holding them); the events are mapped onto the model grid either way."""
+    no_header = encode_evt3(window.events, window.width, window.height, header=False)
+    for body in (no_header, b"% evt 3.0\n% end\n" + no_header):
+        r = client.post("/localize", content=body, headers={"content-type": "application/x-evt3"})
+        assert r.status_code == 200, r.text
+        assert r.json()["window"]["events_received"] == len(window)
+    named = b"% evt 3.0\n% plugin_name hal_plugin_gen41_evk3\n% system_ID 48\n% end\n"
     r = client.post(
-        "/localize",
-        content=b"% evt 3.0\n% end\n" + no_header,
-        headers={"content-type": "application/x-evt3"},
+        "/localize", content=named + no_header, headers={"content-type": "application/x-evt3"}
     )
-    _detail(r, 422, "geometry")
+    assert r.status_code == 200, r.text
 
 
 # --- 422: window and options ---------------------------------------------------------------

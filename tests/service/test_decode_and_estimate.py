@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from evpr.events.readers import encode_evt3, parse_raw_header
+from evpr.events.readers.raw_header import header_geometry
 from evpr.events.types import EVENT_DTYPE, make_events
-from service.decode import DecodeError, _header_geometry, decode_body, decode_raw, media_type
+from service.decode import DecodeError, decode_body, decode_raw, media_type
 from service.pipeline import RADIUS_M, _haversine_m, estimate_location
 
 
@@ -27,14 +28,14 @@ def _events(n=50, w=64, h=48, seed=0):
         (b"% evt 3.0\n% geometry 640x480\n", (640, 480)),
         (b"% format EVT3;width=1280;height=720\n", (1280, 720)),
         (b"% Width 320\n% Height 240\n", (320, 240)),
-        (b"% evt 3.0\n% width abc\n% height 10\n", (None, None)),
-        (b"% evt 3.0\n", (None, None)),
-        (b"", (None, None)),
+        (b"% evt 3.0\n% width abc\n% height 10\n", None),
+        (b"% evt 3.0\n", None),
+        (b"", None),
     ],
 )
 def test_header_geometry_reads_the_parsed_header(header, geometry):
     parsed, _ = parse_raw_header(header + b"% end\n" if header else b"")
-    assert _header_geometry(parsed) == geometry
+    assert header_geometry(parsed) == geometry
 
 
 def test_raw_geometry_from_the_header_or_the_query():
@@ -46,9 +47,17 @@ def test_raw_geometry_from_the_header_or_the_query():
     bare = encode_evt3(ev, 64, 48, header=False)
     got = decode_raw(bare, "evt3", 64, 48)
     np.testing.assert_array_equal(got.events[["x", "y", "p"]], ev[["x", "y", "p"]])
+    # no geometry anywhere: the events' bounds (64x48 here), rounded up to a Prophesee sensor
+    got = decode_raw(bare, "evt3", None, None)
+    assert (got.width, got.height) == (304, 240)  # Gen1 ATIS, the smallest
+    # a header naming its sensor but no geometry line (older Metavision)
+    named = b"% evt 3.0\n% plugin_name hal_plugin_gen41_evk3\n% system_ID 48\n% end\n" + bare
+    got = decode_raw(named, "evt3", None, None)
+    assert (got.width, got.height) == (1280, 720)
+    assert (decode_raw(named, "evt3", 64, 48).width, got.height) == (64, 720)  # the query wins
     with pytest.raises(DecodeError) as err:
-        decode_raw(bare, "evt3", None, None)
-    assert err.value.status == 422
+        decode_raw(bare, "evt3", 64, None)
+    assert err.value.status == 422 and "both" in err.value.detail
 
 
 def test_packed_records_are_13_bytes_little_endian():

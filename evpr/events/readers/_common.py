@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,9 +78,16 @@ def parse_sensor(sensor: str | Sensor | None) -> Sensor | None:
 
 
 def resolve_geometry(
-    path: Path, fmt: str, from_file: Sensor | None, sensor: Sensor | None
+    path: Path,
+    fmt: str,
+    from_file: Sensor | None,
+    sensor: Sensor | None,
+    sample: Callable[[], np.ndarray] | None = None,
 ) -> Sensor:
-    """The file's own geometry if it has one, else ``sensor``, else an error saying what to pass."""
+    """The file's own geometry if it has one, else ``sensor``, else the geometry of the events'
+    bounds (``sample()``: some of the file's events, rounded up to a standard sensor by
+    :func:`evpr.events.readers.sensors.geometry_from_bounds`, with a warning), else an error
+    saying what to pass."""
     if from_file is not None:
         if sensor is not None and tuple(sensor) != tuple(from_file):
             log.warning(
@@ -92,6 +99,19 @@ def resolve_geometry(
         return int(from_file[0]), int(from_file[1])
     if sensor is not None:
         return sensor
+    if sample is not None:
+        from evpr.events.readers.sensors import STANDARD_ANY, geometry_from_bounds
+
+        w, h = geometry_from_bounds(sample(), STANDARD_ANY)
+        log.warning(
+            "%s: the %s file does not say its sensor geometry; %dx%d inferred from the events' "
+            "bounds (pass --sensor WxH if that is wrong)",
+            path,
+            fmt,
+            w,
+            h,
+        )
+        return w, h
     raise EventFormatError(
         f"{path}: the {fmt} file does not say its sensor geometry; pass --sensor WxH "
         "(sensor=(width, height) in Python), e.g. --sensor 640x480"

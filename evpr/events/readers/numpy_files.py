@@ -54,7 +54,13 @@ def open_npy(path: Path, sensor: Sensor | None = None) -> Source:
     except Exception as exc:  # numpy raises ValueError, OSError, EOFError, SyntaxError...
         raise EventFormatError(f"{path}: not a readable .npy file ({exc})") from None
     cols = _structured_columns(arr, path, "the array")
-    width, height = resolve_geometry(path, "npy", None, sensor)
+    width, height = resolve_geometry(
+        path,
+        "npy",
+        None,
+        sensor,
+        lambda: columns_to_events({k: arr[v] for k, v in cols.items()}, path),
+    )
 
     def chunks() -> Iterator[np.ndarray]:
         for a, b in slices(arr):

@@ -2,10 +2,16 @@
 
 The file is read in chunks of :data:`CHUNK_BYTES` and fed to the stateful decoder, so memory
 stays bounded and time wraps are tracked across the whole file.
+
+Geometry, in order: ``sensor`` when given (``--sensor``, the service's query parameters); the
+header's ``% geometry`` / ``% format ...;width=;height=`` lines; the sensor its plugin name or
+system ID names (:mod:`evpr.events.readers.sensors`); else the events' bounds (of the first
+chunk, rounded up to a standard sensor), with a warning.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -16,10 +22,15 @@ from evpr.events.readers._common import CorruptEventsError, Sensor, Source, reso
 from evpr.events.readers.evt2 import Evt2Decoder
 from evpr.events.readers.evt3 import Evt3Decoder
 from evpr.events.readers.raw_header import header_geometry, parse_raw_header
+from evpr.events.readers.sensors import geometry_from_bounds, sensor_from_header
 from evpr.events.types import validate_events
+
+log = logging.getLogger(__name__)
 
 CHUNK_BYTES = 8 << 20
 _HEADER_PROBE = 1 << 16
+#: Decoding grid while the geometry is unknown: EVT 2.0 / 3.0 addresses have 11 bits.
+_PROVISIONAL = (2048, 2048)
 DECODERS = {"evt2": Evt2Decoder, "evt3": Evt3Decoder}
 
 
@@ -51,11 +62,18 @@ def open_raw(path: Path, sensor: Sensor | None = None) -> Source:
     size = path.stat().st_size
     if size <= offset:
         raise EventFormatError(f"{path}: the file has a header but no event data (empty)")
-    width, height = resolve_geometry(
-        path, f"RAW {version.upper()}", header_geometry(header), sensor
-    )
+    geo, how = header_geometry(header), "header"
+    if sensor is not None and geo is None:
+        how = "given"
+    elif geo is None:
+        with path.open("rb") as f:
+            f.seek(offset)
+            first = f.read(CHUNK_BYTES)
+        *geo, how = infer_geometry(version, header, first, header.get("t0", 0), str(path))
+    width, height = resolve_geometry(path, f"RAW {version.upper()}", geo, sensor)
     decoder = make_decoder(version, width, height, header.get("t0", 0))
     src = Source(version, width, height, iter(()))
+    src.extra["geometry_from"] = how
     src.chunks = _chunks(path, offset, decoder, src)
     return src
 
@@ -76,6 +94,57 @@ def _chunks(path: Path, offset: int, decoder, src: Source) -> Iterator[np.ndarra
     src.extra["dropped_untimed"] = decoder.dropped_untimed
 
 
+def infer_geometry(
+    version: str, header: dict, payload: bytes, t0: int = 0, what: str = "RAW data"
+) -> tuple[int, int, str]:
+    """Geometry of RAW data whose header gives none: ``(width, height, how)``.
+
+    ``how`` names the source: the header line naming the sensor, or ``"event bounds"`` (the
+    bounds of ``payload``'s events rounded up to a standard sensor, logged as a warning).
+    """
+    known = sensor_from_header(header)
+    if known is not None:
+        w, h, why = known
+        log.info("%s: no geometry line; %s is a %dx%d sensor", what, why, w, h)
+        return w, h, why
+    dec = make_decoder(version, *_PROVISIONAL, t0)
+    events = dec.decode(payload)
+    w, h = geometry_from_bounds(events)
+    log.warning(
+        "%s: the header names no sensor geometry; %dx%d inferred from the events' bounds "
+        "(pass --sensor WxH, or width/height, if that is wrong)",
+        what,
+        w,
+        h,
+    )
+    return w, h, "event bounds"
+
+
+def decode_raw_chunk(
+    version: str, data: bytes, width: int | None = None, height: int | None = None
+) -> tuple[np.ndarray, int, int, str]:
+    """One RAW byte chunk (``%`` header optional): ``(events, width, height, how)``.
+
+    The geometry: ``width``/``height`` when given (they must agree with a header that gives
+    one), else the header's, else :func:`infer_geometry`; ``how`` is ``"given"``,
+    ``"header"`` or what :func:`infer_geometry` says.
+    """
+    what = f"{'EVT 3.0' if version == 'evt3' else 'EVT 2.0'} data"
+    data = bytes(data)
+    if not data:
+        raise EventFormatError(f"{what}: empty body")
+    header, offset = parse_raw_header(data)
+    if header.get("version") not in (None, version):
+        raise EventFormatError(f"{what}: the header says {header['version']}, not {version}")
+    how = "given" if width is not None and height is not None else "header"
+    if (width is None or height is None) and header_geometry(header) is None:
+        width, height, how = infer_geometry(version, header, data[offset:], header.get("t0", 0))
+    events = _decode_chunk(version, data, width, height, what)
+    if width is None or height is None:
+        width, height = header_geometry(header)
+    return events, int(width), int(height), how
+
+
 def _decode_chunk(
     version: str, data: bytes, width: int | None, height: int | None, what: str
 ) -> np.ndarray:
@@ -88,10 +157,9 @@ def _decode_chunk(
     geo = header_geometry(header)
     if width is None or height is None:
         if geo is None:
-            raise EventFormatError(
-                f"{what}: the sensor geometry is needed (no '% geometry' header in the data)"
-            )
-        width, height = geo
+            width, height, _ = infer_geometry(version, header, data[offset:], header.get("t0", 0))
+        else:
+            width, height = geo
     elif geo is not None and geo != (width, height):
         raise EventFormatError(
             f"{what}: the header says the sensor is {geo[0]}x{geo[1]}, not {width}x{height}"

@@ -55,14 +55,22 @@ def _parse(block: bytes, path: Path, first_line: int) -> np.ndarray:
 
 
 def open_text(path: Path, sensor: Sensor | None = None) -> Source:
-    """Open a ``t x y p`` text file; its geometry must come from ``sensor``."""
+    """Open a ``t x y p`` text file; its geometry comes from ``sensor``, else from the bounds of
+    its first block's events (with a warning)."""
     with path.open("rb") as f:
         head = f.read(4096)
     if not looks_like_text(head):
         raise EventFormatError(
             f"{path}: not an event text file: the first line is not four numbers 't[s] x y p'"
         )
-    width, height = resolve_geometry(path, "text", None, sensor)
+
+    def first_block() -> np.ndarray:
+        with path.open("rb") as f:
+            data = f.read(BLOCK_BYTES)
+        cut = data.rfind(b"\n") + 1 if len(data) == BLOCK_BYTES else len(data)
+        return _parse(data[:cut], path, 1)
+
+    width, height = resolve_geometry(path, "text", None, sensor, first_block)
 
     def chunks() -> Iterator[np.ndarray]:
         line = 1
