@@ -27,6 +27,7 @@ FORBIDDEN = {
     "index_builder.build": ["torch", "evpr.model", "evpr.training", "model_export", "service"],
     "service.app": ["torch", "evpr.model", "evpr.training", "model_export", "index_builder"],
     "evpr.client": ["torch", "onnxruntime", "faiss", "fastapi"],
+    "evpr.sequence": ["torch", "onnxruntime", "faiss", "fastapi", "cv2", "evpr.runtime"],
 }
 
 
