@@ -280,7 +280,11 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             return JSONResponse({"ready": False, "reason": holder.reason}, status_code=503)
         return {"ready": True, "model": res.models_dir.name, "index": res.index_info()["id"]}
 
-    @app.get("/metrics")
+    @app.get(
+        "/metrics",
+        response_class=Response,
+        responses={200: {"content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}}}},
+    )
     async def metrics_route(m: MetricsDep):
         """Prometheus text exposition."""
         return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
@@ -412,7 +416,11 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             admission.leave()
             m.in_flight.dec()
 
-    @app.post("/admin/reload", responses=_ERRORS, dependencies=[AuthDep])
+    @app.post(
+        "/admin/reload",
+        responses={**_ERRORS, 400: {"model": ErrorOut, "description": "the body is not JSON"}},
+        dependencies=[AuthDep],
+    )
     async def reload(
         holder: HolderDep,
         s: SettingsDep,

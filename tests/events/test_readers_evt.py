@@ -208,3 +208,13 @@ def test_parse_raw_header_variants():
     h, off = parse_raw_header(b"% evt 3.0\n%\x80\x01\x00\n")
     assert off == 10
     assert parse_raw_header(b"\x00\x80") == ({}, 0)
+
+
+def test_a_header_t0_that_is_not_a_number_is_ignored():
+    """Found by the fuzz run (tests/fuzz): '% t0 e0' crashed the decoder's int()."""
+    ev = _events(np.arange(20) * 997 + 5_000)
+    bare = encode_evt3(ev, 640, 480, header=False)
+    header, _ = parse_raw_header(b"% evt 3.0\n% t0 e0\n% end\n")
+    assert "t0" not in header
+    got = decode_evt3(b"% evt 3.0\n% geometry 640x480\n% t0 e0\n% end\n" + bare)
+    np.testing.assert_array_equal(got["x"], ev["x"])

@@ -80,8 +80,11 @@ def _interpret(header: dict, key: str, value: str) -> None:
             header["width"], header["height"] = int(m.group(1)), int(m.group(2))
     elif key in ("width", "height") and value.isdigit():
         header[key] = int(value)
-    elif key == "t0" and value.isdigit():
-        header["t0"] = int(value)
+    elif key == "t0":  # faery's extension; anything but a number is ignored (t0 = 0)
+        if value.isdigit():
+            header["t0"] = int(value)
+        else:
+            header.pop("t0", None)
 
 
 def header_geometry(header: dict) -> tuple[int, int] | None:
