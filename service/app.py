@@ -21,6 +21,7 @@ from evpr.errors import EmptyWindowError, EvprError
 from evpr.sequence import SequenceParams
 from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
+from service.logs import RequestIdMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.pipeline import localize_with_shortlist
 from service.resources import ResourceHolder, Resources, load_resources
@@ -245,6 +246,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     app.state.sessions = sessions
     app.state.limiter = None
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(RequestIdMiddleware)  # outermost: the id covers every log line
     app.include_router(sessions_router)
 
     def limiter() -> anyio.CapacityLimiter:

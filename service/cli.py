@@ -22,6 +22,9 @@ def register(subparsers) -> None:
     p.add_argument("--ort-threads", type=int, help="ONNX Runtime intra-op threads")
     p.add_argument("--faiss-threads", type=int, help="FAISS OpenMP threads")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
+    p.add_argument(
+        "--log-format", choices=("json", "text"), help="log lines (default json, EVPR_LOG_FORMAT)"
+    )
     p.set_defaults(func=_run)
 
 
@@ -38,6 +41,7 @@ def settings_from_args(args: argparse.Namespace):
         "ort_threads": args.ort_threads,
         "faiss_threads": args.faiss_threads,
         "log_level": args.log_level,
+        "log_format": getattr(args, "log_format", None),
     }
     from pydantic import ValidationError
 
@@ -55,13 +59,18 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
+    import logging.config
+
     import uvicorn
 
     from evpr.errors import EvprError
     from service.app import create_app
+    from service.logs import log_config
     from service.resources import load_resources
 
     settings = settings_from_args(args)
+    config = log_config(settings.log_format, settings.log_level)
+    logging.config.dictConfig(config)
     if not settings.index_dir or not settings.models_dir:
         raise EvprError("evpr serve needs --index INDEX_DIR and --models MODEL_DIR")
     # Load (and cross-check) before binding the port: a broken directory is a CLI error.
@@ -74,6 +83,8 @@ def _run(args: argparse.Namespace) -> int:
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
+        log_config=config,
+        access_log=False,  # service.logs writes one access line per request, with its id
         timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
     return 0

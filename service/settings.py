@@ -35,6 +35,9 @@ class Settings(BaseSettings):
         10.0, gt=0, description="on SIGTERM, wait this long for requests in flight"
     )
     log_level: str = Field("info", description="uvicorn log level")
+    log_format: Literal["json", "text"] = Field(
+        "json", description="json: one JSON object a line, with the request id; text: readable"
+    )
 
     default_top_k: int = Field(10, ge=1, le=1000)
     default_rerank_depth: int | None = Field(
