@@ -303,3 +303,42 @@ def test_openapi_schema_has_no_dangling_references(make_app):
     props = body["schema"]["properties"]
     assert props["sensor"]["properties"]["width"]["type"] == "integer"
     assert set(props["events"]["properties"]) == {"x", "y", "t", "p"}
+
+
+def test_reloads_under_load_fail_no_request(
+    make_app, window, index_dir, index_copy, mismatched_index
+):
+    """8 clients query without pause while the index is reloaded back and forth 6 times and
+    once to a broken index (#15): every request answers 200, each from one whole index, and
+    the broken reload is refused (409) with the last good index still serving."""
+    app = make_app(workers=2, max_queue=32)
+    dirs = [str(index_copy), str(index_dir)] * 3
+
+    async def scenario():
+        async with _async_client(app) as c:
+            stop = asyncio.Event()
+            seen: list[tuple[int, str]] = []
+
+            async def client():
+                while not stop.is_set():
+                    r = await c.post("/localize", **octet(window))
+                    seen.append((r.status_code, r.json().get("index", {}).get("dir", r.text)))
+
+            tasks = [asyncio.create_task(client()) for _ in range(8)]
+            await asyncio.sleep(0.2)
+            for d in dirs:
+                r = await c.post("/admin/reload", json={"index_dir": d})
+                assert r.status_code == 200, r.text
+                await asyncio.sleep(0.1)
+            bad = await c.post("/admin/reload", json={"index_dir": str(mismatched_index)})
+            assert bad.status_code == 409 and "does not match" in bad.json()["detail"]
+            await asyncio.sleep(0.1)
+            stop.set()
+            await asyncio.gather(*tasks)
+            return seen
+
+    seen = asyncio.run(scenario())
+    assert len(seen) >= 16
+    assert [s for s, _ in seen if s != 200] == []
+    assert {d for _, d in seen} <= {str(index_dir), str(index_copy)}
+    assert seen[-1][1] == str(index_dir)  # the last good reload serves after the refused one
