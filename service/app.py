@@ -402,7 +402,19 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 return out
 
             try:
-                out = await anyio.to_thread.run_sync(work, limiter=limiter())
+                with anyio.fail_after(s.request_timeout_s):
+                    # abandoned on timeout: the computation ends in its thread, unanswered
+                    out = await anyio.to_thread.run_sync(
+                        work, limiter=limiter(), abandon_on_cancel=True
+                    )
+            except TimeoutError:
+                m.timeouts.inc()
+                raise _error(
+                    503,
+                    f"the request took longer than {s.request_timeout_s:g} s "
+                    "(EVPR_REQUEST_TIMEOUT_S); retry later",
+                    {"Retry-After": "1"},
+                ) from None
             except DecodeError as exc:
                 raise _error(exc.status, exc.detail) from None
             except EmptyWindowError as exc:

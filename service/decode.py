@@ -5,7 +5,7 @@
 | ``application/json`` | ``{"sensor": {"width", "height"}, "events": {"x", "y", "t", "p"}, ...options}`` | in the body |
 | ``application/x-npy`` | a ``.npy`` structured array with fields x, y, t, p | query ``width``, ``height`` |
 | ``application/octet-stream`` | packed little-endian 13-byte records: ``u16 x, u16 y, i64 t [us], u8 p`` (no padding; numpy ``evpr.events.EVENT_DTYPE``) | query ``width``, ``height`` |
-| ``application/x-evt3``, ``application/x-evt2`` | a Prophesee RAW chunk, ``%`` header optional | query, else header (geometry line, plugin name, system ID), else event bounds |
+| ``application/x-evt3``, ``application/x-evt2``, ``application/x-evt21`` | a Prophesee RAW chunk, ``%`` header optional | query, else header (geometry line, plugin name, system ID), else event bounds |
 
 Every failure raises :class:`DecodeError` with the HTTP status to answer (413, 415 or 422).
 """
@@ -28,6 +28,7 @@ CONTENT_TYPES = (
     "application/octet-stream",
     "application/x-evt3",
     "application/x-evt2",
+    "application/x-evt21",
 )
 
 

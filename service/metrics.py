@@ -7,6 +7,7 @@
 | ``evpr_events_per_query`` | histogram | events in the window used (after sensor mapping) |
 | ``evpr_requests_in_flight`` | gauge | admitted ``/localize`` requests |
 | ``evpr_rejected_saturated_total`` | counter | ``/localize`` answered 503 because ``max_queue`` were admitted |
+| ``evpr_request_timeouts_total`` | counter | ``/localize`` answered 503 after ``EVPR_REQUEST_TIMEOUT_S`` |
 | ``evpr_index_size`` | gauge | images in the loaded index |
 | ``evpr_ready`` | gauge | 1 when models and index are loaded |
 | ``evpr_model_info``, ``evpr_index_info`` | info | preset, precision, sha256s; index dir, id, factory |
@@ -45,6 +46,11 @@ class Metrics:
         self.rejected = Counter(
             "evpr_rejected_saturated",
             "/localize requests refused with 503 (max_queue admitted)",
+            registry=r,
+        )
+        self.timeouts = Counter(
+            "evpr_request_timeouts",
+            "/localize requests answered 503 after EVPR_REQUEST_TIMEOUT_S",
             registry=r,
         )
         self.index_size = Gauge("evpr_index_size", "Images in the loaded index", registry=r)

@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="413 above this")
     max_events: int = Field(5_000_000, ge=1, description="413 for chunks with more events")
     body_timeout_s: float = Field(30.0, gt=0, description="408 if the body takes longer")
+    request_timeout_s: float = Field(
+        30.0, gt=0, description="503 if decoding and computing a request take longer"
+    )
     api_key: str | None = Field(None, description="if set, /localize and /admin need a Bearer key")
 
     shutdown_timeout_s: float = Field(

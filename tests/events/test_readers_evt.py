@@ -15,7 +15,7 @@ from evpr.events.readers import (
 )
 from evpr.events.readers.evt2 import Evt2Decoder
 from evpr.events.readers.evt3 import Evt3Decoder
-from evpr.events.types import EVENT_DTYPE
+from evpr.events.types import EVENT_DTYPE, make_events
 
 
 def TH(v):  # noqa: N802 - EVT3 word constructors, named as in Prophesee's spec
@@ -218,3 +218,65 @@ def test_a_header_t0_that_is_not_a_number_is_ignored():
     assert "t0" not in header
     got = decode_evt3(b"% evt 3.0\n% geometry 640x480\n% t0 e0\n% end\n" + bare)
     np.testing.assert_array_equal(got["x"], ev["x"])
+
+
+def _evt21_file(events: np.ndarray, w: int, h: int) -> bytes:
+    """EVT 2.1 written word by word from Prophesee's format description, in plain Python (no
+    third-party EVT 2.1 codec exists here: faery 0.7.1's panics "not yet implemented"). Events
+    of one (time, y, polarity, 32-pixel group) share a mask word."""
+    words, high = [], None
+    groups: dict = {}
+    for e in events:
+        groups.setdefault((int(e["t"]), int(e["p"]), int(e["y"]), int(e["x"]) // 32), []).append(
+            int(e["x"]) % 32
+        )
+    for (t, p, y, gx), bits in sorted(groups.items()):
+        if t >> 6 != high:
+            high = t >> 6
+            words.append((0x8 << 60) | ((high & 0x0FFFFFFF) << 32))
+        mask = sum(1 << b for b in set(bits))
+        words.append((p << 60) | ((t & 0x3F) << 54) | ((gx * 32) << 43) | (y << 32) | mask)
+    header = f"% evt 2.1\n% format EVT21;width={w};height={h}\n% end\n".encode()
+    return header + np.array(words, dtype="<u8").tobytes()
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_evt21_files(tmp_path, seed):
+    """EVT 2.1 (64-bit words, 32-pixel masks; #15): read exactly, as a file (format evt21) and
+    as a service body chunk; truncation is an error."""
+    from evpr.events.readers import decode_evt21, open_events, read_events
+    from evpr.events.readers.evt21 import Evt21Decoder
+
+    rng = np.random.default_rng(seed)
+    n = 5000
+    t = np.sort(rng.integers(0, 3_000_000, n)) + 10_000_000
+    x = (rng.integers(0, 600, n) // 8) * 8 + rng.integers(0, 8, n)  # bursts: masks of several
+    ev = make_events(x, rng.integers(0, 480, n), t, rng.integers(0, 2, n))
+    key = lambda e: np.lexsort((e["x"], e["y"], e["p"], e["t"]))  # noqa: E731
+    ev = ev[key(ev)]
+    ev = ev[
+        np.concatenate(
+            (
+                [True],
+                np.any(
+                    np.diff(np.stack([ev[f].astype(np.int64) for f in "xypt"]), axis=1) != 0, axis=0
+                ),
+            )
+        )
+    ]
+    path = tmp_path / "f.raw"
+    path.write_bytes(_evt21_file(ev, 640, 480))
+    stream, fmt = read_events(path)
+    assert fmt == "evt21" and (stream.width, stream.height) == (640, 480)
+    got = stream.events[key(stream.events)]
+    assert len(got) == len(ev)
+    for f in ("x", "y", "t", "p"):
+        np.testing.assert_array_equal(got[f].astype(np.int64), ev[f].astype(np.int64))
+    assert np.all(np.diff(stream.events["t"]) >= 0)
+    assert open_events(path).extra.get("geometry_from") == "header"
+    body = decode_evt21(path.read_bytes())
+    np.testing.assert_array_equal(body["t"], stream.events["t"])
+    d = Evt21Decoder(640, 480)
+    d.decode(b"\x00" * 12)
+    with pytest.raises(EventFormatError, match="64-bit word"):
+        d.finish()

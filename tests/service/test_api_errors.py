@@ -44,7 +44,7 @@ def test_413_too_many_events(make_app, window, kind):
 
 
 # --- 415 -----------------------------------------------------------------------------------
-@pytest.mark.parametrize("ctype", ["text/plain", "application/x-evt21", None])
+@pytest.mark.parametrize("ctype", ["text/plain", "application/x-evt4", None])
 def test_415_unknown_content_type(client, window, ctype):
     args = octet(window)
     args["headers"] = {"content-type": ctype} if ctype else {}

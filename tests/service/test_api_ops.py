@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import shutil
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -342,3 +343,27 @@ def test_reloads_under_load_fail_no_request(
     assert [s for s, _ in seen if s != 200] == []
     assert {d for _, d in seen} <= {str(index_dir), str(index_copy)}
     assert seen[-1][1] == str(index_dir)  # the last good reload serves after the refused one
+
+
+def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
+    """EVPR_REQUEST_TIMEOUT_S bounds decoding + computing (#15): a 503 with Retry-After, the
+    timeout counted; the service keeps answering."""
+    real = service_app.localize_with_shortlist
+    slow = threading.Event()
+
+    def held(*args, **kw):
+        if not slow.is_set():
+            slow.set()
+            time.sleep(1.5)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(service_app, "localize_with_shortlist", held)
+    with TestClient(make_app(request_timeout_s=0.3)) as c:
+        t0 = time.perf_counter()
+        r = c.post("/localize", **octet(window))
+        assert r.status_code == 503 and r.headers["retry-after"] == "1"
+        assert "EVPR_REQUEST_TIMEOUT_S" in r.json()["detail"]
+        assert time.perf_counter() - t0 < 1.4  # answered at the limit, not when the work ended
+        time.sleep(1.3)  # the abandoned computation finishes in its thread
+        assert c.post("/localize", **octet(window)).status_code == 200
+        assert "evpr_request_timeouts_total 1.0" in c.get("/metrics").text

@@ -10,7 +10,7 @@ Public API:
 - :func:`iter_windows` ``(path, window_us, sensor=None) -> Iterator[EventStream]`` and
   :func:`iter_window_bounds` (the same with each window's ``(t_start, t_end)``)
 - :func:`open_events` -> :class:`Source` (format, geometry, lazy chunk iterator)
-- :func:`decode_evt3`, :func:`decode_evt2` (byte chunks, for the service),
+- :func:`decode_evt3`, :func:`decode_evt2`, :func:`decode_evt21` (byte chunks, for the service),
   :func:`encode_evt3`, :func:`encode_evt2`, :func:`parse_raw_header`
 - :func:`iter_dvs_event_arrays` (ROS1 ``dvs_msgs/EventArray`` messages, for importers)
 """
@@ -33,7 +33,7 @@ from evpr.events.readers._common import (
 )
 from evpr.events.readers.evt2 import encode_evt2
 from evpr.events.readers.evt3 import encode_evt3
-from evpr.events.readers.prophesee_raw import decode_evt2, decode_evt3
+from evpr.events.readers.prophesee_raw import decode_evt2, decode_evt3, decode_evt21
 from evpr.events.readers.raw_header import parse_raw_header
 from evpr.events.readers.rosbag1 import iter_dvs_event_arrays
 from evpr.events.readers.text import looks_like_text
@@ -46,6 +46,7 @@ __all__ = [
     "FORMATS",
     "Source",
     "decode_evt2",
+    "decode_evt21",
     "decode_evt3",
     "detect_format",
     "encode_evt2",
@@ -175,7 +176,7 @@ def read_events(
         topic: event topic of a ROS bag with several.
 
     Returns:
-        ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``,
+        ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``, ``evt21``,
         ``evt3``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``, ``hdf5``,
         ``parquet``.
 

@@ -21,6 +21,7 @@ from evpr.errors import EventFormatError, EventValidationError
 from evpr.events.readers._common import CorruptEventsError, Sensor, Source, resolve_geometry
 from evpr.events.readers.evt2 import Evt2Decoder
 from evpr.events.readers.evt3 import Evt3Decoder
+from evpr.events.readers.evt21 import Evt21Decoder
 from evpr.events.readers.raw_header import header_geometry, parse_raw_header
 from evpr.events.readers.sensors import geometry_from_bounds, sensor_from_header
 from evpr.events.types import validate_events
@@ -31,16 +32,19 @@ CHUNK_BYTES = 8 << 20
 _HEADER_PROBE = 1 << 16
 #: Decoding grid while the geometry is unknown: EVT 2.0 / 3.0 addresses have 11 bits.
 _PROVISIONAL = (2048, 2048)
-DECODERS = {"evt2": Evt2Decoder, "evt3": Evt3Decoder}
+DECODERS = {"evt2": Evt2Decoder, "evt21": Evt21Decoder, "evt3": Evt3Decoder}
+_NAMES = {"evt2": "EVT 2.0", "evt21": "EVT 2.1", "evt3": "EVT 3.0"}
 
 
-def make_decoder(version: str, width: int, height: int, t0: int = 0) -> Evt2Decoder | Evt3Decoder:
-    """A stateful decoder for ``version`` (``"evt2"`` or ``"evt3"``)."""
+def make_decoder(
+    version: str, width: int, height: int, t0: int = 0
+) -> Evt2Decoder | Evt21Decoder | Evt3Decoder:
+    """A stateful decoder for ``version`` (``"evt2"``, ``"evt21"`` or ``"evt3"``)."""
     try:
         return DECODERS[version](width, height, t0)
     except KeyError:
         raise EventFormatError(
-            f"unsupported Prophesee encoding {version!r} (supported: evt2, evt3)"
+            f"unsupported Prophesee encoding {version!r} (supported: evt2, evt21, evt3)"
         ) from None
 
 
@@ -70,7 +74,7 @@ def open_raw(path: Path, sensor: Sensor | None = None) -> Source:
             f.seek(offset)
             first = f.read(CHUNK_BYTES)
         *geo, how = infer_geometry(version, header, first, header.get("t0", 0), str(path))
-    width, height = resolve_geometry(path, f"RAW {version.upper()}", geo, sensor)
+    width, height = resolve_geometry(path, f"RAW {_NAMES[version]}", geo, sensor)
     decoder = make_decoder(version, width, height, header.get("t0", 0))
     src = Source(version, width, height, iter(()))
     src.extra["geometry_from"] = how
@@ -129,7 +133,7 @@ def decode_raw_chunk(
     one), else the header's, else :func:`infer_geometry`; ``how`` is ``"given"``,
     ``"header"`` or what :func:`infer_geometry` says.
     """
-    what = f"{'EVT 3.0' if version == 'evt3' else 'EVT 2.0'} data"
+    what = f"{_NAMES.get(version, version)} data"
     data = bytes(data)
     if not data:
         raise EventFormatError(f"{what}: empty body")
@@ -197,3 +201,8 @@ def decode_evt3(data: bytes, width: int | None = None, height: int | None = None
 def decode_evt2(data: bytes, width: int | None = None, height: int | None = None) -> np.ndarray:
     """Decode one EVT 2.0 byte chunk (with or without a ``%`` header); see :func:`decode_evt3`."""
     return _decode_chunk("evt2", data, width, height, "EVT 2.0 data")
+
+
+def decode_evt21(data: bytes, width: int | None = None, height: int | None = None) -> np.ndarray:
+    """Decode one EVT 2.1 byte chunk (with or without a ``%`` header); see :func:`decode_evt3`."""
+    return _decode_chunk("evt21", data, width, height, "EVT 2.1 data")
