@@ -463,3 +463,29 @@ def test_cli_info_and_errors(written, events, capsys, tmp_path):
     assert cli_main(["events", "info", str(bad)]) == 2
     err = capsys.readouterr().err
     assert str(bad) in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(("version", "w", "h"), [("dat2", 640, 480), ("dat1", 304, 240)])
+def test_prophesee_dat_written_by_faery(tmp_path, version, w, h):
+    """Prophesee DAT v1 / v2 (#15): files faery writes are read exactly, geometry from the
+    header, with no flags; a truncated one is an error naming it."""
+    faery = pytest.importorskip("faery")
+    rng = np.random.default_rng(3)
+    n = 3000
+    arr = np.zeros(n, dtype=faery.EVENTS_DTYPE)
+    arr["t"] = np.sort(rng.integers(0, 5_000_000, n)) + 1_000
+    arr["x"], arr["y"] = rng.integers(0, w, n), rng.integers(0, h, n)
+    arr["on"] = rng.integers(0, 2, n) > 0
+    path = tmp_path / "ev.dat"
+    faery.events_stream_from_array(arr, (w, h)).to_file(path, version=version)
+    stream, fmt = read_events(path)
+    assert fmt == "dat" and (stream.width, stream.height) == (w, h)
+    ev = stream.events
+    np.testing.assert_array_equal(ev["t"], arr["t"].astype(np.int64))
+    np.testing.assert_array_equal(ev["x"], arr["x"])
+    np.testing.assert_array_equal(ev["y"], arr["y"])
+    np.testing.assert_array_equal(ev["p"] > 0, arr["on"])
+    cut = tmp_path / "cut.dat"
+    cut.write_bytes(path.read_bytes()[:-3])
+    with pytest.raises(EventFormatError, match="truncated DAT"):
+        read_events(cut)

@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 #: file kinds; a RAW file's format name is its encoding (evt2 / evt3), a bag's is rosbag1-*
-FORMATS = ("npy", "npz", "text", "raw", "aedat4", "rosbag1", "hdf5", "parquet")
+FORMATS = ("npy", "npz", "text", "raw", "dat", "aedat4", "rosbag1", "hdf5", "parquet")
 
 _MAGIC = (
     (b"\x93NUMPY", "npy"),
@@ -76,6 +76,7 @@ _EXTENSIONS = {
     ".npz": "npz",
     ".txt": "text",
     ".raw": "raw",
+    ".dat": "dat",
     ".aedat4": "aedat4",
     ".bag": "rosbag1",
     ".h5": "hdf5",
@@ -105,11 +106,13 @@ def detect_format(path: str | Path) -> str:
     if head.startswith(b"#!AER-DAT"):
         raise EventFormatError(f"{path}: only AEDAT 4.0 is supported, not {head[:12]!r}")
     if head.startswith(b"%"):
+        from evpr.events.readers.dat import looks_like_dat
+
         header, _ = parse_raw_header(head)
-        if "version" in header or path.suffix.lower() == ".raw":
+        if header.get("version") in ("evt2", "evt21", "evt3") or path.suffix.lower() == ".raw":
             return "raw"
-        if path.suffix.lower() == ".dat":
-            raise EventFormatError(f"{path}: Prophesee DAT files are not supported (use RAW)")
+        if looks_like_dat(header, path):
+            return "dat"
     if looks_like_text(head):
         return "text"
     ext = _EXTENSIONS.get(path.suffix.lower())
@@ -139,6 +142,8 @@ def open_events(
         from evpr.events.readers.text import open_text as opener
     elif kind == "raw":
         from evpr.events.readers.prophesee_raw import open_raw as opener
+    elif kind == "dat":
+        from evpr.events.readers.dat import open_dat as opener
     elif kind == "aedat4":
         from evpr.events.readers.aedat4 import open_aedat4 as opener
     elif kind == "hdf5":
@@ -176,8 +181,8 @@ def read_events(
         topic: event topic of a ROS bag with several.
 
     Returns:
-        ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``, ``evt21``,
-        ``evt3``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``, ``hdf5``,
+        ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``,
+        ``evt21``, ``evt3``, ``dat``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``, ``hdf5``,
         ``parquet``.
 
     Raises:
