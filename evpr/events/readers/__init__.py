@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 #: file kinds; a RAW file's format name is its encoding (evt2 / evt3), a bag's is rosbag1-*
-FORMATS = ("npy", "npz", "text", "raw", "dat", "aedat4", "rosbag1", "hdf5", "parquet")
+FORMATS = ("npy", "npz", "text", "raw", "dat", "aedat4", "rosbag1", "rosbag2", "hdf5", "parquet")
 
 _MAGIC = (
     (b"\x93NUMPY", "npy"),
@@ -91,11 +91,15 @@ def detect_format(path: str | Path) -> str:
     Raises:
         EventFormatError: missing, empty or unrecognised file.
     """
+    from evpr.events.readers.rosbag2 import bag_directory
+
     path = Path(path)
     if not path.exists():
         raise EventFormatError(f"{path}: no such file")
+    if bag_directory(path) is not None:
+        return "rosbag2"
     if path.is_dir():
-        raise EventFormatError(f"{path}: is a directory, not an event file")
+        raise EventFormatError(f"{path}: is a directory, not an event file (nor a ROS2 bag)")
     with path.open("rb") as f:
         head = f.read(4096)
     if not head:
@@ -150,6 +154,10 @@ def open_events(
         from evpr.events.readers.hdf5 import open_hdf5 as opener
     elif kind == "parquet":
         from evpr.events.readers.parquet import open_parquet as opener
+    elif kind == "rosbag2":
+        from evpr.events.readers.rosbag2 import open_bag2
+
+        return open_bag2(path, sensor, topic)
     else:
         from evpr.events.readers.rosbag1 import open_bag
 
@@ -182,7 +190,8 @@ def read_events(
 
     Returns:
         ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``,
-        ``evt21``, ``evt3``, ``dat``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``, ``hdf5``,
+        ``evt21``, ``evt3``, ``dat``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``,
+        ``rosbag2-dvs``, ``rosbag2-evt3``, ``rosbag2-evt2``, ``rosbag2-evt21``, ``hdf5``,
         ``parquet``.
 
     Raises:

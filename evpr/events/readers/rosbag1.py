@@ -45,6 +45,8 @@ MD5 = {
     EVENT_PACKET: "8a6101b351a64529ac77bd8b71074e52",
 }
 DEFAULT_TOPICS = ("/dvs/events", "/event_camera/events")
+#: EventPacket encodings read (event_camera_codecs names)
+PACKET_ENCODINGS = ("evt3", "evt2", "evt21")
 #: EventPacket payloads are joined up to this size before decoding (the stream is the same)
 PACKET_BATCH_BYTES = 1 << 20
 
@@ -234,9 +236,10 @@ def open_bag(path: Path, sensor: Sensor | None = None, topic: str | None = None)
             store = _store_for(first[0])
             msg = store.deserialize_ros1(first[1], EVENT_PACKET)
             encoding = str(msg.encoding).lower()
-            if encoding not in ("evt3", "evt2"):
+            if encoding not in PACKET_ENCODINGS:
                 raise EventFormatError(
-                    f"{path}: EventPacket encoding {msg.encoding!r} is not supported (evt2, evt3)"
+                    f"{path}: EventPacket encoding {msg.encoding!r} is not supported "
+                    f"({', '.join(PACKET_ENCODINGS)})"
                 )
             w, h, fmt = int(msg.width), int(msg.height), f"rosbag1-{encoding}"
     except BaseException:
@@ -248,7 +251,16 @@ def open_bag(path: Path, sensor: Sensor | None = None, topic: str | None = None)
     if encoding is None:
         src.chunks = _array_chunks(reader, conns, path)
     else:
-        src.chunks = _packet_chunks(reader, conns, path, store, encoding, width, height, src)
+        src.chunks = packet_chunks(
+            _messages(reader, conns, path),
+            path,
+            lambda raw: store.deserialize_ros1(raw, EVENT_PACKET),
+            encoding,
+            width,
+            height,
+            src,
+            reader.close,
+        )
     return src
 
 
@@ -261,22 +273,36 @@ def _array_chunks(reader, conns, path: Path) -> Iterator[np.ndarray]:
         reader.close()
 
 
-def _packet_chunks(
-    reader, conns, path, store, encoding, width, height, src
+def packet_chunks(
+    messages: Iterator[tuple[object, bytes]],
+    path: Path,
+    deserialize,
+    encoding: str,
+    width: int,
+    height: int,
+    src: Source,
+    close,
 ) -> Iterator[np.ndarray]:
+    """Events of EventPacket messages (ROS1 or ROS2): their ``events`` bytes joined into one
+    EVT stream, decoded in batches of :data:`PACKET_BATCH_BYTES` by one stateful decoder.
+
+    Args:
+        messages: ``(connection, raw bytes)`` in bag order; deserialize: raw -> message.
+        close: called at the end (the bag reader's ``close``).
+    """
     decoder = make_decoder(encoding, width, height)
     pending: list[bytes] = []
     size = 0
     try:
-        for i, (_conn, raw) in enumerate(_messages(reader, conns, path)):
-            msg = store.deserialize_ros1(raw, EVENT_PACKET)
+        for i, (_conn, raw) in enumerate(messages):
+            msg = deserialize(raw)
             if str(msg.encoding).lower() != encoding:
                 raise EventFormatError(
                     f"{path}: packet {i} has encoding {msg.encoding!r}, the first had {encoding!r}"
                 )
             if i == 0:
                 src.extra["time_base"] = int(msg.time_base)
-            pending.append(msg.events.tobytes())
+            pending.append(np.asarray(msg.events, dtype=np.uint8).tobytes())
             size += len(pending[-1])
             if size >= PACKET_BATCH_BYTES:  # decode packets in batches: same stream, less overhead
                 yield decoder.decode(b"".join(pending))
@@ -290,4 +316,4 @@ def _packet_chunks(
         src.extra["triggers"] = decoder.trigger_array()
         src.extra["dropped_untimed"] = decoder.dropped_untimed
     finally:
-        reader.close()
+        close()
