@@ -23,7 +23,7 @@ from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
 from service.logs import RequestIdMiddleware
 from service.metrics import Metrics, MetricsMiddleware
-from service.pipeline import localize_with_shortlist
+from service.pipeline import WindowTooDenseError, localize_with_shortlist
 from service.resources import ResourceHolder, Resources, load_resources
 from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeOut
 from service.sessions import SessionStore
@@ -379,6 +379,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                     rerank_depth=depth,
                     distance_weight=rerank_distance_weight(s, res),
                     shortlist=s.sequence_depth if method else 0,
+                    max_events_per_s=s.max_events_per_s,
                 )
                 if method is not None:
                     t_seq = time.perf_counter()
@@ -419,6 +420,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 raise _error(exc.status, exc.detail) from None
             except EmptyWindowError as exc:
                 raise _error(422, f"no usable events in the window: {exc}") from None
+            except WindowTooDenseError as exc:
+                raise _error(413, str(exc)) from None
             except SessionOrderError as exc:
                 raise _error(409, str(exc)) from None
             except EvprError as exc:

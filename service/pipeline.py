@@ -14,7 +14,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from evpr.errors import IndexError_
+from evpr.errors import EvprError, IndexError_
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
@@ -91,8 +91,12 @@ def localize(
     )[0]
 
 
+class WindowTooDenseError(EvprError):
+    """More events per second in the window than ``EVPR_MAX_EVENTS_PER_S`` (answered 413)."""
+
+
 def _frames(
-    res: Resources, stream: EventStream, opts: LocalizeOptions
+    res: Resources, stream: EventStream, opts: LocalizeOptions, max_events_per_s: float = 0.0
 ) -> tuple[np.ndarray, int, list[int], int]:
     """Event frames of the request's windows, all ending at the same time.
 
@@ -110,6 +114,12 @@ def _frames(
     t_end = int(opts.t_end_us) if opts.t_end_us is not None else int(stream.t_last_us)
     longest = max(lengths)
     events = stream.window(t_end - longest, t_end).events
+    rate = len(events) / (longest / 1e6)
+    if max_events_per_s and rate > max_events_per_s:
+        raise WindowTooDenseError(
+            f"{len(events)} events in {longest / 1e3:g} ms is {rate:.3g} events/s, above the "
+            f"limit of {max_events_per_s:.3g} (EVPR_MAX_EVENTS_PER_S)"
+        )
     fw, fh = res.frame_grid
     if (stream.width, stream.height) != (fw, fh):
         events = map_to_grid(events, stream.width, stream.height, fw, fh)
@@ -130,6 +140,7 @@ def localize_with_shortlist(
     rerank_depth: int,
     distance_weight: float = 0.0,
     shortlist: int = 0,
+    max_events_per_s: float = 0.0,
 ) -> tuple[dict, np.ndarray, np.ndarray]:
     """:func:`localize`, also returning the retrieval shortlist for sequence matching.
 
@@ -140,6 +151,8 @@ def localize_with_shortlist(
 
     Args:
         shortlist: also retrieve at least this many candidates (0: only what ranking needs).
+        max_events_per_s: refuse a window denser than this (:class:`WindowTooDenseError`; 0:
+            no limit).
 
     Returns:
         ``(response dict, distances float32 (S,), ids int64 (S,))``: the retrieval shortlist
@@ -149,7 +162,7 @@ def localize_with_shortlist(
         raise ValueError("localize: opts.rerank must be resolved to true or false")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    frames, t_end, lengths, n_events = _frames(res, stream, opts)
+    frames, t_end, lengths, n_events = _frames(res, stream, opts, max_events_per_s)
     t1 = time.perf_counter()
     timings["frame"] = (t1 - t0) * 1e3
 

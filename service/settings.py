@@ -28,6 +28,12 @@ class Settings(BaseSettings):
     max_queue: int = Field(16, ge=1, description="requests admitted at once; more get 503")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="413 above this")
     max_events: int = Field(5_000_000, ge=1, description="413 for chunks with more events")
+    max_events_per_s: float = Field(
+        200e6,
+        ge=0,
+        description="413 for a window with more events per second (0: no limit); 200 M/s is "
+        "above the peak rate of today's HD sensors",
+    )
     body_timeout_s: float = Field(30.0, gt=0, description="408 if the body takes longer")
     request_timeout_s: float = Field(
         30.0, gt=0, description="503 if decoding and computing a request take longer"

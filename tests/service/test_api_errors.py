@@ -43,6 +43,20 @@ def test_413_too_many_events(make_app, window, kind):
         _detail(r, 413, f"{len(window)} events exceed the limit of 10")
 
 
+def test_413_a_window_too_dense(make_app, window):
+    """EVPR_MAX_EVENTS_PER_S: the chosen window's events over its length (#15)."""
+    t_end = int(window.t_last_us)
+    n = int(((window.events["t"] > t_end - 25_000) & (window.events["t"] <= t_end)).sum())
+    rate = n / 0.025
+    with TestClient(make_app(max_events_per_s=rate * 0.9)) as c:
+        r = c.post("/localize", **octet(window, t_end_us=t_end))
+        _detail(r, 413, "events/s", "EVPR_MAX_EVENTS_PER_S")
+        # the fixture holds 25 ms of events: over a 50 ms window they are half the rate
+        assert c.post("/localize", **octet(window, t_end_us=t_end, window_ms=50)).status_code == 200
+    with TestClient(make_app(max_events_per_s=rate * 1.1)) as c:
+        assert c.post("/localize", **octet(window, t_end_us=t_end)).status_code == 200
+
+
 # --- 415 -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("ctype", ["text/plain", "application/x-evt4", None])
 def test_415_unknown_content_type(client, window, ctype):
