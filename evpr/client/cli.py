@@ -83,20 +83,24 @@ def _run(args: argparse.Namespace) -> int:
 
     from evpr.client.localizer import Localizer
     from evpr.errors import EvprError
-    from evpr.events.readers import read_events
+    from evpr.events.readers import read_last_window, read_window
 
     if not args.window_ms > 0:
         raise EvprError(f"--window-ms must be positive, got {args.window_ms}")
     if args.top_k < 1:
         raise EvprError(f"--top-k must be at least 1, got {args.top_k}")
-    stream, _fmt = read_events(args.file, sensor=args.sensor)
-    if len(stream) == 0:
-        raise EvprError(f"{args.file}: no events")
     if args.every_ms is not None or args.sequence is not None:
-        return _track(args, stream)
-    t_end = args.t_end_us if args.t_end_us is not None else stream.t_last_us
+        return _track(args)
+    # streamed: memory holds a chunk of the file and the window, whatever the file's size
     longest = max(args.windows_ms) if args.windows_ms else args.window_ms
-    window = stream.window(t_end - int(longest * 1000), t_end)
+    span = int(longest * 1000)
+    if args.t_end_us is not None:
+        t_end = args.t_end_us
+        window = read_window(args.file, t_end - span, t_end, sensor=args.sensor)
+    else:
+        window, t_end = read_last_window(args.file, span, sensor=args.sensor)
+        if t_end is None:
+            raise EvprError(f"{args.file}: no events")
     if len(window) == 0:
         raise EvprError(f"{args.file}: no events in the {args.window_ms} ms before t={t_end} us")
     api_key = args.api_key or os.environ.get("EVPR_API_KEY")
@@ -132,12 +136,12 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _track(args: argparse.Namespace, stream) -> int:
+def _track(args: argparse.Namespace) -> int:
     """``--every-ms``: the whole recording through one session; the track as CSV + GeoJSON."""
     import os
 
     from evpr.client.localizer import Localizer
-    from evpr.client.track import write_csv, write_geojson
+    from evpr.client.track import track_file, write_csv, write_geojson
     from evpr.errors import EvprError
 
     every = args.every_ms if args.every_ms is not None else 100.0
@@ -150,8 +154,10 @@ def _track(args: argparse.Namespace, stream) -> int:
     api_key = args.api_key or os.environ.get("EVPR_API_KEY")
     with Localizer(args.url, api_key=api_key) as loc:
         try:
-            points = loc.track(
-                stream,
+            points = track_file(
+                loc,
+                args.file,
+                sensor=args.sensor,
                 every_ms=every,
                 sequence=sequence,
                 window_ms=args.window_ms,

@@ -11,7 +11,7 @@ import csv
 import json
 import os
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -81,17 +81,60 @@ def track(
     Windows without events are skipped (no point). ``session`` defaults to a fresh random id;
     other ``options`` (``top_k``, ``rerank``, ``sequence_method``...) go to every request.
     """
+    longest = max(windows_ms) if windows_ms else window_ms
+    ends = window_ends(stream, every_ms, longest)
+    span = int(round(longest * 1000))
+    windows = ((int(t), stream.window(int(t) - span, int(t))) for t in ends)
+    return track_windows(
+        loc, windows, sequence=sequence, window_ms=window_ms, windows_ms=windows_ms,
+        session=session, progress=progress, total=len(ends), **options,
+    )  # fmt: skip
+
+
+def track_file(
+    loc: Localizer,
+    path: str | os.PathLike,
+    *,
+    every_ms: float = 100.0,
+    sensor: tuple[int, int] | str | None = None,
+    window_ms: float = 25.0,
+    windows_ms: Sequence[float] | None = None,
+    **kw: Any,
+) -> list[TrackPoint]:
+    """:func:`track` over a recording file, streamed: memory holds one chunk of the file plus a
+    window, whatever its size (:func:`evpr.events.readers.iter_sliding_windows`)."""
+    from evpr.events.readers import iter_sliding_windows
+
+    if not every_ms > 0:
+        raise EvprError(f"every_ms must be positive, got {every_ms}")
+    longest = max(windows_ms) if windows_ms else window_ms
+    windows = iter_sliding_windows(
+        path, int(round(every_ms * 1000)), int(round(longest * 1000)), sensor
+    )
+    return track_windows(loc, windows, window_ms=window_ms, windows_ms=windows_ms, **kw)
+
+
+def track_windows(
+    loc: Localizer,
+    windows: Iterable[tuple[int, EventStream]],
+    *,
+    sequence: int = 10,
+    window_ms: float = 25.0,
+    windows_ms: Sequence[float] | None = None,
+    session: str | None = None,
+    progress: bool = True,
+    total: int | None = None,
+    **options: Any,
+) -> list[TrackPoint]:
+    """The requests of a track: ``windows`` are ``(t_end_us, events)`` in time order."""
     from tqdm import tqdm
 
     from evpr.client.localizer import LocalizerError
 
-    longest = max(windows_ms) if windows_ms else window_ms
-    ends = window_ends(stream, every_ms, longest)
     session = session or f"track-{uuid.uuid4().hex[:12]}"
     points: list[TrackPoint] = []
-    for t in tqdm(ends, desc="localize", unit="window", disable=not progress):
+    for t, win in tqdm(windows, desc="localize", unit="window", total=total, disable=not progress):
         t = int(t)
-        win = stream.window(t - int(round(longest * 1000)), t)
         if len(win) == 0:
             continue
         try:

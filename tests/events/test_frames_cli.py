@@ -189,3 +189,26 @@ def test_every_real_recording_without_flags(tmp_path, real_events_dir, name, geo
     doc = json.loads((out / "frames.json").read_text())
     f = cv2.imread(str(out / doc["frames"][0]["file"]), cv2.IMREAD_UNCHANGED)
     assert f.shape == geometry[::-1]
+
+
+@pytest.mark.parametrize("chunk", [7, 1000, 10**6])
+def test_streamed_windows_match_the_whole_stream(chunk):
+    """window_of / last_window / sliding_windows over chunks of any size give exactly the
+    windows of the whole stream (#15: bounded memory for long recordings)."""
+    from evpr.events.readers.windows import last_window, sliding_windows, window_of
+    from evpr.events.types import EventStream, make_events
+
+    rng = np.random.default_rng(chunk)
+    t = np.sort(rng.integers(0, 2_000_000, 20_000))
+    ev = make_events(rng.integers(0, 64, t.size), rng.integers(0, 48, t.size), t, t % 2)
+    whole = EventStream(ev, 64, 48)
+    chunks = lambda: (ev[i : i + chunk] for i in range(0, len(ev), chunk))  # noqa: E731
+    got = window_of(chunks(), 500_000, 525_000)
+    np.testing.assert_array_equal(got, whole.window(500_000, 525_000).events)
+    last, t_last = last_window(chunks(), 25_000)
+    assert t_last == int(t[-1])
+    np.testing.assert_array_equal(last, whole.window(t_last - 25_000, t_last).events)
+    wins = list(sliding_windows(chunks(), 100_000, 25_000))
+    assert [e for e, _ in wins] == list(range(int(t[0]) + 25_000, int(t[-1]) + 1, 100_000))
+    for end, w in wins:
+        np.testing.assert_array_equal(w, whole.window(end - 25_000, end).events)

@@ -37,7 +37,7 @@ from evpr.events.readers.prophesee_raw import decode_evt2, decode_evt3, decode_e
 from evpr.events.readers.raw_header import parse_raw_header
 from evpr.events.readers.rosbag1 import iter_dvs_event_arrays
 from evpr.events.readers.text import looks_like_text
-from evpr.events.readers.windows import window_bounds
+from evpr.events.readers.windows import last_window, sliding_windows, window_bounds, window_of
 from evpr.events.types import EventStream, validate_events
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,9 @@ __all__ = [
     "parse_raw_header",
     "parse_sensor",
     "read_events",
+    "read_last_window",
+    "read_window",
+    "iter_sliding_windows",
 ]
 
 #: file kinds; a RAW file's format name is its encoding (evt2 / evt3), a bag's is rosbag1-*
@@ -243,3 +246,47 @@ def iter_windows(
     """
     for _t0, _t1, stream in iter_window_bounds(path, window_us, sensor, **kwargs):
         yield stream
+
+
+def read_window(
+    path: str | Path,
+    t_start_us: int,
+    t_end_us: int,
+    sensor: str | Sensor | None = None,
+    *,
+    topic: str | None = None,
+) -> EventStream:
+    """The events with ``t_start_us < t <= t_end_us`` of a recording, streamed: memory holds
+    one chunk plus the window whatever the file's size, and reading stops after ``t_end_us``
+    (``benchmarks/bench_windows.py``)."""
+    src, chunks = iter_chunks(path, sensor, topic=topic)
+    return EventStream(window_of(chunks, int(t_start_us), int(t_end_us)), src.width, src.height)
+
+
+def read_last_window(
+    path: str | Path,
+    window_us: int,
+    sensor: str | Sensor | None = None,
+    *,
+    topic: str | None = None,
+) -> tuple[EventStream, int | None]:
+    """``(events within window_us of the last one, t_last)``, streamed with a rolling buffer:
+    memory holds one chunk plus the window (the whole file is read)."""
+    src, chunks = iter_chunks(path, sensor, topic=topic)
+    ev, t_last = last_window(chunks, int(window_us))
+    return EventStream(ev, src.width, src.height), t_last
+
+
+def iter_sliding_windows(
+    path: str | Path,
+    every_us: int,
+    window_us: int,
+    sensor: str | Sensor | None = None,
+    *,
+    topic: str | None = None,
+) -> Iterator[tuple[int, EventStream]]:
+    """``(t_end, EventStream)`` of the windows ``t_end - window_us < t <= t_end`` every
+    ``every_us`` (the first ends ``window_us`` after the first event), streamed."""
+    src, chunks = iter_chunks(path, sensor, topic=topic)
+    for t_end, ev in sliding_windows(chunks, every_us, window_us):
+        yield t_end, EventStream(ev, src.width, src.height)
