@@ -56,9 +56,25 @@ def _inline_defs(schema: dict) -> dict:
     return walk(schema)
 
 
+#: What each binary body holds (docs/service.md); options and geometry go in the query string.
+_BINARY_BODIES = {
+    "application/x-npy": "a NumPy .npy file of a structured array with fields x, y, t (us), p "
+    "(allow_pickle is off); geometry: query width and height",
+    "application/octet-stream": "packed little-endian 13-byte records: uint16 x, uint16 y, "
+    "int64 t (us), uint8 p (>0: ON), sorted by t; geometry: query width and height",
+    "application/x-evt3": "a Prophesee EVT 3.0 chunk (16-bit little-endian words), '%' header "
+    "optional; geometry: query, else header, else the sensor the header names, else bounds",
+    "application/x-evt2": "a Prophesee EVT 2.0 chunk (32-bit little-endian words); geometry as "
+    "for EVT 3.0",
+    "application/x-evt21": "a Prophesee EVT 2.1 chunk (64-bit little-endian words, 32-pixel "
+    "masks); geometry as for EVT 3.0",
+}
 _BODY_DOC = {
     "application/json": {"schema": _inline_defs(LocalizeJsonIn.model_json_schema())},
-    **{ct: {"schema": {"type": "string", "format": "binary"}} for ct in CONTENT_TYPES[1:]},
+    **{
+        ct: {"schema": {"type": "string", "format": "binary", "description": _BINARY_BODIES[ct]}}
+        for ct in CONTENT_TYPES[1:]
+    },
 }
 _ERRORS = {s: {"model": ErrorOut} for s in (401, 408, 409, 413, 415, 422, 503)}
 

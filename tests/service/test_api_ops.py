@@ -304,6 +304,13 @@ def test_openapi_schema_has_no_dangling_references(make_app):
     props = body["schema"]["properties"]
     assert props["sensor"]["properties"]["width"]["type"] == "integer"
     assert set(props["events"]["properties"]) == {"x", "y", "t", "p"}
+    # every body type is in the document, the binary ones described
+    from service.decode import CONTENT_TYPES
+
+    content = doc["paths"]["/localize"]["post"]["requestBody"]["content"]
+    assert set(content) == set(CONTENT_TYPES)
+    for ct in CONTENT_TYPES[1:]:
+        assert content[ct]["schema"]["format"] == "binary" and content[ct]["schema"]["description"]
 
 
 def test_reloads_under_load_fail_no_request(
