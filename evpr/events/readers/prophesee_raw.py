@@ -131,7 +131,7 @@ def decode_raw_chunk(
 
     The geometry: ``width``/``height`` when given (they must agree with a header that gives
     one), else the header's, else :func:`infer_geometry`; ``how`` is ``"given"``,
-    ``"header"`` or what :func:`infer_geometry` says.
+    ``"header"`` or what :func:`infer_geometry` says. The events are validated for it.
     """
     what = f"{_NAMES.get(version, version)} data"
     data = bytes(data)
@@ -140,39 +140,22 @@ def decode_raw_chunk(
     header, offset = parse_raw_header(data)
     if header.get("version") not in (None, version):
         raise EventFormatError(f"{what}: the header says {header['version']}, not {version}")
-    how = "given" if width is not None and height is not None else "header"
-    if (width is None or height is None) and header_geometry(header) is None:
-        width, height, how = infer_geometry(version, header, data[offset:], header.get("t0", 0))
-    events = _decode_chunk(version, data, width, height, what)
-    if width is None or height is None:
-        width, height = header_geometry(header)
-    return events, int(width), int(height), how
-
-
-def _decode_chunk(
-    version: str, data: bytes, width: int | None, height: int | None, what: str
-) -> np.ndarray:
-    data = bytes(data)
-    if not data:
-        raise EventFormatError(f"{what}: empty body")
-    header, offset = parse_raw_header(data)
-    if header.get("version") not in (None, version):
-        raise EventFormatError(f"{what}: the header says {header['version']}, not {version}")
     geo = header_geometry(header)
-    if width is None or height is None:
-        if geo is None:
-            width, height, _ = infer_geometry(version, header, data[offset:], header.get("t0", 0))
-        else:
-            width, height = geo
-    elif geo is not None and geo != (width, height):
-        raise EventFormatError(
-            f"{what}: the header says the sensor is {geo[0]}x{geo[1]}, not {width}x{height}"
-        )
+    if width is not None and height is not None:
+        how = "given"
+        if geo is not None and geo != (width, height):
+            raise EventFormatError(
+                f"{what}: the header says the sensor is {geo[0]}x{geo[1]}, not {width}x{height}"
+            )
+    elif geo is not None:
+        (width, height), how = geo, "header"
+    else:
+        width, height, how = infer_geometry(version, header, data[offset:], header.get("t0", 0))
     decoder = make_decoder(version, width, height, header.get("t0", 0))
     events = decoder.decode(data[offset:])
     decoder.finish()
     try:
-        return validate_events(events, width, height)
+        return validate_events(events, width, height), int(width), int(height), how
     except EventValidationError as exc:
         raise CorruptEventsError(f"{what}: corrupt data or wrong sensor geometry: {exc}") from None
 
@@ -195,14 +178,14 @@ def decode_evt3(data: bytes, width: int | None = None, height: int | None = None
             header, corrupt words (events outside the sensor: ``CorruptEventsError``, also an
             ``EventValidationError``).
     """
-    return _decode_chunk("evt3", data, width, height, "EVT 3.0 data")
+    return decode_raw_chunk("evt3", data, width, height)[0]
 
 
 def decode_evt2(data: bytes, width: int | None = None, height: int | None = None) -> np.ndarray:
     """Decode one EVT 2.0 byte chunk (with or without a ``%`` header); see :func:`decode_evt3`."""
-    return _decode_chunk("evt2", data, width, height, "EVT 2.0 data")
+    return decode_raw_chunk("evt2", data, width, height)[0]
 
 
 def decode_evt21(data: bytes, width: int | None = None, height: int | None = None) -> np.ndarray:
     """Decode one EVT 2.1 byte chunk (with or without a ``%`` header); see :func:`decode_evt3`."""
-    return _decode_chunk("evt21", data, width, height, "EVT 2.1 data")
+    return decode_raw_chunk("evt21", data, width, height)[0]
