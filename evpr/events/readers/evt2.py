@@ -36,6 +36,10 @@ class Evt2Decoder:
         t0: µs added to every timestamp (faery's ``% t0`` header; 0 for Prophesee files).
     """
 
+    #: bytes a word; :class:`evpr.events.readers.evt21.Evt21Decoder` reads 64-bit words
+    WORD_BYTES = 4
+    NAME = "EVT 2.0"
+
     def __init__(self, width: int, height: int, t0: int = 0) -> None:
         self.width, self.height, self.t0 = int(width), int(height), int(t0)
         self._carry = b""
@@ -46,23 +50,31 @@ class Evt2Decoder:
         self.triggers: list[np.ndarray] = []
         self.dropped_untimed = 0
 
-    def decode(self, data: bytes) -> np.ndarray:
-        """Decode the next bytes; returns canonical CD events (not validated)."""
+    def _words(self, data: bytes) -> np.ndarray:
+        """The whole words of the carried bytes + ``data`` (uint32 or uint64); keeps the rest."""
         buf = self._carry + bytes(data) if self._carry else data
-        n = len(buf) // 4
-        self._carry = bytes(buf[4 * n :])
-        if n == 0:
-            return np.empty(0, dtype=EVENT_DTYPE)
-        w = np.frombuffer(buf, dtype="<u4", count=n)
-        typ = w >> 28
+        n = len(buf) // self.WORD_BYTES
+        self._carry = bytes(buf[self.WORD_BYTES * n :])
+        return np.frombuffer(buf, dtype=f"<u{self.WORD_BYTES}", count=n)
+
+    def _timed(self, field: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Times of the words whose 32-bit ``field`` (uint32: type in bits 31..28, the layout
+        above; EVT 2.1's upper half) is a CD or trigger word; records the triggers, carries
+        the state.
+
+        Returns:
+            ``(timed, t, cd, untimed_cd)``: indices of the timed words, their times (µs,
+            before ``t0``), and which of them are CD words with a time / without one.
+        """
+        typ = field >> 28
         hi_pos = np.flatnonzero(typ == 0x8)
-        hi_raw = (w[hi_pos] & 0x0FFFFFFF).astype(np.int64)
+        hi_raw = (field[hi_pos] & 0x0FFFFFFF).astype(np.int64)
         hi_full = unwrap(hi_raw, self._raw_high, self._overflows, _PERIOD) * _PERIOD + hi_raw
         timed = np.flatnonzero((typ <= 0x1) | (typ == 0xA))
         hk = last_before(hi_pos, timed)
         high = np.where(hk >= 0, hi_full[np.maximum(hk, 0)] if hi_pos.size else 0, self._high)
         has_time = high >= 0
-        tw = w[timed]
+        tw = field[timed]
         t = running_max(high * 64 + ((tw >> 22) & 0x3F).astype(np.int64), self._t)
         if hi_pos.size:
             self._raw_high = int(hi_raw[-1])
@@ -70,7 +82,6 @@ class Evt2Decoder:
             self._high = int(hi_full[-1])
         if has_time.any():
             self._t = int(t[has_time][-1])
-
         is_cd = typ[timed] <= 0x1
         trig = ~is_cd & has_time
         if trig.any():
@@ -79,9 +90,16 @@ class Evt2Decoder:
             tr["id"] = (tw[trig] >> 8) & 0x1F
             tr["value"] = tw[trig] & 1
             self.triggers.append(tr)
-        keep = is_cd & has_time
-        self.dropped_untimed += int(np.sum(is_cd & ~has_time))
-        cw = tw[keep]
+        return timed, t, is_cd & has_time, is_cd & ~has_time
+
+    def decode(self, data: bytes) -> np.ndarray:
+        """Decode the next bytes; returns canonical CD events (not validated)."""
+        w = self._words(data)
+        if w.size == 0:
+            return np.empty(0, dtype=EVENT_DTYPE)
+        timed, t, keep, untimed = self._timed(w)
+        self.dropped_untimed += int(untimed.sum())
+        cw = w[timed][keep]
         out = np.empty(cw.size, dtype=EVENT_DTYPE)
         out["x"] = (cw >> 11) & 0x7FF
         out["y"] = cw & 0x7FF
@@ -90,10 +108,11 @@ class Evt2Decoder:
         return out
 
     def finish(self) -> None:
-        """Raise :class:`EventFormatError` if the stream ended inside a 32-bit word."""
+        """Raise :class:`EventFormatError` if the stream ended inside a word."""
         if self._carry:
             raise EventFormatError(
-                f"truncated EVT 2.0 stream: it ends with {len(self._carry)} byte(s) of a 32-bit word"
+                f"truncated {self.NAME} stream: it ends with {len(self._carry)} byte(s) of a "
+                f"{8 * self.WORD_BYTES}-bit word"
             )
 
     def trigger_array(self) -> np.ndarray:
