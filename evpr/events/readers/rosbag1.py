@@ -110,18 +110,26 @@ def _select(reader, path: Path, topic: str | None, types: tuple[str, ...]):
     return [c for c in conns if c.topic == chosen]
 
 
-def _messages(reader, conns, path: Path) -> Iterator[tuple[object, bytes]]:
-    from rosbags.rosbag1 import ReaderError
-
+def bag_messages(
+    reader, conns, path: Path, what: str = "ROS1 bag", errors: tuple = ()
+) -> Iterator[tuple[object, bytes]]:
+    """``(connection, raw bytes)`` of ``conns`` in bag order (a ROS1 or ROS2 reader); a read
+    error (``errors``, plus OSError / ValueError / KeyError) is an :class:`EventFormatError`."""
     it = reader.messages(connections=conns)
     while True:
         try:
             conn, _stamp, raw = next(it)
         except StopIteration:
             return
-        except (ReaderError, OSError, ValueError, KeyError) as exc:
-            raise EventFormatError(f"{path}: truncated or corrupt ROS1 bag ({exc})") from None
+        except (*errors, OSError, ValueError, KeyError) as exc:
+            raise EventFormatError(f"{path}: truncated or corrupt {what} ({exc})") from None
         yield conn, raw
+
+
+def _messages(reader, conns, path: Path) -> Iterator[tuple[object, bytes]]:
+    from rosbags.rosbag1 import ReaderError
+
+    return bag_messages(reader, conns, path, "ROS1 bag", (ReaderError,))
 
 
 def _event_array_fast(raw: bytes, path: Path) -> tuple[int, int, np.ndarray]:
@@ -144,7 +152,9 @@ def _event_array_fast(raw: bytes, path: Path) -> tuple[int, int, np.ndarray]:
     return width, height, out
 
 
-def _event_array_generic(msg) -> tuple[int, int, np.ndarray]:
+def event_array_generic(msg) -> tuple[int, int, np.ndarray]:
+    """``(width, height, events)`` of a deserialised EventArray (ROS1 or ROS2: ``ts`` has
+    ``sec`` and ``nanosec``)."""
     evs = msg.events
     out = np.empty(len(evs), dtype=EVENT_DTYPE)
     out["x"] = [e.x for e in evs]
@@ -170,7 +180,7 @@ def _array_decoder(conn, path: Path):
     if conn.digest == MD5[EVENT_ARRAY]:
         return lambda raw: _event_array_fast(raw, path)
     store = _store_for(conn)
-    return lambda raw: _event_array_generic(store.deserialize_ros1(raw, conn.msgtype))
+    return lambda raw: event_array_generic(store.deserialize_ros1(raw, conn.msgtype))
 
 
 def iter_dvs_event_arrays(

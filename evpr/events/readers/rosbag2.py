@@ -27,9 +27,10 @@ from evpr.events.readers.rosbag1 import (
     EVENT_PACKET,
     PACKET_ENCODINGS,
     _select,
+    bag_messages,
+    event_array_generic,
     packet_chunks,
 )
-from evpr.events.types import EVENT_DTYPE
 
 #: message definitions (ROS2 .msg text), registered in a rosbags typestore
 MSG_DEFINITIONS = {
@@ -76,25 +77,8 @@ def _open_reader(bag: Path):
 
 
 def _messages(reader, conns, bag: Path) -> Iterator[tuple[object, bytes]]:
-    it = reader.messages(connections=conns)
-    while True:
-        try:
-            conn, _stamp, raw = next(it)
-        except StopIteration:
-            return
-        except Exception as exc:
-            raise EventFormatError(f"{bag}: truncated or corrupt ROS2 bag ({exc})") from None
-        yield conn, raw
-
-
-def _array_events(msg) -> np.ndarray:
-    evs = msg.events
-    out = np.empty(len(evs), dtype=EVENT_DTYPE)
-    out["x"] = [e.x for e in evs]
-    out["y"] = [e.y for e in evs]
-    out["t"] = [e.ts.sec * 1_000_000 + (e.ts.nanosec + 500) // 1000 for e in evs]
-    out["p"] = [bool(e.polarity) for e in evs]
-    return out
+    # any read error: rosbags' ReaderError, but also sqlite3 and MCAP parser errors
+    return bag_messages(reader, conns, bag, "ROS2 bag", (Exception,))
 
 
 def open_bag2(path: Path, sensor: Sensor | None = None, topic: str | None = None) -> Source:
@@ -133,7 +117,7 @@ def open_bag2(path: Path, sensor: Sensor | None = None, topic: str | None = None
         def chunks() -> Iterator[np.ndarray]:
             try:
                 for _conn, raw in _messages(reader, conns, bag):
-                    yield _array_events(store.deserialize_cdr(raw, EVENT_ARRAY))
+                    yield event_array_generic(store.deserialize_cdr(raw, EVENT_ARRAY))[2]
             finally:
                 reader.close()
 
