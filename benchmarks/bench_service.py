@@ -93,6 +93,15 @@ def _dataset_windows(dataset: Path, n: int) -> list:
     return (wins * (n // max(len(wins), 1) + 1))[:n]
 
 
+def add_artifact_args(ap: argparse.ArgumentParser) -> None:
+    """The options :func:`load_or_build` reads: trained artifacts, or a random network."""
+    ap.add_argument("--models", type=Path)
+    ap.add_argument("--index", type=Path)
+    ap.add_argument("--dataset", type=Path)
+    ap.add_argument("--preset", default="lite")
+    ap.add_argument("--db-size", type=int, default=500)
+
+
 def load_or_build(args: argparse.Namespace, prefix: str):
     """(models dir, index dir, loaded resources, query windows, their source, scratch dir or
     None): ``args.models``/``args.index`` when given, else a random ``args.preset`` network and
@@ -220,11 +229,7 @@ def _row(name: str, r: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--models", type=Path)
-    ap.add_argument("--index", type=Path)
-    ap.add_argument("--dataset", type=Path)
-    ap.add_argument("--preset", default="lite")
-    ap.add_argument("--db-size", type=int, default=500)
+    add_artifact_args(ap)
     ap.add_argument("--requests", type=int, default=40, help="requests per concurrency level")
     ap.add_argument("--concurrency", default="1,2,4,8")
     ap.add_argument("--workers", type=int, default=2, help="evpr serve --workers")

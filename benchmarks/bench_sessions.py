@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_service import load_or_build  # noqa: E402
+from bench_service import add_artifact_args, load_or_build  # noqa: E402
 
 OCTET = "application/octet-stream"
 
@@ -65,11 +65,7 @@ def _history_bytes(res, depth: int, method: str, entries: int = 1000) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--models", type=Path)
-    ap.add_argument("--index", type=Path)
-    ap.add_argument("--dataset", type=Path)
-    ap.add_argument("--preset", default="lite")
-    ap.add_argument("--db-size", type=int, default=500)
+    add_artifact_args(ap)
     ap.add_argument("--requests", type=int, default=200, help="requests per row")
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--ort-threads", type=int, default=None)
