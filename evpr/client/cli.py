@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 from pathlib import Path
 
@@ -13,6 +14,19 @@ def _sensor(text: str) -> tuple[int, int]:
         return int(w), int(h)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--sensor must be WIDTHxHEIGHT, got {text!r}") from None
+
+
+@contextlib.contextmanager
+def _reaching(url: str):
+    """Transport errors (httpx) as an :class:`EvprError` naming the service's URL."""
+    from evpr.errors import EvprError
+
+    try:
+        yield
+    except EvprError:
+        raise
+    except Exception as exc:  # httpx transport errors
+        raise EvprError(f"cannot reach {url}: {exc}") from None
 
 
 def _windows(text: str) -> list[float]:
@@ -104,20 +118,15 @@ def _run(args: argparse.Namespace) -> int:
     if len(window) == 0:
         raise EvprError(f"{args.file}: no events in the {args.window_ms} ms before t={t_end} us")
     api_key = args.api_key or os.environ.get("EVPR_API_KEY")
-    with Localizer(args.url, api_key=api_key) as loc:
-        try:
-            res = loc.localize(
-                window,
-                top_k=args.top_k,
-                rerank=args.rerank,
-                t_end_us=t_end,
-                window_ms=None if args.windows_ms else args.window_ms,
-                windows_ms=args.windows_ms,
-            )
-        except Exception as exc:  # httpx transport errors
-            if isinstance(exc, EvprError):
-                raise
-            raise EvprError(f"cannot reach {args.url}: {exc}") from None
+    with Localizer(args.url, api_key=api_key) as loc, _reaching(args.url):
+        res = loc.localize(
+            window,
+            top_k=args.top_k,
+            rerank=args.rerank,
+            t_end_us=t_end,
+            window_ms=None if args.windows_ms else args.window_ms,
+            windows_ms=args.windows_ms,
+        )
     if args.json:
         print(json.dumps(dataclasses.asdict(res), default=str, indent=2))
         return 0
@@ -152,25 +161,20 @@ def _track(args: argparse.Namespace) -> int:
         raise EvprError(f"--sequence must be at least 1, got {sequence}")
     out = args.out or Path(args.file.name + ".track")
     api_key = args.api_key or os.environ.get("EVPR_API_KEY")
-    with Localizer(args.url, api_key=api_key) as loc:
-        try:
-            points = track_file(
-                loc,
-                args.file,
-                sensor=args.sensor,
-                every_ms=every,
-                sequence=sequence,
-                window_ms=args.window_ms,
-                windows_ms=args.windows_ms,
-                session=args.session,
-                top_k=args.top_k,
-                rerank=args.rerank,
-                sequence_method=args.sequence_method,
-            )
-        except Exception as exc:  # httpx transport errors
-            if isinstance(exc, EvprError):
-                raise
-            raise EvprError(f"cannot reach {args.url}: {exc}") from None
+    with Localizer(args.url, api_key=api_key) as loc, _reaching(args.url):
+        points = track_file(
+            loc,
+            args.file,
+            sensor=args.sensor,
+            every_ms=every,
+            sequence=sequence,
+            window_ms=args.window_ms,
+            windows_ms=args.windows_ms,
+            session=args.session,
+            top_k=args.top_k,
+            rerank=args.rerank,
+            sequence_method=args.sequence_method,
+        )
     if not points:
         raise EvprError(f"{args.file}: no window with events every {every:g} ms")
     csv_path = write_csv(points, out.with_name(out.name + ".csv"))
