@@ -10,7 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from evpr.errors import EvprError
-from evpr.sequence import Observation, SequenceParams, estimate, rank_last
+from evpr.sequence import Observation, SequenceParams, rank_last
+from service.pipeline import estimate_location
 from service.resources import Resources
 from service.sessions import SessionStore
 
@@ -85,7 +86,9 @@ def sequence_step(
         queries = session.queries
         history = list(session.history)[-length:]
     order, prob = rank_last(history, params, method)
-    loc = estimate(obs.latlon, prob)
+    ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
+    pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
+    loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
     top = order[:top_k]
     meta = res.index.metadata(obs.ids[top])
     matches = [

@@ -14,14 +14,13 @@ from evpr.sequence.hmm import Posterior, forward_filter, transition_weights
 from evpr.sequence.observation import Observation
 from evpr.sequence.params import METHODS, SequenceParams
 from evpr.sequence.seqslam import seqslam_scores
-from evpr.sequence.track import estimate, rank_last
+from evpr.sequence.track import rank_last
 
 __all__ = [
     "METHODS",
     "Observation",
     "Posterior",
     "SequenceParams",
-    "estimate",
     "forward_filter",
     "rank_last",
     "seqslam_scores",

@@ -9,7 +9,6 @@ from evpr.errors import EvprError
 from evpr.sequence import (
     Observation,
     SequenceParams,
-    estimate,
     forward_filter,
     rank_last,
     seqslam_scores,
@@ -118,13 +117,6 @@ def test_seqslam_without_route_order_is_the_single_query():
     o1 = _obs(0.0, {3: 0.5, 7: 0.2}, positions=False)
     o2 = _obs(1.0, {3: 0.1, 7: 0.2}, positions=False)
     np.testing.assert_allclose(seqslam_scores([o1, o2]), o2.cost - o2.cost.min())
-
-
-def test_estimate_pools_the_belief_near_the_best():
-    latlon = PLACES[[10, 11, 40]]
-    loc = estimate(latlon, np.array([0.5, 0.3, 0.2]))
-    assert loc["confidence"] == pytest.approx(0.8)
-    assert PLACES[10, 0] < loc["lat"] < PLACES[11, 0]
 
 
 @pytest.mark.parametrize(

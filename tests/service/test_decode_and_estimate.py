@@ -102,3 +102,13 @@ def test_estimate_pools_the_matches_near_the_best():
 def test_haversine_metres():
     # one degree of latitude is ~111.2 km
     assert _haversine_m(0.0, 0.0, 1.0, 0.0) == pytest.approx(111_195, rel=1e-3)
+
+
+def test_a_sequence_belief_is_pooled_near_the_most_probable_place():
+    """service.tracking pools the sequence's belief with estimate_location (candidates by
+    belief, evidence 1): the confidence is the belief within 35 m of the most probable."""
+    step = 10.0 / 111_195.0  # 10 m of latitude
+    lat = np.array([-27.47 + 10 * step, -27.47 + 11 * step, -27.47 + 40 * step])
+    loc = estimate_location(lat, np.full(3, 153.02), np.array([0.5, 0.3, 0.2]), evidence=1.0)
+    assert loc["confidence"] == pytest.approx(0.8)
+    assert lat[0] < loc["lat"] < lat[1]
