@@ -165,6 +165,7 @@ def main(
     shard_size: int = 1024,
     threads: int | None = None,
     precision: str = "auto",
+    backend: str = "auto",
     resume: bool = True,
     train_size: int | None = None,
     search_params: str | None = None,
@@ -185,8 +186,9 @@ def main(
         overwrite: rebuild even if ``out`` exists. resume: reuse shards of an interrupted build.
         train_size: descriptors to train IVF/PCA/PQ on (default: all, at most 100k / 512 MiB).
         search_params: FAISS search parameters stored in the manifest (default by factory).
-        threads, precision: ONNX Runtime intra-op threads; ``auto``/``fp32``/``int8`` graphs
-            (``auto``: as the service picks them, see ``evpr.runtime.models``).
+        threads: inference threads (None: the backend's default).
+        precision, backend: the runtime embedding the images (``auto``: as the service picks
+            it, the fastest that passes the gate; see :mod:`evpr.runtime.selection`).
     """
     t_start = time.perf_counter()
     if batch_size < 1 or shard_size < 1:
@@ -217,13 +219,15 @@ def main(
 
     from evpr.runtime.models import ModelBundle
 
-    bundle = ModelBundle.load(models, threads=threads, precision=precision)
+    bundle = ModelBundle.load(models, threads=threads, precision=precision, backend=backend)
+    log.info("embedding with %s", bundle.runtime.key)
     if not retr_dim:  # model.json without it (older exports): checked with the loaded models
         _check_factory(factory, search_params, bundle.retrieval_dim)
     bundle.batch_size = batch_size  # images per ONNX Runtime call
     key = {
         "models": ident["files"],
         "precision": getattr(bundle, "precision", precision),
+        "backend": getattr(bundle, "backend", "onnxruntime"),
         "source": source["fingerprint"],
         "shard_size": shard_size,
     }
@@ -271,6 +275,7 @@ def main(
                     "shard_size": shard_size,
                     "threads": threads,
                     "precision": getattr(bundle, "precision", precision),
+                    "backend": getattr(bundle, "backend", "onnxruntime"),
                     "embedding": stats,
                 },
             }

@@ -36,9 +36,18 @@ def register(subparsers) -> None:
     )
     b.add_argument("--batch-size", type=int, default=16, help="images per inference call (16)")
     b.add_argument("--shard-size", type=int, default=1024, help="images per resumable shard")
-    b.add_argument("--threads", type=int, default=None, help="ONNX Runtime intra-op threads")
+    b.add_argument("--threads", type=int, default=None, help="inference threads")
     b.add_argument(
-        "--precision", choices=("auto", "fp32", "int8"), default="auto", help="model graphs"
+        "--precision",
+        choices=("auto", "fp32", "bf16", "int8"),
+        default="auto",
+        help="inference precision (auto: the fastest that passes the Recall@1 gate)",
+    )
+    b.add_argument(
+        "--backend",
+        choices=("auto", "onnxruntime", "openvino"),
+        default="auto",
+        help="inference backend (openvino: pip install 'evpr[openvino]')",
     )
     b.add_argument("--train-size", type=int, default=None, help="descriptors to train IVF/PCA on")
     b.add_argument("--search-params", default=None, help="e.g. nprobe=32 or efSearch=128")
@@ -81,6 +90,7 @@ def _build(args: argparse.Namespace) -> int:
         shard_size=args.shard_size,
         threads=args.threads,
         precision=args.precision,
+        backend=args.backend,
         resume=args.resume,
         train_size=args.train_size,
         search_params=args.search_params,

@@ -12,6 +12,7 @@ import numpy as np
 from evpr.errors import ModelError
 from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.models import ModelBundle, read_model_json
+from evpr.runtime.selection import Runtime
 from model_export.inputs import InputSet, query_and_database, synthetic_inputs
 from model_export.parity import (
     failures,
@@ -114,22 +115,45 @@ def _embed_all(bundle: ModelBundle, s: InputSet, role: str) -> np.ndarray:
     return np.concatenate([run(x)[0] for x in s.batches(32)])
 
 
+def recall_by_runtime(
+    model_dir: Path,
+    runtimes: list[Runtime],
+    query: InputSet,
+    database: InputSet,
+    threads: int | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Retrieval Recall@1 (35 m) of the queries against the database on each runtime.
+
+    Returns:
+        ``{runtime key: {"recall_at_1", "n_queries", "n_unanswerable", "radius_m"}}``.
+    """
+    out = {}
+    for rt in runtimes:
+        bundle = ModelBundle.load(
+            model_dir, threads=threads, backend=rt.backend, precision=rt.precision
+        )
+        q = _embed_all(bundle, query, "event")
+        d = _embed_all(bundle, database, "image")
+        out[rt.key] = recall_at_1(q, query.latlon, d, database.latlon)
+    return out
+
+
 def recall_change(
     model_dir: Path, query: InputSet, database: InputSet, threads: int | None = None
 ) -> dict[str, Any]:
-    """Retrieval Recall@1 (35 m) of the queries against the database, fp32 vs int8 graphs.
+    """Retrieval Recall@1 (35 m) of the queries against the database, fp32 vs int8 graphs
+    (ONNX Runtime).
 
     Returns:
         ``{"fp32", "int8", "drop" (fp32 - int8), "n_queries", "n_unanswerable", "n_database",
         "radius_m"}``.
     """
+    pair = [Runtime("onnxruntime", "fp32"), Runtime("onnxruntime", "int8")]
+    rec = recall_by_runtime(model_dir, pair, query, database, threads)
     out: dict[str, Any] = {}
-    for precision in ("fp32", "int8"):
-        bundle = ModelBundle.load(model_dir, threads=threads, precision=precision)
-        q = _embed_all(bundle, query, "event")
-        d = _embed_all(bundle, database, "image")
-        r = recall_at_1(q, query.latlon, d, database.latlon)
-        out[precision] = r.pop("recall_at_1")
+    for rt in pair:
+        r = dict(rec[rt.key])
+        out[rt.precision] = r.pop("recall_at_1")
         out.update(r)
     out["drop"] = out["fp32"] - out["int8"]
     out["n_database"] = len(database)

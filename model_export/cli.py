@@ -122,6 +122,16 @@ def summary(rep: dict) -> str:
             f"Recall@1 (35 m, {r['n_queries']} queries): fp32 {r['fp32']:.3f}, int8 {r['int8']:.3f}"
             f" (drop {r['drop']:+.3f})"
         )
+    rt = rep.get("runtime") or {}
+    for row in rt.get("candidates") or []:
+        recall = row.get("recall_at_1")
+        lines.append(
+            f"  {row['backend'] + '/' + row['precision']:<20} event {row['event_ms']:8.2f} ms"
+            f"  image {row['image_ms_per_image']:8.2f} ms/img  max rel {row['max_rel']:.1e}"
+            f"  R@1 {'-' if recall is None else f'{recall:.3f}'}"
+            f"  {'ok' if row.get('admitted') else 'gated out'}: {row.get('reason')}"
+        )
     if "serving_precision" in rep:
-        lines.append(f"serving default: {rep['serving_precision']}")
+        backend = rep.get("serving_backend") or "onnxruntime"
+        lines.append(f"serving default: {backend}/{rep['serving_precision']}")
     return "\n".join(lines)

@@ -34,7 +34,6 @@ from evpr.runtime.models import (
     INT8_FILES,
     MODEL_FORMAT,
     MODEL_JSON,
-    default_precision,
     read_model_json,
 )
 
@@ -211,6 +210,27 @@ def _add_int8(
     )
 
 
+def _runtimes(
+    tmp: Path,
+    meta: dict[str, Any],
+    dataset: Path | None,
+    n_parity: tuple[int, int],
+    recall_sets: tuple[int | None, int | None],
+    threads: int | None,
+) -> dict[str, Any]:
+    """The measured and gated runtime table (:mod:`model_export.runtimes`) of ``tmp``."""
+    from model_export.checks import parity_inputs
+    from model_export.inputs import query_and_database
+    from model_export.runtimes import record_runtimes
+
+    spec, modality = meta["preprocess"], meta["modality"]
+    q, d, _ = parity_inputs(spec, modality, dataset, n_parity[0], n_parity[1])
+    recall = None
+    if dataset is not None:
+        recall = query_and_database(dataset, spec, modality, recall_sets[0], recall_sets[1])
+    return record_runtimes(tmp, meta, (q, d), recall, threads)
+
+
 def main(
     checkpoint: Path,
     out: Path,
@@ -300,11 +320,27 @@ def main(
                 recall_database,
                 threads,
             )
-        meta["serving_precision"] = default_precision(meta, tmp)
+        _write_json(tmp / MODEL_JSON, meta)
+        meta["runtime"] = _runtimes(
+            tmp,
+            meta,
+            dataset,
+            (parity_queries, parity_database),
+            (recall_queries, recall_database),
+            threads,
+        )
+        meta["serving_precision"] = meta["runtime"]["choice"]["precision"]
+        meta["serving_backend"] = meta["runtime"]["choice"]["backend"]
         _write_json(tmp / MODEL_JSON, meta)
         _swap(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    log.info("exported %s -> %s (serving %s)", checkpoint, out, meta["serving_precision"])
+    log.info(
+        "exported %s -> %s (serving %s/%s)",
+        checkpoint,
+        out,
+        meta["serving_backend"],
+        meta["serving_precision"],
+    )
     return out

@@ -29,7 +29,7 @@ from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeO
 from service.sessions import SessionStore
 from service.sessions_api import SessionCollector
 from service.sessions_api import router as sessions_router
-from service.settings import Settings
+from service.settings import Settings, runtime_options
 from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
 
 log = logging.getLogger(__name__)
@@ -238,10 +238,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 try:
                     res = await anyio.to_thread.run_sync(
                         lambda: load_resources(
-                            settings.models_dir,
-                            settings.index_dir,
-                            settings.ort_threads,
-                            settings.faiss_threads,
+                            settings.models_dir, settings.index_dir, **runtime_options(settings)
                         )
                     )
                     holder.set(res)
@@ -469,9 +466,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             raise _error(422, "reload needs models_dir and index_dir (none configured)")
         try:
             new = await anyio.to_thread.run_sync(
-                lambda: holder.reload(
-                    models_dir, index_dir, ort_threads=s.ort_threads, faiss_threads=s.faiss_threads
-                )
+                lambda: holder.reload(models_dir, index_dir, **runtime_options(s))
             )
         except Exception as exc:  # EvprError, or anything a broken directory raises
             m.reloads.labels("refused").inc()

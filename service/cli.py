@@ -19,7 +19,17 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, help="port (default 8000)")
     p.add_argument("--workers", type=int, help="requests computed at once")
     p.add_argument("--max-queue", type=int, help="requests admitted at once; more get 503")
-    p.add_argument("--ort-threads", type=int, help="ONNX Runtime intra-op threads")
+    p.add_argument("--ort-threads", type=int, help="inference threads per graph")
+    p.add_argument(
+        "--backend",
+        choices=("auto", "onnxruntime", "openvino"),
+        help="inference backend (default auto, EVPR_BACKEND)",
+    )
+    p.add_argument(
+        "--precision",
+        choices=("auto", "fp32", "bf16", "int8"),
+        help="inference precision (default auto, EVPR_PRECISION)",
+    )
     p.add_argument("--faiss-threads", type=int, help="FAISS OpenMP threads")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
     p.add_argument(
@@ -40,6 +50,8 @@ def settings_from_args(args: argparse.Namespace):
         "max_queue": args.max_queue,
         "ort_threads": args.ort_threads,
         "faiss_threads": args.faiss_threads,
+        "backend": getattr(args, "backend", None),
+        "precision": getattr(args, "precision", None),
         "log_level": args.log_level,
         "log_format": getattr(args, "log_format", None),
     }
@@ -67,6 +79,7 @@ def _run(args: argparse.Namespace) -> int:
     from service.app import create_app
     from service.logs import log_config
     from service.resources import load_resources
+    from service.settings import runtime_options
 
     settings = settings_from_args(args)
     config = log_config(settings.log_format, settings.log_level)
@@ -74,9 +87,7 @@ def _run(args: argparse.Namespace) -> int:
     if not settings.index_dir or not settings.models_dir:
         raise EvprError("evpr serve needs --index INDEX_DIR and --models MODEL_DIR")
     # Load (and cross-check) before binding the port: a broken directory is a CLI error.
-    res = load_resources(
-        settings.models_dir, settings.index_dir, settings.ort_threads, settings.faiss_threads
-    )
+    res = load_resources(settings.models_dir, settings.index_dir, **runtime_options(settings))
     app = create_app(settings, resources=res)
     uvicorn.run(
         app,

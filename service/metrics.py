@@ -10,7 +10,7 @@
 | ``evpr_request_timeouts_total`` | counter | ``/localize`` answered 503 after ``EVPR_REQUEST_TIMEOUT_S`` |
 | ``evpr_index_size`` | gauge | images in the loaded index |
 | ``evpr_ready`` | gauge | 1 when models and index are loaded |
-| ``evpr_model_info``, ``evpr_index_info`` | info | preset, precision, sha256s; index dir, id, factory |
+| ``evpr_model_info``, ``evpr_index_info`` | info | preset, backend, precision, sha256s; index dir, id, factory |
 | ``evpr_reloads_total`` | counter | ``outcome``: ok, refused |
 """
 

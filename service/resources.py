@@ -32,7 +32,26 @@ class Resources:
 
     @cached_property
     def _model_info(self) -> dict:
-        return {"dir": str(self.models_dir), **self.models.identity}  # hashes model.json: once
+        sel = getattr(self.models, "selection", None) or {}
+        runtime = {
+            "how": sel.get("how"),
+            "candidates": [
+                {
+                    k: r.get(k)
+                    for k in (
+                        "backend",
+                        "precision",
+                        "event_ms",
+                        "recall_drop",
+                        "admitted",
+                        "reason",
+                    )
+                }
+                for r in sel.get("candidates") or []
+            ],
+        }
+        # hashes model.json: once
+        return {"dir": str(self.models_dir), **self.models.identity, "runtime": runtime}
 
     def model_info(self) -> dict:
         """The models' identity (preset, sha256 of each graph, precision, dims) and directory."""
@@ -64,8 +83,13 @@ def load_resources(
     index_dir: Path,
     ort_threads: int | None = None,
     faiss_threads: int | None = None,
+    backend: str = "auto",
+    precision: str = "auto",
 ) -> Resources:
     """Load and cross-check a MODEL_DIR and an INDEX_DIR.
+
+    With ``precision="auto"`` the runtime is chosen among those reading the graphs the index
+    was embedded with (fp32 or int8), so an index and its queries always share a graph family.
 
     Raises:
         EvprError: a directory is missing or broken, or the index was not built with these models.
@@ -78,8 +102,14 @@ def load_resources(
         import faiss
 
         faiss.omp_set_num_threads(int(faiss_threads))
-    models = ModelBundle.load(models_dir, threads=ort_threads)
     index = IndexStore.load(index_dir)
+    models = ModelBundle.load(
+        models_dir,
+        threads=ort_threads,
+        backend=backend,
+        precision=precision,
+        graphs=index.graphs if precision == "auto" else None,
+    )
     problem = index.check_models(models)
     if problem:
         raise EvprError(f"index {index_dir} does not match models {models_dir}: {problem}")

@@ -22,7 +22,15 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free one)")
 
-    ort_threads: int | None = Field(None, ge=1, description="ONNX Runtime intra-op threads")
+    ort_threads: int | None = Field(
+        None, ge=1, description="inference threads per graph (ONNX Runtime or OpenVINO)"
+    )
+    backend: Literal["auto", "onnxruntime", "openvino"] = Field(
+        "auto", description="inference backend of the branches (auto: measured and gated)"
+    )
+    precision: Literal["auto", "fp32", "bf16", "int8"] = Field(
+        "auto", description="inference precision (auto: the fastest that passes the gate)"
+    )
     faiss_threads: int | None = Field(None, ge=1, description="FAISS OpenMP threads")
     workers: int = Field(2, ge=1, description="requests computed at once (thread pool size)")
     max_queue: int = Field(16, ge=1, description="requests admitted at once; more get 503")
@@ -89,3 +97,13 @@ class Settings(BaseSettings):
         default_factory=dict,
         description='evpr.sequence.SequenceParams fields as JSON, e.g. {"max_speed_mps": 15}',
     )
+
+
+def runtime_options(settings: Settings) -> dict:
+    """The keyword arguments of :func:`service.resources.load_resources` that settings fix."""
+    return {
+        "ort_threads": settings.ort_threads,
+        "faiss_threads": settings.faiss_threads,
+        "backend": settings.backend,
+        "precision": settings.precision,
+    }

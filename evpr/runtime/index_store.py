@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from evpr.errors import IndexError_
+from evpr.runtime.backends import graphs_of
 from evpr.runtime.hashing import sha256_file
 
 log = logging.getLogger(__name__)
@@ -318,6 +319,15 @@ class IndexStore:
         """Problems found recomputing every file's sha256 (empty list: all match)."""
         return checksum_problems(self.index_dir, self.manifest)
 
+    @property
+    def graphs(self) -> str | None:
+        """Which graphs embedded the database (``"fp32"``/``"int8"``), None if not recorded.
+
+        Runtimes on the same graphs (ONNX Runtime or OpenVINO, fp32 or bf16) pass the same
+        Recall@1 gate (:mod:`evpr.runtime.selection`), so any of them may serve the index."""
+        precision = ((self.manifest.get("models") or {}).get("identity") or {}).get("precision")
+        return graphs_of(precision) if precision else None
+
     def check_models(self, bundle: Any) -> str | None:
         """Why ``bundle`` (a :class:`evpr.runtime.models.ModelBundle`) is not the model set this
         index was built with, or None when it is."""
@@ -335,9 +345,12 @@ class IndexStore:
                 return "the models' files share no name with those the index was built with"
         elif built.get("identity") and ident != built.get("identity"):
             return f"model identity {ident} differs from the index's {built.get('identity')}"
-        precision = (built.get("identity") or {}).get("precision")
-        if precision and ident.get("precision") and ident["precision"] != precision:
-            return f"the models run in {ident['precision']}, the index was embedded in {precision}"
+        precision = self.graphs
+        if precision and ident.get("precision") and graphs_of(ident["precision"]) != precision:
+            return (
+                f"the models run the {graphs_of(ident['precision'])} graphs, the index was "
+                f"embedded with the {precision} graphs"
+            )
         for key, mine in (("retrieval_dim", self.retrieval_dim), ("cls_dim", self.cls_dim)):
             theirs_dim = ident.get(key)
             if theirs_dim is not None and int(theirs_dim) != mine:

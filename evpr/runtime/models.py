@@ -1,13 +1,14 @@
-"""The exported network on ONNX Runtime: :class:`ModelBundle` (no torch).
+"""The exported network on ONNX Runtime or OpenVINO: :class:`ModelBundle` (no torch).
 
 A ``MODEL_DIR`` (written by ``evpr export``, see ``docs/export.md``) holds three ONNX graphs and
 ``model.json``. :meth:`ModelBundle.load` checks the sha256 of every graph against ``model.json``
 before it opens a session, and applies the preprocessing recorded there (via
 :mod:`evpr.preprocess`), so the index builder and the service embed exactly as training did.
 
-Serving precision: when the export was quantised (``evpr export --quantize``) and ``model.json``
-reports an int8 Recall@1 drop below :data:`INT8_MAX_RECALL_DROP`, the int8 branch graphs are the
-default on CPU; otherwise the fp32 ones. The reranker always runs in fp32.
+Runtime: the branches run on the backend and precision :func:`evpr.runtime.selection.resolve`
+picks (``auto``: the fastest that passes the Recall@1 and parity gate, recorded in ``model.json``
+by the export and re-measured on another CPU); the reranker always runs on ONNX Runtime in fp32
+(it is tiny, and its rfft/irfft pair is ONNX Runtime's).
 """
 
 from __future__ import annotations
@@ -23,7 +24,10 @@ import onnxruntime as ort
 
 from evpr.errors import ModelError
 from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.runtime.backends import OrtRunner, Runner, check_embedded_spec, open_runner
 from evpr.runtime.hashing import check_files, sha256_file
+from evpr.runtime.selection import MAX_RECALL_DROP as INT8_MAX_RECALL_DROP  # noqa: F401
+from evpr.runtime.selection import Runtime, resolve
 
 log = logging.getLogger(__name__)
 
@@ -35,8 +39,6 @@ FP32_FILES = {
     "reranker": "reranker.onnx",
 }
 INT8_FILES = {"event": "event_branch.int8.onnx", "image": "image_branch.int8.onnx"}
-META_PREPROCESS = "evpr.preprocess"  # ONNX metadata_props key holding the preprocessing spec
-INT8_MAX_RECALL_DROP = 0.01  # int8 serves by default only if Recall@1 drops by less than this
 
 _PROVIDER_ALIASES = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
 
@@ -69,31 +71,6 @@ def read_model_json(model_dir: str | Path) -> dict[str, Any]:
     return meta
 
 
-def int8_recall_drop(meta: dict[str, Any]) -> float | None:
-    """Recall@1 (fp32) - Recall@1 (int8) as reported in ``model.json``, or None if not measured."""
-    q = meta.get("quantization") or {}
-    drop = (q.get("recall_at_1") or {}).get("drop")
-    return None if drop is None else float(drop)
-
-
-def default_precision(meta: dict[str, Any], model_dir: str | Path) -> str:
-    """``"int8"`` when quantised graphs are listed, present, and their Recall@1 drop is below
-    :data:`INT8_MAX_RECALL_DROP`; else ``"fp32"``."""
-    if not meta.get("quantized"):
-        return "fp32"
-    names = list(INT8_FILES.values())
-    if not all(n in meta["files"] for n in names):
-        return "fp32"
-    if not all((Path(model_dir) / n).is_file() for n in names):
-        log.warning("%s: int8 graphs listed in model.json but absent; serving fp32", model_dir)
-        return "fp32"
-    drop = int8_recall_drop(meta)
-    if drop is None or not drop < INT8_MAX_RECALL_DROP:
-        log.info("int8 Recall@1 drop %s is not below %s: serving fp32", drop, INT8_MAX_RECALL_DROP)
-        return "fp32"
-    return "int8"
-
-
 def resolve_providers(providers: str | Sequence[str] | None) -> list[str]:
     """ONNX Runtime execution providers to use, CPU always last.
 
@@ -121,15 +98,7 @@ def resolve_providers(providers: str | Sequence[str] | None) -> list[str]:
 
 def open_session(path: Path, threads: int | None, providers: list[str]) -> ort.InferenceSession:
     """An ONNX Runtime session on ``path``; ModelError if ONNX Runtime cannot load it."""
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.inter_op_num_threads = 1
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    try:
-        return ort.InferenceSession(str(path), sess_options=opts, providers=providers)
-    except Exception as exc:  # onnxruntime raises its own (non-public) exception types
-        raise ModelError(f"ONNX Runtime cannot load {path}: {exc}") from exc
+    return OrtRunner(path, threads, providers).session
 
 
 class ModelBundle:
@@ -142,16 +111,22 @@ class ModelBundle:
         self,
         model_dir: Path,
         meta: dict[str, Any],
-        sessions: dict[str, ort.InferenceSession],
-        precision: str,
+        sessions: dict[str, Runner],
+        runtime: Runtime,
         batch_size: int = 16,
+        selection: dict[str, Any] | None = None,
     ) -> None:
         self.model_dir = model_dir
         self.meta = meta
-        self.sessions = sessions
-        self.precision = precision
+        self.sessions = (
+            sessions  # role -> runner ("event", "image": the runtime's; "reranker": ORT)
+        )
+        self.runtime = runtime
+        self.precision = runtime.precision
+        self.backend = runtime.backend
         self.batch_size = batch_size
-        self.providers = sessions["reranker"].get_providers()
+        self.selection = selection or {}
+        self.providers = sessions["reranker"].providers
 
     @classmethod
     def load(
@@ -160,55 +135,54 @@ class ModelBundle:
         threads: int | None = None,
         providers: str | Sequence[str] | None = None,
         precision: str = "auto",
+        backend: str = "auto",
+        graphs: str | None = None,
     ) -> ModelBundle:
         """Open ``model_dir`` after checking its files.
 
         Args:
             model_dir: an exported model directory.
-            threads: ONNX Runtime intra-op threads per session (None: ONNX Runtime's default).
-            providers: see :func:`resolve_providers` (None: CPU).
-            precision: ``"auto"`` (int8 if :func:`default_precision` says so and the session runs
-                on CPU), ``"fp32"`` or ``"int8"`` (ModelError if the export was not quantised).
+            threads: inference threads per graph (None: the backend's default, all cores).
+            providers: ONNX Runtime providers, see :func:`resolve_providers` (None: CPU).
+            precision: ``"auto"``, ``"fp32"``, ``"bf16"`` (OpenVINO, CPUs with bf16) or
+                ``"int8"`` (ModelError if the export was not quantised).
+            backend: ``"auto"``, ``"onnxruntime"`` or ``"openvino"`` (see
+                :func:`evpr.runtime.selection.resolve` for how ``auto`` decides).
+            graphs: keep ``auto`` to the ``"fp32"`` or ``"int8"`` graphs (an index's).
 
         Raises:
             ModelError: model.json missing/invalid, an ONNX file missing, corrupt, not matching
-                its sha256, or whose embedded preprocessing differs from model.json.
+                its sha256, or whose embedded preprocessing differs from model.json; a runtime
+                that is not available here.
         """
         model_dir = Path(model_dir)
         meta = read_model_json(model_dir)
         provider_list = resolve_providers(providers)
-        if precision == "auto":
-            precision = default_precision(meta, model_dir)
-            if precision == "int8" and provider_list[0] != "CPUExecutionProvider":
-                precision = "fp32"  # int8 QDQ speeds up CPUs; GPUs run fp32 faster
-        elif precision == "int8":
-            if not meta.get("quantized"):
-                raise ModelError(f"{model_dir} has no int8 graphs (export with --quantize)")
-        elif precision != "fp32":
-            raise ModelError(f"precision must be auto, fp32 or int8, got {precision!r}")
-        files = dict(FP32_FILES)
-        if precision == "int8":
-            files.update(INT8_FILES)
-        for name in files.values():
+        if precision == "int8" and not meta.get("quantized"):
+            raise ModelError(f"{model_dir} has no int8 graphs (export with --quantize)")
+        on_gpu = provider_list[0] != "CPUExecutionProvider"
+        runtime, how = resolve(meta, model_dir, backend, precision, threads, on_gpu, graphs)
+        branch_files = INT8_FILES if runtime.precision == "int8" else FP32_FILES
+        used = [branch_files["event"], branch_files["image"], FP32_FILES["reranker"]]
+        for name in used:
             if name not in meta["files"]:
                 raise ModelError(f"{model_dir / MODEL_JSON}: 'files' does not list {name}")
-        problems = check_files(model_dir, {n: meta["files"][n] for n in files.values()})
+        problems = check_files(model_dir, {n: meta["files"][n] for n in used})
         if problems:
             detail = "; ".join(f"{model_dir / n}: {p}" for n, p in problems.items())
             raise ModelError(f"model directory {model_dir} is corrupt or incomplete: {detail}")
-        sessions = {}
-        for role, name in files.items():
-            sess = open_session(model_dir / name, threads, provider_list)
-            embedded = sess.get_modelmeta().custom_metadata_map.get(META_PREPROCESS)
-            if embedded is not None and json.loads(embedded) != meta["preprocess"]:
-                raise ModelError(
-                    f"{model_dir / name}: preprocessing in the ONNX metadata differs from model.json"
-                )
-            sessions[role] = sess
-        log.info(
-            "loaded %s (%s, %s)", model_dir, precision, sessions["reranker"].get_providers()[0]
-        )
-        return cls(model_dir, meta, sessions, precision)
+        sessions: dict[str, Runner] = {}
+        for role in ("event", "image"):
+            path = model_dir / branch_files[role]
+            sessions[role] = open_runner(
+                path, runtime.backend, runtime.precision, threads, provider_list
+            )
+            check_embedded_spec(sessions[role], path, meta["preprocess"])
+        path = model_dir / FP32_FILES["reranker"]
+        sessions["reranker"] = open_runner(path, "onnxruntime", "fp32", threads, provider_list)
+        check_embedded_spec(sessions["reranker"], path, meta["preprocess"])
+        log.info("loaded %s (%s, %s; %s)", model_dir, runtime.key, provider_list[0], how["how"])
+        return cls(model_dir, meta, sessions, runtime, selection=how)
 
     # --- description ---------------------------------------------------------------------------
     @property
@@ -248,12 +222,13 @@ class ModelBundle:
     @property
     def identity(self) -> dict[str, Any]:
         """What identifies these models: preset, sha256 of every graph and of model.json, the
-        precision in use, the checkpoint sha256, and the descriptor sizes."""
+        runtime in use (precision, backend), the checkpoint sha256, and the descriptor sizes."""
         return {
             "preset": self.meta.get("preset"),
             "files": dict(self.meta["files"]),
             "model_json_sha256": sha256_file(self.model_dir / MODEL_JSON),
             "precision": self.precision,
+            "backend": self.backend,
             "checkpoint_sha256": (self.meta.get("checkpoint") or {}).get("sha256"),
             "retrieval_dim": self.retrieval_dim,
             "cls_dim": self.cls_dim,
@@ -262,7 +237,7 @@ class ModelBundle:
     # --- inference -----------------------------------------------------------------------------
     def _run_branch(self, role: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         sess = self.sessions[role]
-        name = sess.get_inputs()[0].name
+        name = sess.input_names[0]
         retr, cls = [], []
         for i in range(0, len(x), self.batch_size):
             r, c = sess.run(["retrieval", "classification"], {name: x[i : i + self.batch_size]})

@@ -50,16 +50,29 @@ def test_int8_files_and_report(int8_models: Path) -> None:
     assert 0 <= r["fp32"] <= 1 and 0 <= r["int8"] <= 1 and r["radius_m"] == 35.0
     assert r["drop"] == pytest.approx(r["fp32"] - r["int8"])
     assert r["n_queries"] > 0
-    want = "int8" if r["drop"] < INT8_MAX_RECALL_DROP else "fp32"
-    assert meta["serving_precision"] == want
+    # every runtime this CPU runs is measured; Recall@1 gates it; the fastest admitted serves
+    rows = {f"{row['backend']}/{row['precision']}": row for row in meta["runtime"]["candidates"]}
+    assert {"onnxruntime/fp32", "onnxruntime/int8"} <= set(rows)
+    assert rows["onnxruntime/int8"]["recall_at_1"] == pytest.approx(r["int8"], abs=1e-4)
+    for key, row in rows.items():
+        assert row["event_ms"] > 0 and row["image_ms_per_image"] > 0
+        if key != "onnxruntime/fp32":
+            assert row["admitted"] == (row["recall_drop"] < INT8_MAX_RECALL_DROP), row
+    choice = meta["runtime"]["choice"]
+    assert rows[f"{choice['backend']}/{choice['precision']}"]["admitted"]
+    fastest = min(row["event_ms"] for row in rows.values() if row["admitted"])
+    assert rows[f"{choice['backend']}/{choice['precision']}"]["event_ms"] <= fastest * 1.05
+    assert meta["serving_precision"] == choice["precision"]
 
 
 def test_bundle_serves_the_documented_default(int8_models: Path, tiny_dataset: Path) -> None:
     from model_export.inputs import dataset_inputs
 
     meta = json.loads((int8_models / "model.json").read_text())
-    auto = ModelBundle.load(int8_models)
+    auto = ModelBundle.load(int8_models)  # same CPU and threads as the export: its choice
     assert auto.precision == meta["serving_precision"]
+    assert auto.backend == meta["serving_backend"]
+    assert auto.selection["how"] == "recorded at export on this CPU"
     fp32 = ModelBundle.load(int8_models, precision="fp32")
     int8 = ModelBundle.load(int8_models, precision="int8")
     assert int8.identity["files"].keys() >= set(INT8_FILES.values())

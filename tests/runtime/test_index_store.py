@@ -192,6 +192,8 @@ def test_check_models(tmp_path):
     other = {**files, "event_branch.onnx": "c" * 64}
     assert "event_branch.onnx" in store.check_models(_Bundle(other))
     assert "int8" in store.check_models(_Bundle(files, precision="int8"))
+    assert store.graphs == "fp32"
+    assert store.check_models(_Bundle(files, precision="bf16")) is None  # bf16 reads fp32 graphs
     assert "retrieval_dim" in store.check_models(_Bundle(files, retrieval_dim=DR * 2))
 
 

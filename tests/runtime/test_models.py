@@ -1,4 +1,4 @@
-"""ModelBundle: loading, shapes, hash checks, refusal of broken model directories, precision rule.
+"""ModelBundle: loading, shapes, hash checks, refusal of broken model directories.
 The torch-free import check runs in a subprocess."""
 
 from __future__ import annotations
@@ -15,9 +15,7 @@ import pytest
 from evpr.errors import ModelError
 from evpr.runtime.hashing import check_files, sha256_file, sha256_json
 from evpr.runtime.models import (
-    INT8_FILES,
     ModelBundle,
-    default_precision,
     resolve_providers,
 )
 
@@ -27,7 +25,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_runtime_does_not_import_torch() -> None:
     code = (
         "import sys\n"
-        "import evpr.runtime, evpr.runtime.models, evpr.runtime.hashing\n"
+        "import evpr.runtime, evpr.runtime.models, evpr.runtime.hashing, evpr.runtime.selection\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'model_export')))\n"
     )
     out = subprocess.run(
@@ -123,27 +121,6 @@ def test_bad_model_json_is_refused(model_copy: Path, content: str | None, match:
         ModelBundle.load(model_copy)
     with pytest.raises(ModelError, match="does not exist"):
         ModelBundle.load(model_copy / "nope")
-
-
-def test_default_precision_rule(tmp_path: Path) -> None:
-    files = {n: "0" * 64 for n in INT8_FILES.values()}
-
-    def meta(drop, quantized=True):
-        return {
-            "quantized": quantized,
-            "files": files,
-            "quantization": {"recall_at_1": {"drop": drop}},
-        }
-
-    assert default_precision(meta(0.0), tmp_path) == "fp32"  # int8 files absent
-    for n in INT8_FILES.values():
-        (tmp_path / n).write_bytes(b"x")
-    assert default_precision(meta(0.005), tmp_path) == "int8"
-    assert default_precision(meta(-0.02), tmp_path) == "int8"  # int8 better: fine
-    assert default_precision(meta(0.01), tmp_path) == "fp32"
-    assert default_precision(meta(0.2), tmp_path) == "fp32"
-    assert default_precision(meta(None), tmp_path) == "fp32"
-    assert default_precision(meta(0.0, quantized=False), tmp_path) == "fp32"
 
 
 def test_resolve_providers() -> None:

@@ -28,6 +28,10 @@ def test_healthz_readyz_info(client, resources):
     assert info["ready"] is True and info["reason"] is None
     assert info["model"]["preset"] == resources.models.identity["preset"]
     assert info["model"]["files"] == resources.models.identity["files"]
+    # what runs: the backend and precision, and how they were chosen
+    assert info["model"]["backend"] == resources.models.backend
+    assert info["model"]["precision"] == resources.models.precision
+    assert info["model"]["runtime"]["how"] == resources.models.selection["how"]
     assert info["index"]["count"] == len(resources.index)
     assert info["index"]["id"] == resources.index.manifest["index_id"]
     assert info["frame"]["grid"] == list(resources.frame_grid)

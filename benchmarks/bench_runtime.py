@@ -1,0 +1,180 @@
+"""Every inference runtime side by side: both branches of each preset, one run, one table.
+
+For each preset (default ``lite`` and ``paper``) a randomly initialised network is exported with
+``--quantize`` (or ``--models`` gives exported MODEL_DIRs), then for every runtime this CPU runs
+(ONNX Runtime fp32/int8, OpenVINO fp32/bf16/int8; :mod:`evpr.runtime.selection`) the table gives
+
+- ``event ms``: the event branch at batch 1 (one query), median of ``--runs``;
+- ``image/s``: the image branch at ``--batch`` images a call (an index build);
+- ``max rel``: max |x - ref| / max |ref| of both branches' outputs against ONNX Runtime fp32 on
+  the dataset's test inputs;
+- ``R@1`` and ``dR@1``: the export's Recall@1 (35 m) on its recall queries and the change against
+  ONNX Runtime fp32 (random weights: only the change means anything);
+- ``gate``: whether ``auto`` may pick it, and ``*`` on the one it picks.
+
+Without ``--dataset`` a tiny route is simulated in the scratch directory for calibration and
+recall. Threads: ``--threads`` (default 2, the service's two cores).
+
+    .venv/bin/python benchmarks/bench_runtime.py [--presets lite paper] [--runs 20]
+        [--threads 2] [--dataset DATASET] [--models MODEL_DIR ...] [--recall-queries 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+OUTPUTS = ["retrieval", "classification"]
+
+
+def _export(preset: str, dataset: Path, scratch: Path, threads: int, recall_q: int) -> Path:
+    from evpr.model import CrossModalNet, get_preset
+    from evpr.model.checkpoint import save_checkpoint
+    from model_export.export import main as export_main
+
+    ckpt = save_checkpoint(scratch / f"{preset}.pt", CrossModalNet(get_preset(preset)))
+    return export_main(
+        checkpoint=ckpt,
+        out=scratch / f"models-{preset}",
+        dataset=dataset,
+        quantize=True,
+        calib_samples=32,
+        recall_queries=recall_q,
+        recall_database=max(20, recall_q // 2),
+        threads=threads,
+    )
+
+
+def _median_ms(fn, runs: int) -> float:
+    fn()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def _max_rel(got: list[np.ndarray], ref: list[np.ndarray]) -> float:
+    return max(
+        float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
+        for a, b in zip(got, ref, strict=True)
+    )
+
+
+def bench_models(models: Path, dataset: Path | None, threads: int, runs: int, batch: int) -> list:
+    """One row per runtime of ``models``."""
+    from evpr.runtime.backends import open_runner
+    from evpr.runtime.models import FP32_FILES, INT8_FILES, read_model_json
+    from evpr.runtime.selection import REFERENCE, runtimes_here, synthetic_inputs
+    from model_export.inputs import query_and_database
+
+    meta = read_model_json(models)
+    if dataset is not None:
+        q, d = query_and_database(dataset, meta["preprocess"], meta["modality"], 8, batch)
+        ev, im = q.array(), d.array()
+    else:
+        ev, im = synthetic_inputs(meta["preprocess"], 8, batch)
+    recorded = {
+        f"{r['backend']}/{r['precision']}": r
+        for r in (meta.get("runtime") or {}).get("candidates", [])
+    }
+    choice = (meta.get("runtime") or {}).get("choice") or {}
+    ref: dict[str, list[np.ndarray]] = {}
+    rows = []
+    for rt in runtimes_here(meta, models):
+        files = INT8_FILES if rt.precision == "int8" else FP32_FILES
+        row = {"preset": meta.get("preset"), "runtime": rt.key}
+        outs = {}
+        for role, x in (("event", ev), ("image", im)):
+            runner = open_runner(
+                models / files[role], rt.backend, rt.precision, threads, ["CPUExecutionProvider"]
+            )
+            name = runner.input_names[0]
+            outs[role] = runner.run(OUTPUTS, {name: x})
+            if role == "event":
+                one = {name: np.ascontiguousarray(x[:1])}
+                row["event_ms"] = _median_ms(lambda r=runner, f=one: r.run(OUTPUTS, f), runs)
+            else:
+                feed = {name: np.ascontiguousarray(x[:batch])}
+                ms = _median_ms(lambda r=runner, f=feed: r.run(OUTPUTS, f), max(2, runs // 5))
+                row["image_per_s"] = 1e3 * len(feed[name]) / ms
+        if rt == REFERENCE:
+            ref = outs
+        row["max_rel"] = _max_rel([*outs["event"], *outs["image"]], [*ref["event"], *ref["image"]])
+        rec = recorded.get(rt.key) or {}
+        row["recall_at_1"] = rec.get("recall_at_1")
+        row["delta_recall"] = None if rec.get("recall_drop") is None else -rec["recall_drop"]
+        row["admitted"] = rec.get("admitted")
+        row["chosen"] = rt.key == f"{choice.get('backend')}/{choice.get('precision')}"
+        rows.append(row)
+    return rows
+
+
+def _fmt(v, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def print_table(rows: list[dict]) -> None:
+    print("| preset | runtime | event ms (batch 1) | image/s | max rel | R@1 | dR@1 | gate |")
+    print("|---|---|---:|---:|---:|---:|---:|---|")
+    for r in rows:
+        gate = {True: "ok", False: "out", None: "-"}[r["admitted"]] + (" *" if r["chosen"] else "")
+        print(
+            f"| {r['preset']} | {r['runtime']} | {r['event_ms']:.2f} | {r['image_per_s']:.1f} | "
+            f"{r['max_rel']:.1e} | {_fmt(r['recall_at_1'], '.3f')} | "
+            f"{_fmt(r['delta_recall'], '+.3f')} | {gate} |"
+        )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--presets", nargs="+", default=["lite", "paper"])
+    ap.add_argument("--models", nargs="+", type=Path, help="exported MODEL_DIRs instead of presets")
+    ap.add_argument("--dataset", type=Path, help="calibration, parity and recall inputs")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=16, help="images per call of the image branch")
+    ap.add_argument("--recall-queries", type=int, default=100)
+    ap.add_argument("--json", type=Path, help="also write the rows as JSON")
+    args = ap.parse_args()
+
+    from evpr.runtime.backends import cpu_fingerprint
+
+    with tempfile.TemporaryDirectory(prefix="evpr-bench-runtime-") as tmp:
+        scratch = Path(tmp)
+        dataset = args.dataset
+        if dataset is None:
+            from evpr.datasets.simulate import simulate
+
+            dataset = simulate(scratch / "route", preset="tiny", seed=0)
+        models = args.models or [
+            _export(p, dataset, scratch, args.threads, args.recall_queries) for p in args.presets
+        ]
+        rows = [
+            r for m in models for r in bench_models(m, dataset, args.threads, args.runs, args.batch)
+        ]
+    fp = cpu_fingerprint()
+    print(
+        f"\n{fp['cpu']}, {fp['cores']} cores, flags {' '.join(fp['flags'])}; {args.threads} threads;"
+        f" onnxruntime {fp['onnxruntime']}, openvino {fp['openvino'] or 'not installed'}\n"
+    )
+    print_table(rows)
+    if args.json:
+        args.json.write_text(json.dumps({"machine": fp, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

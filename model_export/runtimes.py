@@ -1,0 +1,91 @@
+"""The runtime table of an export: every backend and precision this CPU runs, measured and
+gated, with the choice ``auto`` serves (``model.json`` ``runtime``; see
+:mod:`evpr.runtime.selection` for the gate).
+
+Each row: latency of the event branch at batch 1 (a query) and of the image branch per image
+(an index build), agreement of the descriptors with ONNX Runtime fp32 on the parity inputs,
+and, with a dataset, Recall@1 (35 m) on the export's recall queries and its drop against the
+reference.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evpr.runtime.selection import (
+    MAX_RECALL_DROP,
+    MAX_UNMEASURED_REL,
+    REFERENCE,
+    choose,
+    gate,
+    machine,
+    measure,
+    runtimes_here,
+)
+from model_export.inputs import InputSet
+
+log = logging.getLogger(__name__)
+
+TIMING_INPUTS = 8  # inputs per branch in the latency and agreement measurement
+
+
+def record_runtimes(
+    model_dir: Path,
+    meta: dict[str, Any],
+    parity: tuple[InputSet, InputSet],
+    recall: tuple[InputSet, InputSet] | None,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """Measure and gate the runtimes of ``model_dir`` (its model.json written); returns the
+    ``runtime`` record for model.json.
+
+    Args:
+        parity: (query, database) input sets; their first :data:`TIMING_INPUTS` inputs of
+            each branch time it and compare its descriptors.
+        recall: (query, database) sets of the Recall@1 gate, or None (no dataset: only runtimes
+            on the fp32 graphs within the max relative error can pass).
+    """
+    from model_export.checks import recall_by_runtime
+
+    runtimes = runtimes_here(meta, model_dir)
+    q, d = parity
+    ev = np.ascontiguousarray(q.array()[:TIMING_INPUTS])
+    im = np.ascontiguousarray(d.array()[:TIMING_INPUTS])
+    rows = measure(model_dir, meta, runtimes, ev, im, threads)
+    figures: dict[str, dict[str, Any]] = {}
+    if recall is not None:
+        rec = recall_by_runtime(model_dir, runtimes, recall[0], recall[1], threads)
+        ref = rec[REFERENCE.key]["recall_at_1"]
+        for key, r in rec.items():
+            figures[key] = {
+                "recall_at_1": round(r["recall_at_1"], 4),
+                "recall_drop": round(ref - r["recall_at_1"], 4),
+            }
+    gate(rows, figures)
+    choice = choose(rows)
+    for r in rows:
+        log.info(
+            "runtime %s/%s: event %.2f ms, image %.2f ms/image, max rel %.1e, R@1 %s -> %s",
+            r["backend"],
+            r["precision"],
+            r["event_ms"],
+            r["image_ms_per_image"],
+            r["max_rel"],
+            r.get("recall_at_1", "-"),
+            "serves" if choice.key == f"{r['backend']}/{r['precision']}" else r["reason"],
+        )
+    return {
+        "machine": machine(threads),
+        "candidates": rows,
+        "choice": {"backend": choice.backend, "precision": choice.precision},
+        "gate": {
+            "max_recall_drop": MAX_RECALL_DROP,
+            "max_unmeasured_rel": MAX_UNMEASURED_REL,
+            "recall_queries": None if recall is None else len(recall[0]),
+            "recall_database": None if recall is None else len(recall[1]),
+        },
+    }

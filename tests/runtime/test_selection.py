@@ -1,0 +1,147 @@
+"""Runtime selection: the gate, the choice, OpenVINO parity, the fallback without OpenVINO or
+bf16, and re-measurement on another CPU."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import evpr.runtime.backends as backends
+from evpr.errors import ModelError
+from evpr.runtime.models import ModelBundle
+from evpr.runtime.selection import (
+    MAX_RECALL_DROP,
+    Runtime,
+    admit,
+    choose,
+    runtimes_here,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+HAS_OPENVINO = backends.openvino_version() is not None
+
+
+def _row(backend, precision, ms, **kw):
+    return {"backend": backend, "precision": precision, "event_ms": ms, **kw}
+
+
+@pytest.mark.parametrize(
+    ("row", "ok"),
+    [
+        (_row("onnxruntime", "fp32", 9.0), True),  # the reference always passes
+        (_row("onnxruntime", "int8", 1.0, recall_drop=0.0), True),
+        (_row("onnxruntime", "int8", 1.0, recall_drop=-0.05), True),  # a gain is fine
+        (_row("onnxruntime", "int8", 1.0, recall_drop=MAX_RECALL_DROP), False),
+        (_row("openvino", "int8", 1.0, max_rel=1e-6), False),  # int8 needs a measured Recall@1
+        (_row("openvino", "bf16", 1.0, max_rel=2e-3), True),  # fp32 graphs, close: passes
+        (_row("openvino", "bf16", 1.0, max_rel=0.05), False),
+        (_row("openvino", "bf16", 1.0, max_rel=0.05, recall_drop=0.001), True),
+    ],
+)
+def test_gate(row, ok) -> None:
+    passed, why = admit(row)
+    assert passed is ok and why
+
+
+def test_choose_fastest_admitted_with_ties_by_preference() -> None:
+    rows = [
+        _row("onnxruntime", "fp32", 10.0, admitted=True),
+        _row("openvino", "fp32", 9.8, admitted=True),  # within 5 %: a tie, the reference wins
+        _row("onnxruntime", "int8", 2.0, admitted=False),  # fastest, but gated out
+    ]
+    assert choose(rows) == Runtime("onnxruntime", "fp32")
+    rows.append(_row("openvino", "bf16", 5.0, admitted=True))
+    assert choose(rows) == Runtime("openvino", "bf16")
+    # nothing admitted (the reference filtered out): first in preference order, no error
+    gated = [
+        _row("openvino", "int8", 1.0, admitted=False),
+        _row("onnxruntime", "int8", 3.0, admitted=False),
+    ]
+    assert choose(gated) == Runtime("onnxruntime", "int8")
+
+
+def test_without_openvino_auto_falls_back_to_onnxruntime(tiny_models, monkeypatch) -> None:
+    monkeypatch.setattr(backends, "openvino_version", lambda: None)
+    meta = json.loads((tiny_models / "model.json").read_text())
+    assert runtimes_here(meta, tiny_models) == [Runtime("onnxruntime", "fp32")]
+    b = ModelBundle.load(tiny_models)
+    assert b.runtime == Runtime("onnxruntime", "fp32") and b.identity["backend"] == "onnxruntime"
+    with pytest.raises(ModelError, match="openvino/auto is not available here"):
+        ModelBundle.load(tiny_models, backend="openvino")
+    with pytest.raises(ModelError, match="bf16 is not available"):
+        ModelBundle.load(tiny_models, precision="bf16")
+
+
+def test_runtime_loads_with_openvino_hidden(tiny_models) -> None:
+    """A real interpreter where ``import openvino`` fails: the models load on ONNX Runtime."""
+    code = (
+        "import sys; sys.modules['openvino'] = None\n"
+        "from evpr.runtime.models import ModelBundle\n"
+        f"b = ModelBundle.load({str(tiny_models)!r})\n"
+        "print(b.runtime.key)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "onnxruntime/fp32"
+
+
+def test_bf16_only_where_the_cpu_reports_it(monkeypatch) -> None:
+    monkeypatch.setattr(backends, "openvino_version", lambda: "2026.0")
+    monkeypatch.setattr(backends, "openvino_capabilities", lambda: ("FP32", "INT8"))
+    assert "bf16" not in backends.available_precisions("openvino")
+    monkeypatch.setattr(backends, "openvino_capabilities", lambda: ("FP32", "INT8", "BF16"))
+    assert "bf16" in backends.available_precisions("openvino")
+    assert backends.available_precisions("onnxruntime") == ("fp32", "int8")
+    with pytest.raises(ModelError, match="backend must be"):
+        backends.available_precisions("tensorrt")
+
+
+def test_another_cpu_re_measures_at_load(tiny_models, tmp_path) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    meta = json.loads((models / "model.json").read_text())
+    assert meta["runtime"]["machine"]["cpu"] == backends.cpu_fingerprint()
+    meta["runtime"]["machine"]["cpu"] = {**meta["runtime"]["machine"]["cpu"], "cpu": "elsewhere"}
+    (models / "model.json").write_text(json.dumps(meta))
+    b = ModelBundle.load(models)
+    assert b.selection["how"] == ("measured at load" if HAS_OPENVINO else "only one available")
+    if HAS_OPENVINO:
+        rows = b.selection["candidates"]
+        assert {r["backend"] for r in rows} == {"onnxruntime", "openvino"}
+        assert all(r["event_ms"] > 0 and "admitted" in r for r in rows)
+        assert b.runtime in {Runtime.parse(r) for r in rows if r["admitted"]}
+    with pytest.raises(ModelError, match="precision must be"):
+        ModelBundle.load(models, precision="fp16")
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="OpenVINO not installed")
+def test_openvino_matches_onnxruntime(tiny_models) -> None:
+    ort_b = ModelBundle.load(tiny_models, backend="onnxruntime", precision="fp32")
+    ov_b = ModelBundle.load(tiny_models, backend="openvino", precision="fp32", threads=1)
+    assert ov_b.identity["backend"] == "openvino" and ov_b.sessions["event"].backend == "openvino"
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (3, 260, 346), dtype=np.uint8)
+    images = [rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(5)]
+    for a, b in zip(
+        [*ort_b.embed_event_frames(frames), *ort_b.embed_images(images)],
+        [*ov_b.embed_event_frames(frames), *ov_b.embed_images(images)],
+        strict=True,
+    ):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-4 * np.abs(a).max())
+    # several threads at once: one infer request per thread, the same answers
+    from concurrent.futures import ThreadPoolExecutor
+
+    want = ov_b.embed_event_frames(frames)[0]
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda _: ov_b.embed_event_frames(frames)[0], range(8)))
+    for o in outs:
+        np.testing.assert_array_equal(o, want)
