@@ -4,7 +4,8 @@ For each preset (default ``lite`` and ``paper``) a randomly initialised network 
 ``--quantize`` (or ``--models`` gives exported MODEL_DIRs), then for every runtime this CPU runs
 (ONNX Runtime fp32/int8, OpenVINO fp32/bf16/int8; :mod:`evpr.runtime.selection`) the table gives
 
-- ``event ms``: the event branch at batch 1 (one query), median of ``--runs``;
+- ``event ms``: the event branch at batch 1 (one query), the median of interleaved rounds (one
+  run of every runtime a round, ``--budget`` seconds, 3 to 200 rounds);
 - ``image/s``: the image branch at ``--batch`` images a call (an index build);
 - ``max rel``: max |x - ref| / max |ref| of both branches' outputs against ONNX Runtime fp32 on
   the dataset's test inputs;
@@ -15,7 +16,7 @@ For each preset (default ``lite`` and ``paper``) a randomly initialised network 
 Without ``--dataset`` a tiny route is simulated in the scratch directory for calibration and
 recall. Threads: ``--threads`` (default 2, the service's two cores).
 
-    .venv/bin/python benchmarks/bench_runtime.py [--presets lite paper] [--runs 20]
+    .venv/bin/python benchmarks/bench_runtime.py [--presets lite paper] [--budget 10]
         [--threads 2] [--dataset DATASET] [--models MODEL_DIR ...] [--recall-queries 100]
 """
 
@@ -23,17 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-OUTPUTS = ["retrieval", "classification"]
 
 
 def _export(preset: str, dataset: Path, scratch: Path, threads: int, recall_q: int) -> Path:
@@ -54,28 +49,11 @@ def _export(preset: str, dataset: Path, scratch: Path, threads: int, recall_q: i
     )
 
 
-def _median_ms(fn, runs: int) -> float:
-    fn()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
-
-
-def _max_rel(got: list[np.ndarray], ref: list[np.ndarray]) -> float:
-    return max(
-        float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
-        for a, b in zip(got, ref, strict=True)
-    )
-
-
-def bench_models(models: Path, dataset: Path | None, threads: int, runs: int, batch: int) -> list:
-    """One row per runtime of ``models``."""
-    from evpr.runtime.backends import open_runner
-    from evpr.runtime.models import FP32_FILES, INT8_FILES, read_model_json
-    from evpr.runtime.selection import REFERENCE, runtimes_here, synthetic_inputs
+def bench_models(models: Path, dataset: Path | None, threads: int, budget_s: float, batch: int):
+    """One row per runtime of ``models`` (:func:`evpr.runtime.selection.measure`, interleaved
+    rounds), with the export's Recall@1 figures."""
+    from evpr.runtime.models import read_model_json
+    from evpr.runtime.selection import measure, runtimes_here, synthetic_inputs
     from model_export.inputs import query_and_database
 
     meta = read_model_json(models)
@@ -84,39 +62,22 @@ def bench_models(models: Path, dataset: Path | None, threads: int, runs: int, ba
         ev, im = q.array(), d.array()
     else:
         ev, im = synthetic_inputs(meta["preprocess"], 8, batch)
-    recorded = {
-        f"{r['backend']}/{r['precision']}": r
-        for r in (meta.get("runtime") or {}).get("candidates", [])
-    }
-    choice = (meta.get("runtime") or {}).get("choice") or {}
-    ref: dict[str, list[np.ndarray]] = {}
-    rows = []
-    for rt in runtimes_here(meta, models):
-        files = INT8_FILES if rt.precision == "int8" else FP32_FILES
-        row = {"preset": meta.get("preset"), "runtime": rt.key}
-        outs = {}
-        for role, x in (("event", ev), ("image", im)):
-            runner = open_runner(
-                models / files[role], rt.backend, rt.precision, threads, ["CPUExecutionProvider"]
-            )
-            name = runner.input_names[0]
-            outs[role] = runner.run(OUTPUTS, {name: x})
-            if role == "event":
-                one = {name: np.ascontiguousarray(x[:1])}
-                row["event_ms"] = _median_ms(lambda r=runner, f=one: r.run(OUTPUTS, f), runs)
-            else:
-                feed = {name: np.ascontiguousarray(x[:batch])}
-                ms = _median_ms(lambda r=runner, f=feed: r.run(OUTPUTS, f), max(2, runs // 5))
-                row["image_per_s"] = 1e3 * len(feed[name]) / ms
-        if rt == REFERENCE:
-            ref = outs
-        row["max_rel"] = _max_rel([*outs["event"], *outs["image"]], [*ref["event"], *ref["image"]])
-        rec = recorded.get(rt.key) or {}
-        row["recall_at_1"] = rec.get("recall_at_1")
-        row["delta_recall"] = None if rec.get("recall_drop") is None else -rec["recall_drop"]
-        row["admitted"] = rec.get("admitted")
-        row["chosen"] = rt.key == f"{choice.get('backend')}/{choice.get('precision')}"
-        rows.append(row)
+    rec = meta.get("runtime") or {}
+    recorded = {f"{r['backend']}/{r['precision']}": r for r in rec.get("candidates", [])}
+    choice = rec.get("choice") or {}
+    rows = measure(models, meta, runtimes_here(meta, models), ev, im, threads, budget_s, 200)
+    for row in rows:
+        key = f"{row['backend']}/{row['precision']}"
+        r = recorded.get(key) or {}
+        row.update(
+            preset=meta.get("preset"),
+            runtime=key,
+            image_per_s=1e3 / row["image_ms_per_image"],
+            recall_at_1=r.get("recall_at_1"),
+            delta_recall=None if r.get("recall_drop") is None else 0.0 - r["recall_drop"],
+            admitted=r.get("admitted"),
+            chosen=key == f"{choice.get('backend')}/{choice.get('precision')}",
+        )
     return rows
 
 
@@ -144,7 +105,7 @@ def main() -> int:
     ap.add_argument("--models", nargs="+", type=Path, help="exported MODEL_DIRs instead of presets")
     ap.add_argument("--dataset", type=Path, help="calibration, parity and recall inputs")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--runs", type=int, default=20)
+    ap.add_argument("--budget", type=float, default=10.0, help="seconds of event-branch rounds")
     ap.add_argument("--batch", type=int, default=16, help="images per call of the image branch")
     ap.add_argument("--recall-queries", type=int, default=100)
     ap.add_argument("--json", type=Path, help="also write the rows as JSON")
@@ -163,7 +124,9 @@ def main() -> int:
             _export(p, dataset, scratch, args.threads, args.recall_queries) for p in args.presets
         ]
         rows = [
-            r for m in models for r in bench_models(m, dataset, args.threads, args.runs, args.batch)
+            r
+            for m in models
+            for r in bench_models(m, dataset, args.threads, args.budget, args.batch)
         ]
     fp = cpu_fingerprint()
     print(

@@ -31,6 +31,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -224,7 +225,7 @@ def _row(name: str, r: dict) -> str:
     cells += [f"{rps:6.1f}", f"{len(r['errors']) if isinstance(r['errors'], list) else 0:4d}"]
     cells += [f"{mean[s]:6.2f}" for s in STAGES]
     cells.append(f"{mean.get('total', float('nan')):7.1f}")
-    return f"| {name:<12} | {len(lat):4d} | " + " | ".join(cells) + " |"
+    return f"| {name:<34} | {len(lat):4d} | " + " | ".join(cells) + " |"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -236,6 +237,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-queue", type=int, default=16)
     ap.add_argument("--ort-threads", type=int, default=None)
     ap.add_argument("--top-k", type=int, default=10)
+    ap.add_argument(
+        "--runtimes",
+        default="auto",
+        help="comma-separated servers to measure, one row set each: auto or BACKEND/PRECISION "
+        "(e.g. auto,onnxruntime/fp32,openvino/int8); runtimes on other graphs than the index's "
+        "are skipped",
+    )
     args = ap.parse_args(argv)
 
     from service.runner import start_server
@@ -243,24 +251,40 @@ def main(argv: list[str] | None = None) -> int:
     models, index, res, windows, source, scratch = load_or_build(args, "bench-service-")
     levels = [int(c) for c in args.concurrency.split(",")]
     print(
-        f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), "
+        f"models {models} ({res.models.identity.get('preset')}, in-process {res.models.runtime.key}), "
         f"index {index} ({len(res.index)} images, {res.index.factory}); {source}; "
         f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}), "
-        f"evpr serve --workers {args.workers}, ORT threads {args.ort_threads or 'default'}"
+        f"evpr serve --workers {args.workers}, threads {args.ort_threads or 'default'}"
     )
 
     rows = [("in-process", in_process(res, windows, args.top_k, args.requests))]
     extra = ["--workers", str(args.workers), "--max-queue", str(args.max_queue)]
     if args.ort_threads:
         extra += ["--ort-threads", str(args.ort_threads)]
-    with start_server(index, models, extra_args=extra) as server:
-        floor = http_floor(server.url, windows[0], args.requests)
-        for c in levels:
-            rows.append(
-                (f"http c={c}", over_http(server.url, windows, args.top_k, c, args.requests))
+    floor: dict[str, list[float]] = {}
+    firsts = []  # (runtime label, its c=1 row)
+    for spec in args.runtimes.split(","):
+        label = spec.strip()
+        backend, precision = ([*label.split("/"), "auto"] if label != "auto" else [label] * 2)[:2]
+        graphs = "int8" if precision == "int8" else "fp32"
+        if precision != "auto" and res.index.graphs and graphs != res.index.graphs:
+            print(f"skipping {label}: the index was embedded with the {res.index.graphs} graphs")
+            continue
+        run_args = [*extra, "--backend", backend, "--precision", precision]
+        with start_server(index, models, extra_args=run_args, timeout_s=300) as server:
+            info = httpx.get(server.url + "/info", trust_env=False).json()["model"]
+            label = (
+                f"{label} -> {info['backend']}/{info['precision']}" if label == "auto" else label
             )
+            if not floor:
+                floor = http_floor(server.url, windows[0], args.requests)
+            for c in levels:
+                r = over_http(server.url, windows, args.top_k, c, args.requests)
+                rows.append((f"{label} c={c}", r))
+                if c == 1:
+                    firsts.append((label, r))
 
-    head = "| run          |    n |  p50 ms |  p95 ms |  p99 ms |  req/s |  err | "
+    head = "| run                                |    n |  p50 ms |  p95 ms |  p99 ms |  req/s |  err | "
     head += " | ".join(f"{s:>6}" for s in STAGES) + " | srv tot |"
     print("\n" + head)
     print("|" + "|".join("-" * (len(c) + 0) for c in head.split("|")[1:-1]) + "|")
@@ -275,21 +299,17 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     base = rows[0][1]
-    one = dict(rows).get("http c=1")
-    if one and one["lat"]:
+    for label, one in firsts:
+        if not one["lat"]:
+            continue
         embed = statistics.median(one["stages"]["embed"])
         total = statistics.median(one["lat"])
         share = 1.0 - embed / total
         rerank = statistics.median(one["stages"]["rerank"])
         print(
-            f"\nnon-(embed + rerank) share at c=1: {1.0 - (embed + rerank) / total:.1%} "
-            f"(the re-ranker is the second network of the pipeline, median {rerank:.1f} ms)"
-        )
-        ok = share < 0.10
-        print(
-            f"\nnon-embed share of the request time at c=1: {share:.1%} "
-            f"(median embed {embed:.1f} ms of {total:.1f} ms; in-process pipeline "
-            f"{statistics.median(base['lat']):.1f} ms) -> {'PASS' if ok else 'FAIL'} (< 10 %)"
+            f"\n{label}: non-embed share of the request time at c=1: {share:.1%} (median embed "
+            f"{embed:.1f} ms, rerank {rerank:.1f} ms, of {total:.1f} ms; in-process pipeline "
+            f"{statistics.median(base['lat']):.1f} ms) -> {'PASS' if share < 0.10 else 'FAIL'} (< 10 %)"
         )
     last = rows[-1]
     errs = last[1]["errors"]

@@ -9,7 +9,12 @@ sizes are the presets' training defaults (``evpr.training.config.TRAIN_DEFAULTS`
 overridden.
 
     .venv/bin/python benchmarks/bench_train.py [--presets lite paper] [--iters 3] [--threads 1 2]
-        [--device auto]
+        [--device auto] [--precisions fp32 bf16]
+
+``--precisions fp32 bf16`` times each step also under ``torch.autocast(dtype=torch.bfloat16)``
+(CPU or CUDA), side by side in the same run, with the speed-up against fp32. Training keeps
+fp32 on CPU unless bf16 wins here: on CPUs without AMX or AVX512_BF16 (the flags are printed)
+bf16 matmuls are emulated and slower.
 """
 
 from __future__ import annotations
@@ -29,7 +34,14 @@ from evpr.training.loop import make_optimizer
 from evpr.training.losses import classification_loss, triplet_loss
 
 
-def bench(preset: str, iters: int, device: torch.device, batch: int | None, n_neg: int | None):
+def bench(
+    preset: str,
+    iters: int,
+    device: torch.device,
+    batch: int | None,
+    n_neg: int | None,
+    precision: str = "fp32",
+):
     tcfg = train_config(preset, batch_size=batch, n_neg=n_neg)
     cfg = get_preset(preset)
     torch.manual_seed(0)
@@ -43,13 +55,16 @@ def bench(preset: str, iters: int, device: torch.device, batch: int | None, n_ne
     mask[:, :b] = ~torch.eye(b, dtype=torch.bool, device=device)
     neg_idx = (b + torch.arange(b * n, device=device)).reshape(b, n)
 
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
     def step() -> None:
-        a_retr, a_cls = model.event_branch(xa)
-        d_retr, d_cls = model.image_branch(xd)
-        l_trip, _ = triplet_loss(a_retr, d_retr[:b], d_retr, mask, tcfg.margin)
-        s_ap = model.reranker.pair(a_cls, d_cls[:b])
-        s_an = model.reranker(a_cls, d_cls[neg_idx])
-        loss = l_trip + classification_loss(s_ap, s_an)
+        with autocast:
+            a_retr, a_cls = model.event_branch(xa)
+            d_retr, d_cls = model.image_branch(xd)
+            l_trip, _ = triplet_loss(a_retr, d_retr[:b], d_retr, mask, tcfg.margin)
+            s_ap = model.reranker.pair(a_cls, d_cls[:b])
+            s_an = model.reranker(a_cls, d_cls[neg_idx])
+            loss = l_trip + classification_loss(s_ap, s_an)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -81,23 +96,34 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=None, help="anchors per step")
     ap.add_argument("--n-neg", type=int, default=None, help="negatives per anchor")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch CPU threads")
+    ap.add_argument(
+        "--precisions", nargs="+", default=["fp32"], choices=("fp32", "bf16"), help="autocast"
+    )
     args = ap.parse_args()
     dev = select_device(args.device)
-    print(f"device: {dev}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
+    flags = ""
+    if dev.type == "cpu":
+        from evpr.runtime.backends import cpu_fingerprint
+
+        flags = f", CPU flags {' '.join(cpu_fingerprint()['flags'])}"
+    print(f"device: {dev}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}{flags}")
     print(
-        f"{'preset':8s} {'input':>8s} {'params':>8s} {'threads':>7s} {'anchors':>8s} "
-        f"{'images':>7s} {'s/iter':>8s} {'img/s':>7s}"
+        f"{'preset':8s} {'input':>8s} {'params':>8s} {'threads':>7s} {'prec':>5s} {'anchors':>8s} "
+        f"{'images':>7s} {'s/iter':>8s} {'img/s':>7s} {'vs fp32':>8s}"
     )
     for p in args.presets:
         for th in args.threads if dev.type == "cpu" else [torch.get_num_threads()]:
             torch.set_num_threads(th)
-            r = bench(p, args.iters, dev, args.batch_size, args.n_neg)
-            print(
-                f"{r['preset']:8s} {r['input']:>8s} {r['params_M']:7.1f}M {th:7d} "
-                f"{r['anchors']:8d} {r['images']:7d} {r['s_per_iter']:8.2f} "
-                f"{r['images'] / r['s_per_iter']:7.1f}",
-                flush=True,
-            )
+            base = None
+            for prec in args.precisions:
+                r = bench(p, args.iters, dev, args.batch_size, args.n_neg, prec)
+                base = base or r["s_per_iter"]
+                print(
+                    f"{r['preset']:8s} {r['input']:>8s} {r['params_M']:7.1f}M {th:7d} {prec:>5s} "
+                    f"{r['anchors']:8d} {r['images']:7d} {r['s_per_iter']:8.2f} "
+                    f"{r['images'] / r['s_per_iter']:7.1f} {base / r['s_per_iter']:7.2f}x",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from model_export.inputs import InputSet
 log = logging.getLogger(__name__)
 
 TIMING_INPUTS = 8  # inputs per branch in the latency and agreement measurement
+EXPORT_BUDGET_S = 2.0  # seconds of interleaved event-branch rounds (a load re-measures in 0.5)
 
 
 def record_runtimes(
@@ -55,7 +56,7 @@ def record_runtimes(
     q, d = parity
     ev = np.ascontiguousarray(q.array()[:TIMING_INPUTS])
     im = np.ascontiguousarray(d.array()[:TIMING_INPUTS])
-    rows = measure(model_dir, meta, runtimes, ev, im, threads)
+    rows = measure(model_dir, meta, runtimes, ev, im, threads, budget_s=EXPORT_BUDGET_S)
     figures: dict[str, dict[str, Any]] = {}
     if recall is not None:
         rec = recall_by_runtime(model_dir, runtimes, recall[0], recall[1], threads)

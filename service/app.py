@@ -313,7 +313,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             "version": __version__,
             "ready": res is not None,
             "reason": holder.reason or None,
-            "model": res.model_info() if res else None,
+            "model": {**res.model_info(), "runtime": res.runtime_info()} if res else None,
             "index": res.index_info() if res else None,
             "frame": {
                 "grid": list(res.frame_grid),

@@ -32,30 +32,22 @@ class Resources:
 
     @cached_property
     def _model_info(self) -> dict:
-        sel = getattr(self.models, "selection", None) or {}
-        runtime = {
-            "how": sel.get("how"),
-            "candidates": [
-                {
-                    k: r.get(k)
-                    for k in (
-                        "backend",
-                        "precision",
-                        "event_ms",
-                        "recall_drop",
-                        "admitted",
-                        "reason",
-                    )
-                }
-                for r in sel.get("candidates") or []
-            ],
-        }
-        # hashes model.json: once
-        return {"dir": str(self.models_dir), **self.models.identity, "runtime": runtime}
+        return {"dir": str(self.models_dir), **self.models.identity}  # hashes model.json: once
 
     def model_info(self) -> dict:
-        """The models' identity (preset, sha256 of each graph, precision, dims) and directory."""
+        """The models' identity (preset, sha256 of each graph, backend, precision, dims) and
+        directory: what every ``/localize`` answer names."""
         return copy.deepcopy(self._model_info)
+
+    def runtime_info(self) -> dict:
+        """How the runtime was chosen (``how``) and every candidate with its event-branch
+        latency and gate verdict (:mod:`evpr.runtime.selection`), for ``/info``."""
+        sel = getattr(self.models, "selection", None) or {}
+        keys = ("backend", "precision", "event_ms", "recall_drop", "admitted", "reason")
+        return {
+            "how": sel.get("how"),
+            "candidates": [{k: r.get(k) for k in keys} for r in sel.get("candidates") or []],
+        }
 
     def index_info(self) -> dict:
         """The index's directory, size, FAISS factory, creation time and id."""

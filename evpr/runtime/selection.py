@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 MAX_RECALL_DROP = 0.01  # Recall@1 (fp32 ONNX Runtime) - Recall@1 (runtime) must stay below this
 MAX_UNMEASURED_REL = 0.01  # max relative error admitting an fp32-graph runtime without Recall@1
-TIE = 0.05  # latencies within 5 % count as equal; the earlier runtime in PREFERENCE wins
+TIE = 0.10  # latencies within 10 % count as equal; the earlier runtime in PREFERENCE wins
 OUTPUTS = ("retrieval", "classification")
 
 
@@ -111,17 +111,23 @@ def check_request(backend: str, precision: str) -> None:
         raise ModelError(f"precision must be auto, fp32, bf16 or int8, got {precision!r}")
 
 
-def _median_ms(fn, min_runs: int = 3, max_runs: int = 15, budget_s: float = 0.5) -> float:
-    fn()  # warm-up (OpenVINO and ONNX Runtime allocate on the first run)
-    times: list[float] = []
+def _interleaved_ms(
+    fns: list, min_rounds: int = 3, max_rounds: int = 15, budget_s: float = 0.5
+) -> list[float]:
+    """Median milliseconds of each function, timed in rounds (one call of each per round), so
+    that a change of machine load hits every candidate alike."""
+    for fn in fns:
+        fn()  # warm-up (OpenVINO and ONNX Runtime allocate on the first run)
+    times: list[list[float]] = [[] for _ in fns]
     start = time.perf_counter()
-    while len(times) < min_runs or (
-        len(times) < max_runs and time.perf_counter() - start < budget_s
-    ):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+    rounds = 0
+    while rounds < min_rounds or (rounds < max_rounds and time.perf_counter() - start < budget_s):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            fn()
+            times[i].append(time.perf_counter() - t0)
+        rounds += 1
+    return [float(np.median(t) * 1e3) for t in times]
 
 
 def _agreement(got: list[np.ndarray], ref: list[np.ndarray]) -> tuple[float, float]:
@@ -130,9 +136,8 @@ def _agreement(got: list[np.ndarray], ref: list[np.ndarray]) -> tuple[float, flo
     for a, b in zip(got, ref, strict=True):
         a, b = a.astype(np.float64), b.astype(np.float64)
         max_rel = max(max_rel, float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)))
-        cos = (a * b).sum(1) / np.maximum(
-            np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12
-        )
+        norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+        cos = (a * b).sum(1) / np.maximum(norms, 1e-12)
         min_cos = min(min_cos, float(cos.min()))
     return max_rel, min_cos
 
@@ -144,8 +149,13 @@ def measure(
     event_inputs: np.ndarray,
     image_inputs: np.ndarray,
     threads: int | None = None,
+    budget_s: float = 0.5,
+    max_rounds: int = 15,
 ) -> list[dict[str, Any]]:
     """Latency and agreement with :data:`REFERENCE` of each runtime on the given inputs.
+
+    All runtimes are loaded first and timed in interleaved rounds (``budget_s`` seconds of
+    event-branch rounds, 3 to ``max_rounds``; image-branch rounds 2 to 5).
 
     Args:
         event_inputs: preprocessed event frames float32 (N,1,H,W); the first times a query.
@@ -157,40 +167,37 @@ def measure(
     """
     from evpr.runtime.models import FP32_FILES, INT8_FILES
 
-    ref: dict[str, list[np.ndarray]] = {}
-    rows = []
-    for rt in [REFERENCE, *[r for r in runtimes if r != REFERENCE]]:
+    order = [REFERENCE, *[r for r in runtimes if r != REFERENCE]]
+    calls: dict[str, list] = {"event": [], "image": []}
+    outs: list[list[np.ndarray]] = []
+    for rt in order:
         files = INT8_FILES if rt.precision == "int8" else FP32_FILES
-        row: dict[str, Any] = {"backend": rt.backend, "precision": rt.precision}
-        outs: dict[str, list[np.ndarray]] = {}
+        got: list[np.ndarray] = []
         for role, x in (("event", event_inputs), ("image", image_inputs)):
-            runner = open_runner(
-                Path(model_dir) / files[role],
-                rt.backend,
-                rt.precision,
-                threads,
-                ["CPUExecutionProvider"],
-            )
+            path = Path(model_dir) / files[role]
+            runner = open_runner(path, rt.backend, rt.precision, threads, ["CPUExecutionProvider"])
             name = runner.input_names[0]
-            outs[role] = runner.run(list(OUTPUTS), {name: x})
-            if role == "event":
-                one = {name: np.ascontiguousarray(x[:1])}
-                row["event_ms"] = round(
-                    _median_ms(lambda r=runner, f=one: r.run(list(OUTPUTS), f)), 3
-                )
-            else:
-                feed = {name: x}
-                ms = _median_ms(lambda r=runner, f=feed: r.run(list(OUTPUTS), f), 2, 5)
-                row["image_ms_per_image"] = round(ms / len(x), 3)
-        if rt == REFERENCE:
-            ref = outs
-            row["max_rel"], row["min_cosine"] = 0.0, 1.0
-        else:
-            got = [*outs["event"], *outs["image"]]
-            rel, cos = _agreement(got, [*ref["event"], *ref["image"]])
-            row["max_rel"], row["min_cosine"] = round(rel, 6), round(cos, 6)
-        if rt in runtimes:
-            rows.append(row)
+            got += runner.run(list(OUTPUTS), {name: x})
+            feed = {name: np.ascontiguousarray(x[:1] if role == "event" else x)}
+            calls[role].append(lambda r=runner, f=feed: r.run(list(OUTPUTS), f))
+        outs.append(got)
+    event_ms = _interleaved_ms(calls["event"], 3, max_rounds, budget_s)
+    image_ms = _interleaved_ms(calls["image"], 2, 5, budget_s)
+    rows = []
+    for i, rt in enumerate(order):
+        if rt not in runtimes:
+            continue
+        rel, cos = (0.0, 1.0) if i == 0 else _agreement(outs[i], outs[0])
+        rows.append(
+            {
+                "backend": rt.backend,
+                "precision": rt.precision,
+                "event_ms": round(event_ms[i], 3),
+                "image_ms_per_image": round(image_ms[i] / len(image_inputs), 3),
+                "max_rel": round(rel, 6),
+                "min_cosine": round(cos, 6),
+            }
+        )
     return rows
 
 

@@ -61,7 +61,7 @@ def test_int8_files_and_report(int8_models: Path) -> None:
     choice = meta["runtime"]["choice"]
     assert rows[f"{choice['backend']}/{choice['precision']}"]["admitted"]
     fastest = min(row["event_ms"] for row in rows.values() if row["admitted"])
-    assert rows[f"{choice['backend']}/{choice['precision']}"]["event_ms"] <= fastest * 1.05
+    assert rows[f"{choice['backend']}/{choice['precision']}"]["event_ms"] <= fastest * 1.10
     assert meta["serving_precision"] == choice["precision"]
 
 

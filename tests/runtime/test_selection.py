@@ -52,7 +52,7 @@ def test_gate(row, ok) -> None:
 def test_choose_fastest_admitted_with_ties_by_preference() -> None:
     rows = [
         _row("onnxruntime", "fp32", 10.0, admitted=True),
-        _row("openvino", "fp32", 9.8, admitted=True),  # within 5 %: a tie, the reference wins
+        _row("openvino", "fp32", 9.8, admitted=True),  # within 10 %: a tie, the reference wins
         _row("onnxruntime", "int8", 2.0, admitted=False),  # fastest, but gated out
     ]
     assert choose(rows) == Runtime("onnxruntime", "fp32")
