@@ -21,16 +21,21 @@ from evpr.errors import EmptyWindowError, EvprError
 from evpr.sequence import SequenceParams
 from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
+from service.images_api import router as images_router
 from service.logs import RequestIdMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.pipeline import WindowTooDenseError, localize_with_shortlist
+from service.recordings import DatasetSamples, RecordingStore
 from service.resources import ResourceHolder, Resources, load_resources
 from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeOut
 from service.sessions import SessionStore
 from service.sessions_api import SessionCollector
 from service.sessions_api import router as sessions_router
 from service.settings import Settings, runtime_options
+from service.sources_api import router as sources_router
 from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
+from service.viewer import router as viewer_router
+from service.viewer import static_files
 
 log = logging.getLogger(__name__)
 
@@ -258,9 +263,15 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     app.state.admission = admission
     app.state.sessions = sessions
     app.state.limiter = None
+    app.state.recordings = RecordingStore(settings.max_recordings)
+    app.state.samples = DatasetSamples(settings.dataset_dir) if settings.dataset_dir else None
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(RequestIdMiddleware)  # outermost: the id covers every log line
     app.include_router(sessions_router)
+    app.include_router(images_router)
+    app.include_router(sources_router)
+    app.include_router(viewer_router)
+    app.mount("/ui/static", static_files, name="static")
 
     def limiter() -> anyio.CapacityLimiter:
         if app.state.limiter is None:  # the app runs without its lifespan (ASGITransport)
@@ -345,6 +356,10 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "sequence_params": sequence_params.to_dict(),
             },
             "auth": bool(s.api_key),
+            "viewer": {
+                "dataset": str(s.dataset_dir) if s.dataset_dir else None,
+                "results": str(s.results_file) if s.results_file else None,
+            },
         }
 
     @app.post(

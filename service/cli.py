@@ -31,6 +31,10 @@ def register(subparsers) -> None:
         help="inference precision (default auto, EVPR_PRECISION)",
     )
     p.add_argument("--faiss-threads", type=int, help="FAISS OpenMP threads")
+    p.add_argument(
+        "--dataset", type=Path, help="test samples for the web viewer (EVPR_DATASET_DIR)"
+    )
+    p.add_argument("--results", type=Path, help="results.json for the viewer (EVPR_RESULTS_FILE)")
     p.add_argument("--log-level", help="uvicorn log level (default info)")
     p.add_argument(
         "--log-format", choices=("json", "text"), help="log lines (default json, EVPR_LOG_FORMAT)"
@@ -52,6 +56,8 @@ def settings_from_args(args: argparse.Namespace):
         "faiss_threads": args.faiss_threads,
         "backend": getattr(args, "backend", None),
         "precision": getattr(args, "precision", None),
+        "dataset_dir": getattr(args, "dataset", None),
+        "results_file": getattr(args, "results", None),
         "log_level": args.log_level,
         "log_format": getattr(args, "log_format", None),
     }

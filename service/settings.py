@@ -98,6 +98,17 @@ class Settings(BaseSettings):
         description='evpr.sequence.SequenceParams fields as JSON, e.g. {"max_speed_mps": 15}',
     )
 
+    dataset_dir: Path | None = Field(
+        None, description="a dataset whose test samples the web viewer offers (with ground truth)"
+    )
+    results_file: Path | None = Field(
+        None, description="an evaluation's results.json for the viewer's results page"
+    )
+    max_upload_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="413 for a larger recording uploaded to the viewer"
+    )
+    max_recordings: int = Field(4, ge=1, description="uploaded recordings kept (LRU)")
+
 
 def runtime_options(settings: Settings) -> dict:
     """The keyword arguments of :func:`service.resources.load_resources` that settings fix."""

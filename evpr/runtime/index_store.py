@@ -275,6 +275,19 @@ class IndexStore:
                 found[row] = {"row": row, **dict(zip(META_COLUMNS, vals, strict=True))}
         return [dict(found[int(i)]) for i in arr]
 
+    def find(self, image_id: str) -> dict[str, Any] | None:
+        """Metadata (as :meth:`metadata`) of the image whose own id is ``image_id``, or None
+        when the index lists no such image."""
+        cur = self._db().execute(
+            "SELECT row, id, lat, lon, timestamp, path FROM images WHERE id = ? LIMIT 1",
+            (str(image_id),),
+        )
+        hit = cur.fetchone()
+        if hit is None:
+            return None
+        row, *vals = hit
+        return {"row": row, **dict(zip(META_COLUMNS, vals, strict=True))}
+
     def locations(self) -> np.ndarray:
         """(N, 2) float64 latitude, longitude of every row, in row order (read once, 16 bytes
         a row; read-only)."""
