@@ -4,8 +4,8 @@ For each preset (default ``lite`` and ``paper``) a randomly initialised network 
 ``--quantize`` (or ``--models`` gives exported MODEL_DIRs), then for every runtime this CPU runs
 (ONNX Runtime fp32/int8, OpenVINO fp32/bf16/int8; :mod:`evpr.runtime.selection`) the table gives
 
-- ``event ms``: the event branch at batch 1 (one query), the median of interleaved rounds (one
-  run of every runtime a round, ``--budget`` seconds, 3 to 200 rounds);
+- ``event ms``: the event branch at batch 1 (one query), the median of interleaved rounds (each
+  runtime in turn: one untimed run, then 3 timed; ``--budget`` seconds);
 - ``image/s``: the image branch at ``--batch`` images a call (an index build);
 - ``max rel``: max |x - ref| / max |ref| of both branches' outputs against ONNX Runtime fp32 on
   the dataset's test inputs;

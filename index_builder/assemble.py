@@ -146,6 +146,7 @@ def assemble(
     train_sample: np.ndarray | None = None,
     search_params: str | None = None,
     extra: dict[str, Any] | None = None,
+    index: Any | None = None,
 ) -> dict[str, Any]:
     """Write ``index.faiss``, ``cls_features.f16.npy``, ``metadata.sqlite``, ``manifest.json``.
 
@@ -155,12 +156,17 @@ def assemble(
         train_sample: descriptors to train the index on (required when the factory needs it).
         search_params: FAISS ParameterSpace string; None: :func:`default_search_params`.
         extra: more manifest keys (models, source, build information).
+        index: an empty FAISS index already trained for ``factory`` to fill (an update keeps
+            its index's training); None: a new one, trained on ``train_sample`` if needed.
 
     Returns:
         The manifest written.
     """
     faiss = import_faiss()
-    index = make_index(factory, retr_dim)
+    if index is None:
+        index = make_index(factory, retr_dim)
+    elif index.ntotal != 0 or not index.is_trained:
+        raise IndexError_("assemble needs an empty, trained index to fill")
     needs_training = not index.is_trained
     if needs_training:
         if train_sample is None:

@@ -66,6 +66,22 @@ def register(subparsers) -> None:
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
     i.set_defaults(func=_info)
 
+    a = sub.add_parser("add", help="add images to an INDEX_DIR (a new version, no rebuild)")
+    a.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    a.add_argument("--images-csv", type=Path, required=True, help="path,lat,lon[,id,...] CSV")
+    a.add_argument("--models", type=Path, required=True, metavar="MODEL_DIR")
+    a.add_argument("--batch-size", type=int, default=16)
+    a.add_argument("--threads", type=int, default=None, help="inference threads")
+    a.add_argument("--skip-bad", action="store_true", help="skip missing/unreadable images")
+    a.set_defaults(func=_add)
+
+    r = sub.add_parser("remove", help="remove images from an INDEX_DIR by id (a new version)")
+    r.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
+    r.add_argument("--ids", nargs="*", default=[], help="image ids (comma-separated allowed)")
+    r.add_argument("--ids-file", type=Path, help="a file of ids, one a line")
+    r.add_argument("--missing-ok", action="store_true", help="ignore ids the index lacks")
+    r.set_defaults(func=_remove)
+
     v = sub.add_parser("verify", help="check an INDEX_DIR's files (and its models)")
     v.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
     v.add_argument("--models", type=Path, default=None, metavar="MODEL_DIR")
@@ -96,6 +112,33 @@ def _build(args: argparse.Namespace) -> int:
         search_params=args.search_params,
     )
     print(out)
+    return 0
+
+
+def _add(args: argparse.Namespace) -> int:
+    from index_builder.update import add
+
+    print(
+        add(
+            args.index_dir,
+            args.images_csv,
+            args.models,
+            batch_size=args.batch_size,
+            threads=args.threads,
+            skip_bad=args.skip_bad,
+        )
+    )
+    return 0
+
+
+def _remove(args: argparse.Namespace) -> int:
+    from evpr.errors import IndexError_
+    from index_builder.update import read_ids, remove
+
+    ids = read_ids(args.ids, args.ids_file)
+    if not ids:
+        raise IndexError_("give the ids to remove: --ids ID [ID ...] or --ids-file FILE")
+    print(remove(args.index_dir, ids, missing_ok=args.missing_ok))
     return 0
 
 

@@ -43,6 +43,9 @@ def info(index_dir: str | os.PathLike) -> dict[str, Any]:
         "source": m.get("source", {}),
         "skipped": (m.get("skipped") or {}).get("count", 0),
         "created": m.get("created"),
+        "version": m.get("version", 1),
+        "parent": m.get("parent"),
+        "updates": m.get("updates") or [],
         "evpr_version": m.get("evpr_version"),
         "embedding": (m.get("build") or {}).get("embedding", {}),
     }
@@ -72,6 +75,15 @@ def format_info(d: dict[str, Any]) -> str:
     ]
     lines += [(f"  {n}", sha[:16]) for n, sha in sorted(d["model_files"].items())]
     lines += [("source", where), ("created", f"{d['created']} by evpr {d['evpr_version']}")]
+    if d.get("version", 1) > 1:
+        last = d["updates"][-1] if d.get("updates") else {}
+        lines.append(
+            (
+                "version",
+                f"{d['version']} (parent {d.get('parent')}; last update: {last.get('op')} "
+                f"{last.get('images')} images at {last.get('at')})",
+            )
+        )
     emb = d.get("embedding") or {}
     if emb.get("images"):
         lines.append(("embedding", f"{emb['images']} images, {emb.get('images_per_s')} images/s"))

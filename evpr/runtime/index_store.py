@@ -18,6 +18,7 @@ import logging
 import os
 import sqlite3
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -94,8 +95,17 @@ class IndexStore:
         self.manifest = manifest
         self._index = index
         self._cls = cls
-        self._local = threading.local()
-        self._db_uri = (index_dir / META_FILE).resolve().as_uri() + "?mode=ro&immutable=1"
+        # One read-only connection opened now, shared under a lock: it holds this version's
+        # metadata file open, so an index update that replaces the directory while the store is
+        # in use (evpr index add/remove) cannot make it read the next version's rows.
+        uri = (index_dir / META_FILE).resolve().as_uri() + "?mode=ro&immutable=1"
+        try:
+            self._con: sqlite3.Connection | None = sqlite3.connect(
+                uri, uri=True, check_same_thread=False
+            )
+        except sqlite3.Error as exc:
+            raise IndexError_(f"{index_dir / META_FILE}: cannot open ({exc})") from None
+        self._con_lock = threading.Lock()
         self._cache_lock = threading.Lock()
         self._locations: np.ndarray | None = None
         self._route_order: tuple[np.ndarray, np.ndarray] | None | bool = False  # False: unread
@@ -174,7 +184,7 @@ class IndexStore:
                 f"{d / CLS_FILE}: shape {self._cls.shape}, manifest says ({n}, {f}) (count, cls_dim)"
             )
         try:
-            rows = self._db().execute("SELECT COUNT(*), MIN(row), MAX(row) FROM images").fetchone()
+            rows = self._query("SELECT COUNT(*), MIN(row), MAX(row) FROM images")[0]
         except sqlite3.DatabaseError as exc:
             raise IndexError_(f"{d / META_FILE}: unreadable SQLite metadata ({exc})") from None
         if rows[0] != n or (n and (rows[1] != 0 or rows[2] != n - 1)):
@@ -182,15 +192,12 @@ class IndexStore:
                 f"{d / META_FILE}: {rows[0]} rows (ids {rows[1]}..{rows[2]}), manifest count is {n}"
             )
 
-    def _db(self) -> sqlite3.Connection:
-        con = getattr(self._local, "con", None)
-        if con is None:
-            try:
-                con = sqlite3.connect(self._db_uri, uri=True, check_same_thread=False)
-            except sqlite3.Error as exc:
-                raise IndexError_(f"{self.index_dir / META_FILE}: cannot open ({exc})") from None
-            self._local.con = con
-        return con
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[tuple]:
+        """All rows of one metadata query (thread-safe)."""
+        with self._con_lock:
+            if self._con is None:
+                raise IndexError_(f"{self.index_dir}: the index store is closed")
+            return self._con.execute(sql, params).fetchall()
 
     # -- queries ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -261,13 +268,12 @@ class IndexStore:
         """Metadata of rows ``ids`` (1-D), in order: dicts with ``row`` (the FAISS id) and
         ``id`` (the image's own id), ``lat``, ``lon`` (degrees), ``timestamp``, ``path``."""
         arr = self._check_ids(ids).ravel()
-        con = self._db()
         found: dict[int, dict[str, Any]] = {}
         uniq = sorted(set(arr.tolist()))
         for i in range(0, len(uniq), 500):
             chunk = uniq[i : i + 500]
             marks = ",".join("?" * len(chunk))
-            cur = con.execute(
+            cur = self._query(
                 f"SELECT row, id, lat, lon, timestamp, path FROM images WHERE row IN ({marks})",
                 chunk,
             )
@@ -278,14 +284,13 @@ class IndexStore:
     def find(self, image_id: str) -> dict[str, Any] | None:
         """Metadata (as :meth:`metadata`) of the image whose own id is ``image_id``, or None
         when the index lists no such image."""
-        cur = self._db().execute(
+        hits = self._query(
             "SELECT row, id, lat, lon, timestamp, path FROM images WHERE id = ? LIMIT 1",
             (str(image_id),),
         )
-        hit = cur.fetchone()
-        if hit is None:
+        if not hits:
             return None
-        row, *vals = hit
+        row, *vals = hits[0]
         return {"row": row, **dict(zip(META_COLUMNS, vals, strict=True))}
 
     def locations(self) -> np.ndarray:
@@ -293,8 +298,8 @@ class IndexStore:
         a row; read-only)."""
         with self._cache_lock:
             if self._locations is None:
-                cur = self._db().execute("SELECT lat, lon FROM images ORDER BY row")
-                out = np.asarray(cur.fetchall(), dtype=np.float64).reshape(len(self), 2)
+                rows = self._query("SELECT lat, lon FROM images ORDER BY row")
+                out = np.asarray(rows, dtype=np.float64).reshape(len(self), 2)
                 out.setflags(write=False)
                 self._locations = out
             return self._locations
@@ -310,11 +315,10 @@ class IndexStore:
             return self._route_order
 
     def _read_route_order(self) -> tuple[np.ndarray, np.ndarray] | None:
-        con = self._db()
-        cols = {r[1] for r in con.execute("PRAGMA table_info(images)")}
+        cols = {r[1] for r in self._query("PRAGMA table_info(images)")}
         if not {"route", "position"} <= cols:
             return None
-        rows = con.execute("SELECT route, position FROM images ORDER BY row").fetchall()
+        rows = self._query("SELECT route, position FROM images ORDER BY row")
         if not any(r[0] is not None for r in rows):
             return None
         names: dict[str, int] = {}
@@ -371,10 +375,10 @@ class IndexStore:
         return None
 
     def close(self) -> None:
-        con = getattr(self._local, "con", None)
-        if con is not None:
-            con.close()
-            self._local.con = None
+        with self._con_lock:
+            if self._con is not None:
+                self._con.close()
+                self._con = None
 
     def __repr__(self) -> str:
         return f"IndexStore({str(self.index_dir)!r}, count={len(self)}, factory={self.factory!r})"

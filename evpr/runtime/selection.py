@@ -112,10 +112,12 @@ def check_request(backend: str, precision: str) -> None:
 
 
 def _interleaved_ms(
-    fns: list, min_rounds: int = 3, max_rounds: int = 15, budget_s: float = 0.5
+    fns: list, min_rounds: int = 3, max_rounds: int = 15, budget_s: float = 0.5, block: int = 3
 ) -> list[float]:
-    """Median milliseconds of each function, timed in rounds (one call of each per round), so
-    that a change of machine load hits every candidate alike."""
+    """Median milliseconds of each function, timed in rounds so that a change of machine load
+    hits every candidate alike. A round gives each function one untimed call (a backend's
+    worker threads may still spin after the previous one's run) and then ``block`` timed
+    ones."""
     for fn in fns:
         fn()  # warm-up (OpenVINO and ONNX Runtime allocate on the first run)
     times: list[list[float]] = [[] for _ in fns]
@@ -123,9 +125,11 @@ def _interleaved_ms(
     rounds = 0
     while rounds < min_rounds or (rounds < max_rounds and time.perf_counter() - start < budget_s):
         for i, fn in enumerate(fns):
-            t0 = time.perf_counter()
             fn()
-            times[i].append(time.perf_counter() - t0)
+            for _ in range(block):
+                t0 = time.perf_counter()
+                fn()
+                times[i].append(time.perf_counter() - t0)
         rounds += 1
     return [float(np.median(t) * 1e3) for t in times]
 
@@ -155,7 +159,8 @@ def measure(
     """Latency and agreement with :data:`REFERENCE` of each runtime on the given inputs.
 
     All runtimes are loaded first and timed in interleaved rounds (``budget_s`` seconds of
-    event-branch rounds, 3 to ``max_rounds``; image-branch rounds 2 to 5).
+    event-branch rounds of 3 timed runs each, 3 to ``max_rounds`` rounds; image-branch rounds
+    of 2, 1 to 3 rounds).
 
     Args:
         event_inputs: preprocessed event frames float32 (N,1,H,W); the first times a query.
@@ -182,7 +187,7 @@ def measure(
             calls[role].append(lambda r=runner, f=feed: r.run(list(OUTPUTS), f))
         outs.append(got)
     event_ms = _interleaved_ms(calls["event"], 3, max_rounds, budget_s)
-    image_ms = _interleaved_ms(calls["image"], 2, 5, budget_s)
+    image_ms = _interleaved_ms(calls["image"], 1, 3, budget_s, block=2)
     rows = []
     for i, rt in enumerate(order):
         if rt not in runtimes:

@@ -356,6 +356,49 @@ def test_reloads_under_load_fail_no_request(
     assert seen[-1][1] == str(index_dir)  # the last good reload serves after the refused one
 
 
+def test_an_index_update_under_load_fails_no_request(make_app, window, index_dir, tmp_path):
+    """#14: 8 clients query an index while ``evpr index remove`` writes its next version in
+    place and the service reloads it: every request answers 200, each from one whole version
+    (old or new, by index id and count), and the new one serves after the reload."""
+    from evpr.runtime.index_store import IndexStore
+    from index_builder.update import remove
+
+    live = tmp_path / "index"
+    shutil.copytree(index_dir, live)
+    first = IndexStore.load(live).metadata([0])[0]["id"]
+    app = make_app(workers=2, max_queue=32)
+
+    async def scenario():
+        async with _async_client(app) as c:
+            assert (await c.post("/admin/reload", json={"index_dir": str(live)})).status_code == 200
+            old = (await c.get("/info")).json()["index"]
+            stop = asyncio.Event()
+            seen: list[tuple[int, str]] = []
+
+            async def client():
+                while not stop.is_set():
+                    r = await c.post("/localize", **octet(window))
+                    seen.append((r.status_code, r.json().get("index", {}).get("id")))
+
+            tasks = [asyncio.create_task(client()) for _ in range(8)]
+            await asyncio.sleep(0.2)
+            await asyncio.to_thread(remove, live, [first, "no-such"], True)
+            await asyncio.sleep(0.2)  # the old version keeps answering from its own files
+            r = await c.post("/admin/reload", json={"index_dir": str(live)})
+            assert r.status_code == 200, r.text
+            await asyncio.sleep(0.2)
+            stop.set()
+            await asyncio.gather(*tasks)
+            new = (await c.get("/info")).json()["index"]
+            return old, new, seen
+
+    old, new, seen = asyncio.run(scenario())
+    assert new["count"] == old["count"] - 1 and new["id"] != old["id"]
+    assert [s for s, _ in seen if s != 200] == []
+    assert {i for _, i in seen} <= {old["id"], new["id"]}
+    assert seen[-1][1] == new["id"]
+
+
 def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
     """EVPR_REQUEST_TIMEOUT_S bounds decoding + computing (#15): a 503 with Retry-After, the
     timeout counted; the service keeps answering."""
