@@ -20,8 +20,13 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import Response
 
 from service.deps import AuthDep, ResourcesDep, SettingsDep
+from service.schemas import ErrorOut
 
-router = APIRouter(dependencies=[AuthDep], tags=["viewer"])
+router = APIRouter(
+    dependencies=[AuthDep],
+    tags=["viewer"],
+    responses={s: {"model": ErrorOut} for s in (401, 404, 422)},
+)
 
 JPEG_QUALITY = 85
 

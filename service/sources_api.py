@@ -25,10 +25,15 @@ from fastapi.responses import Response
 from evpr.errors import EvprError
 from service.deps import AuthDep, SettingsDep
 from service.recordings import DatasetSamples, RecordingStore, packed_window
+from service.schemas import ErrorOut
 
 log = logging.getLogger(__name__)
 
-router = APIRouter(dependencies=[AuthDep], tags=["viewer"])
+router = APIRouter(
+    dependencies=[AuthDep],
+    tags=["viewer"],
+    responses={s: {"model": ErrorOut} for s in (401, 404, 413, 422)},
+)
 
 WindowMs = Annotated[float, Query(gt=0, le=10_000, description="window length, ms")]
 

@@ -16,10 +16,11 @@ from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from service.deps import AuthDep, SettingsDep
+from service.schemas import ErrorOut
 
 STATIC = Path(__file__).with_name("static")
 
-router = APIRouter(tags=["viewer"])
+router = APIRouter(tags=["viewer"], responses={s: {"model": ErrorOut} for s in (401, 404, 422)})
 static_files = StaticFiles(directory=STATIC)
 
 
