@@ -4,8 +4,8 @@ For each preset (default ``lite`` and ``paper``) a randomly initialised network 
 ``--quantize`` (or ``--models`` gives exported MODEL_DIRs), then for every runtime this CPU runs
 (ONNX Runtime fp32/int8, OpenVINO fp32/bf16/int8; :mod:`evpr.runtime.selection`) the table gives
 
-- ``event ms``: the event branch at batch 1 (one query), the median of interleaved rounds (each
-  runtime in turn: one untimed run, then 3 timed; ``--budget`` seconds);
+- ``event ms``: the event branch at batch 1 (one query), the median of runs (one runtime
+  loaded at a time, ``--budget`` seconds shared out);
 - ``image/s``: the image branch at ``--batch`` images a call (an index build);
 - ``max rel``: max |x - ref| / max |ref| of both branches' outputs against ONNX Runtime fp32 on
   the dataset's test inputs;
@@ -105,7 +105,7 @@ def main() -> int:
     ap.add_argument("--models", nargs="+", type=Path, help="exported MODEL_DIRs instead of presets")
     ap.add_argument("--dataset", type=Path, help="calibration, parity and recall inputs")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--budget", type=float, default=10.0, help="seconds of event-branch rounds")
+    ap.add_argument("--budget", type=float, default=10.0, help="seconds of event-branch runs, all runtimes")
     ap.add_argument("--batch", type=int, default=16, help="images per call of the image branch")
     ap.add_argument("--recall-queries", type=int, default=100)
     ap.add_argument("--json", type=Path, help="also write the rows as JSON")

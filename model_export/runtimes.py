@@ -31,7 +31,7 @@ from model_export.inputs import InputSet
 log = logging.getLogger(__name__)
 
 TIMING_INPUTS = 8  # inputs per branch in the latency and agreement measurement
-EXPORT_BUDGET_S = 2.0  # seconds of interleaved event-branch rounds (a load re-measures in 0.5)
+EXPORT_BUDGET_S = 4.0  # seconds of event-branch runs shared by the runtimes (a load: 0.5)
 
 
 def record_runtimes(

@@ -111,27 +111,19 @@ def check_request(backend: str, precision: str) -> None:
         raise ModelError(f"precision must be auto, fp32, bf16 or int8, got {precision!r}")
 
 
-def _interleaved_ms(
-    fns: list, min_rounds: int = 3, max_rounds: int = 15, budget_s: float = 0.5, block: int = 3
-) -> list[float]:
-    """Median milliseconds of each function, timed in rounds so that a change of machine load
-    hits every candidate alike. A round gives each function one untimed call (a backend's
-    worker threads may still spin after the previous one's run) and then ``block`` timed
-    ones."""
-    for fn in fns:
-        fn()  # warm-up (OpenVINO and ONNX Runtime allocate on the first run)
-    times: list[list[float]] = [[] for _ in fns]
+def _median_ms(fn, min_runs: int = 3, max_runs: int = 15, budget_s: float = 0.5) -> float:
+    """Median milliseconds of ``fn`` after one warm-up call: at least ``min_runs`` runs, more
+    while ``budget_s`` lasts, at most ``max_runs``."""
+    fn()  # warm-up (OpenVINO and ONNX Runtime allocate on the first run)
+    times: list[float] = []
     start = time.perf_counter()
-    rounds = 0
-    while rounds < min_rounds or (rounds < max_rounds and time.perf_counter() - start < budget_s):
-        for i, fn in enumerate(fns):
-            fn()
-            for _ in range(block):
-                t0 = time.perf_counter()
-                fn()
-                times[i].append(time.perf_counter() - t0)
-        rounds += 1
-    return [float(np.median(t) * 1e3) for t in times]
+    while len(times) < min_runs or (
+        len(times) < max_runs and time.perf_counter() - start < budget_s
+    ):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
 
 
 def _agreement(got: list[np.ndarray], ref: list[np.ndarray]) -> tuple[float, float]:
@@ -158,9 +150,10 @@ def measure(
 ) -> list[dict[str, Any]]:
     """Latency and agreement with :data:`REFERENCE` of each runtime on the given inputs.
 
-    All runtimes are loaded first and timed in interleaved rounds (``budget_s`` seconds of
-    event-branch rounds of 3 timed runs each, 3 to ``max_rounds`` rounds; image-branch rounds
-    of 2, 1 to 3 rounds).
+    One runtime is loaded at a time and released before the next (worker threads of a loaded
+    backend, spinning or waking, slowed the others by up to 2x when all were loaded at once);
+    each gets ``budget_s / len(runtimes)`` seconds of event-branch runs (3 to ``max_rounds``)
+    and half that of image-branch runs (2 to 5).
 
     Args:
         event_inputs: preprocessed event frames float32 (N,1,H,W); the first times a query.
@@ -170,39 +163,41 @@ def measure(
         One row per runtime: ``backend, precision, event_ms`` (batch 1, median),
         ``image_ms_per_image``, ``max_rel``, ``min_cosine`` (both branches, both outputs).
     """
+    import gc
+
     from evpr.runtime.models import FP32_FILES, INT8_FILES
 
     order = [REFERENCE, *[r for r in runtimes if r != REFERENCE]]
-    calls: dict[str, list] = {"event": [], "image": []}
-    outs: list[list[np.ndarray]] = []
+    share = budget_s / len(order)
+    ref: list[np.ndarray] = []
+    rows = []
     for rt in order:
         files = INT8_FILES if rt.precision == "int8" else FP32_FILES
         got: list[np.ndarray] = []
+        row: dict[str, Any] = {"backend": rt.backend, "precision": rt.precision}
         for role, x in (("event", event_inputs), ("image", image_inputs)):
             path = Path(model_dir) / files[role]
             runner = open_runner(path, rt.backend, rt.precision, threads, ["CPUExecutionProvider"])
             name = runner.input_names[0]
             got += runner.run(list(OUTPUTS), {name: x})
-            feed = {name: np.ascontiguousarray(x[:1] if role == "event" else x)}
-            calls[role].append(lambda r=runner, f=feed: r.run(list(OUTPUTS), f))
-        outs.append(got)
-    event_ms = _interleaved_ms(calls["event"], 3, max_rounds, budget_s)
-    image_ms = _interleaved_ms(calls["image"], 1, 3, budget_s, block=2)
-    rows = []
-    for i, rt in enumerate(order):
-        if rt not in runtimes:
-            continue
-        rel, cos = (0.0, 1.0) if i == 0 else _agreement(outs[i], outs[0])
-        rows.append(
-            {
-                "backend": rt.backend,
-                "precision": rt.precision,
-                "event_ms": round(event_ms[i], 3),
-                "image_ms_per_image": round(image_ms[i] / len(image_inputs), 3),
-                "max_rel": round(rel, 6),
-                "min_cosine": round(cos, 6),
-            }
-        )
+            if role == "event":
+                feed = {name: np.ascontiguousarray(x[:1])}
+                ms = _median_ms(
+                    lambda r=runner, f=feed: r.run(list(OUTPUTS), f), 3, max_rounds, share
+                )
+                row["event_ms"] = round(ms, 3)
+            else:
+                feed = {name: np.ascontiguousarray(x)}
+                ms = _median_ms(lambda r=runner, f=feed: r.run(list(OUTPUTS), f), 2, 5, share / 2)
+                row["image_ms_per_image"] = round(ms / len(x), 3)
+            del runner, feed
+            gc.collect()  # one runtime loaded at a time: idle worker threads of others never compete
+        rel, cos = (0.0, 1.0) if rt == REFERENCE else _agreement(got, ref)
+        if rt == REFERENCE:
+            ref = got
+        row["max_rel"], row["min_cosine"] = round(rel, 6), round(cos, 6)
+        if rt in runtimes:
+            rows.append(row)
     return rows
 
 
