@@ -105,7 +105,9 @@ def main() -> int:
     ap.add_argument("--models", nargs="+", type=Path, help="exported MODEL_DIRs instead of presets")
     ap.add_argument("--dataset", type=Path, help="calibration, parity and recall inputs")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--budget", type=float, default=10.0, help="seconds of event-branch runs, all runtimes")
+    ap.add_argument(
+        "--budget", type=float, default=10.0, help="seconds of event-branch runs, all runtimes"
+    )
     ap.add_argument("--batch", type=int, default=16, help="images per call of the image branch")
     ap.add_argument("--recall-queries", type=int, default=100)
     ap.add_argument("--json", type=Path, help="also write the rows as JSON")
