@@ -39,10 +39,11 @@ THUMBS_JS = (
 )
 
 
-def _quantise(src: Path, dst: Path, colours: int = 96) -> None:
+def _quantise(src: Path, dst: Path, colours: int = 256) -> None:
     from PIL import Image
 
-    Image.open(src).convert("RGB").quantize(colours).save(dst, optimize=True)
+    img = Image.open(src).convert("RGB")
+    img.quantize(colours, method=Image.Quantize.FASTOCTREE).save(dst, optimize=True)
 
 
 def main() -> int:
