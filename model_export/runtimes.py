@@ -19,6 +19,7 @@ import numpy as np
 from evpr.runtime.selection import (
     MAX_RECALL_DROP,
     MAX_UNMEASURED_REL,
+    MIN_COSINE,
     REFERENCE,
     choose,
     gate,
@@ -56,7 +57,8 @@ def record_runtimes(
     q, d = parity
     ev = np.ascontiguousarray(q.array()[:TIMING_INPUTS])
     im = np.ascontiguousarray(d.array()[:TIMING_INPUTS])
-    rows = measure(model_dir, meta, runtimes, ev, im, threads, budget_s=EXPORT_BUDGET_S)
+    kind = "synthetic" if recall is None else "dataset"
+    rows = measure(model_dir, meta, runtimes, ev, im, threads, EXPORT_BUDGET_S, inputs=kind)
     figures: dict[str, dict[str, Any]] = {}
     if recall is not None:
         rec = recall_by_runtime(model_dir, runtimes, recall[0], recall[1], threads)
@@ -86,6 +88,7 @@ def record_runtimes(
         "gate": {
             "max_recall_drop": MAX_RECALL_DROP,
             "max_unmeasured_rel": MAX_UNMEASURED_REL,
+            "min_cosine": MIN_COSINE,
             "recall_queries": None if recall is None else len(recall[0]),
             "recall_database": None if recall is None else len(recall[1]),
         },

@@ -6,9 +6,10 @@ pass the gate:
 - ONNX Runtime fp32 is the reference and always passes.
 - Any other runtime passes when its Recall@1 (35 m) on the export's recall queries is less than
   :data:`MAX_RECALL_DROP` below the reference's (``model.json`` ``runtime.candidates[*]``,
-  measured by ``evpr export --dataset``). Descriptor agreement (max relative error, minimum
-  cosine) is reported beside it, not gated: int8 scales fit real inputs, and the random
-  inputs of a load-time check say little about them.
+  measured by ``evpr export --dataset``), and, on the dataset's inputs, every descriptor has a
+  cosine of at least :data:`MIN_COSINE` with the reference's (a small recall set can miss a
+  broken runtime). The random inputs of a load-time check are not held to the cosine: int8
+  scales fit real inputs, and random ones say little about them.
 - A runtime whose Recall@1 was never measured (the export machine lacked OpenVINO or bf16)
   passes only if it reads the fp32 graphs and its descriptors stay within
   :data:`MAX_UNMEASURED_REL` (max relative error) of the reference; int8 never passes unmeasured.
@@ -41,6 +42,7 @@ from evpr.runtime.backends import (
 log = logging.getLogger(__name__)
 
 MAX_RECALL_DROP = 0.01  # Recall@1 (fp32 ONNX Runtime) - Recall@1 (runtime) must stay below this
+MIN_COSINE = 0.98  # descriptors on the dataset's inputs: every one this close to the reference's
 MAX_UNMEASURED_REL = 0.01  # max relative error admitting an fp32-graph runtime without Recall@1
 TIE = 0.10  # latencies within 10 % count as equal; the earlier runtime in PREFERENCE wins
 OUTPUTS = ("retrieval", "classification")
@@ -147,6 +149,7 @@ def measure(
     threads: int | None = None,
     budget_s: float = 0.5,
     max_rounds: int = 15,
+    inputs: str = "synthetic",
 ) -> list[dict[str, Any]]:
     """Latency and agreement with :data:`REFERENCE` of each runtime on the given inputs.
 
@@ -158,6 +161,7 @@ def measure(
     Args:
         event_inputs: preprocessed event frames float32 (N,1,H,W); the first times a query.
         image_inputs: preprocessed images float32 (M,3,H,W); all of them time a batch.
+        inputs: ``"dataset"`` (real inputs: the gate checks the cosine) or ``"synthetic"``.
 
     Returns:
         One row per runtime: ``backend, precision, event_ms`` (batch 1, median),
@@ -174,7 +178,7 @@ def measure(
     for rt in order:
         files = INT8_FILES if rt.precision == "int8" else FP32_FILES
         got: list[np.ndarray] = []
-        row: dict[str, Any] = {"backend": rt.backend, "precision": rt.precision}
+        row: dict[str, Any] = {"backend": rt.backend, "precision": rt.precision, "inputs": inputs}
         for role, x in (("event", event_inputs), ("image", image_inputs)):
             path = Path(model_dir) / files[role]
             runner = open_runner(path, rt.backend, rt.precision, threads, ["CPUExecutionProvider"])
@@ -206,6 +210,8 @@ def admit(row: dict[str, Any]) -> tuple[bool, str]:
     rt = Runtime.parse(row)
     if rt == REFERENCE:
         return True, "reference"
+    if row.get("inputs") == "dataset" and row.get("min_cosine", 1.0) < MIN_COSINE:
+        return False, f"descriptor cosine {row['min_cosine']:.3f} < {MIN_COSINE} on the dataset"
     drop = row.get("recall_drop")
     if drop is not None:
         if drop < MAX_RECALL_DROP:

@@ -13,6 +13,7 @@ import pytest
 from evpr.errors import ModelError
 from evpr.runtime.hashing import sha256_file
 from evpr.runtime.models import INT8_FILES, INT8_MAX_RECALL_DROP, ModelBundle
+from evpr.runtime.selection import MIN_COSINE
 from model_export.export import main as export_main
 
 
@@ -57,7 +58,8 @@ def test_int8_files_and_report(int8_models: Path) -> None:
     for key, row in rows.items():
         assert row["event_ms"] > 0 and row["image_ms_per_image"] > 0
         if key != "onnxruntime/fp32":
-            assert row["admitted"] == (row["recall_drop"] < INT8_MAX_RECALL_DROP), row
+            close = row["inputs"] != "dataset" or row["min_cosine"] >= MIN_COSINE
+            assert row["admitted"] == (row["recall_drop"] < INT8_MAX_RECALL_DROP and close), row
     choice = meta["runtime"]["choice"]
     assert rows[f"{choice['backend']}/{choice['precision']}"]["admitted"]
     fastest = min(row["event_ms"] for row in rows.values() if row["admitted"])

@@ -42,6 +42,9 @@ def _row(backend, precision, ms, **kw):
         (_row("openvino", "bf16", 1.0, max_rel=2e-3), True),  # fp32 graphs, close: passes
         (_row("openvino", "bf16", 1.0, max_rel=0.05), False),
         (_row("openvino", "bf16", 1.0, max_rel=0.05, recall_drop=0.001), True),
+        # a broken runtime whose small recall set missed it: its descriptors on real inputs
+        (_row("openvino", "int8", 1.0, recall_drop=0.0, inputs="dataset", min_cosine=0.1), False),
+        (_row("openvino", "int8", 1.0, recall_drop=0.0, inputs="synthetic", min_cosine=0.1), True),
     ],
 )
 def test_gate(row, ok) -> None:
