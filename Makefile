@@ -30,7 +30,7 @@ demo: venv
 	$(BIN)/python -m evpr.demo
 
 serve: venv
-	$(BIN)/evpr serve --index demo/index --models demo/models
+	$(BIN)/evpr serve --index demo/index --models demo/models --dataset demo/data
 
 bench: venv
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done

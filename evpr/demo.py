@@ -181,6 +181,9 @@ def format_report(report: dict) -> str:
             + ("hybrid" if default else "retrieval order")
             + (f": {why}" if why else "")
         )
+    rt = report.get("runtime")
+    if rt:
+        lines.append(f"inference: {rt['backend']}/{rt['precision']} ({rt['how']}; docs/runtime.md)")
     return "\n".join(lines)
 
 
@@ -256,7 +259,8 @@ def main(
     try:
         log.info("[replay] %s: sending the test-split queries of every traverse", server.url)
         with Localizer(server.url) as client:
-            defaults = client.info()["defaults"]
+            info = client.info()
+            defaults = info["defaults"]
         depth = defaults["rerank_depth"]
         log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
         seq = replay(data, server.url, rerank=False, sequence=sequence)
@@ -270,6 +274,11 @@ def main(
             "default_rerank": defaults.get("rerank"),
             "default_rerank_from": defaults.get("rerank_from"),
             "chance_r1": chance_r1(data),
+            "runtime": {
+                "backend": info["model"].get("backend"),
+                "precision": info["model"].get("precision"),
+                "how": (info["model"].get("runtime") or {}).get("how"),
+            },
         }
         timings["replay_s"] = time.perf_counter() - t
         report["stage_seconds"] = timings

@@ -44,6 +44,9 @@ def test_format_report_says_which_the_service_returns_by_default():
         {**rep, "default_rerank": False, "default_rerank_from": "EVPR_DEFAULT_RERANK"}
     )
     assert head + "retrieval order: set by EVPR_DEFAULT_RERANK" in text
+    rt = {"backend": "openvino", "precision": "int8", "how": "recorded at export on this CPU"}
+    text = format_report({**rep, "runtime": rt})
+    assert "inference: openvino/int8 (recorded at export on this CPU; docs/runtime.md)" in text
 
 
 def test_chance_r1(tiny_dataset):
