@@ -37,6 +37,9 @@ class Session:
     last_used: float = 0.0
     queries: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    #: the sequence estimates of the last queries (``t_end_us, lat, lon, confidence``), oldest
+    #: first, as long as the history: what the viewer draws when it follows the session
+    trail: deque[tuple[int, float, float, float]] = field(default_factory=deque, repr=False)
 
     def nbytes(self) -> int:
         """Memory of the kept shortlists, bytes."""
@@ -53,6 +56,10 @@ class Session:
             "expires_in_s": round(max(0.0, ttl_s - (now - self.last_used)), 3),
             "history_bytes": self.nbytes(),
             "index": self.index_id,
+            "trail": [
+                {"t_end_us": t, "lat": la, "lon": lo, "confidence": c}
+                for t, la, lo, c in list(self.trail)
+            ],
         }
 
 

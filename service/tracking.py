@@ -7,6 +7,8 @@ fused ones for a temporal-window ensemble); see ``docs/sequences.md``.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from evpr.errors import EvprError
@@ -73,6 +75,7 @@ def sequence_step(
     with session.lock:
         if session.index_id != index_id:  # a reload to another index: rows mean other images
             session.history.clear()
+            session.trail.clear()
             session.index_id = index_id
         if session.history and obs.t_s < session.history[-1].t_s:
             last_us = int(round(session.history[-1].t_s * 1e6))
@@ -89,6 +92,17 @@ def sequence_step(
     ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
     pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
     loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
+    with session.lock:
+        if session.trail.maxlen != store.history:
+            session.trail = deque(session.trail, maxlen=store.history)
+        session.trail.append(
+            (
+                int(round(obs.t_s * 1e6)),
+                float(loc["lat"]),
+                float(loc["lon"]),
+                float(loc["confidence"]),
+            )
+        )
     top = order[:top_k]
     meta = res.index.metadata(obs.ids[top])
     matches = [

@@ -3,7 +3,7 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { info: null, points: null, recording: null, samples: [], last: null };
+const state = { info: null, points: null, recording: null, samples: [], last: null, trail: [], following: null };
 
 function setStatus(text, isError) {
   const s = $("status");
@@ -24,6 +24,7 @@ function drawMap(result, truth) {
   const extra = [];
   if (result) extra.push([result.location.lat, result.location.lon]);
   if (truth) extra.push([truth.lat, truth.lon]);
+  for (const p of state.trail) extra.push([p.lat, p.lon]);
   for (const [a, o] of extra) { lats.push(a); lons.push(o); }
   const lat0 = Math.min(...lats), lat1 = Math.max(...lats);
   const lon0 = Math.min(...lons), lon1 = Math.max(...lons);
@@ -43,6 +44,13 @@ function drawMap(result, truth) {
     ctx.beginPath(); ctx.arc(x, y, r, 0, 2 * Math.PI); ctx.fillStyle = color; ctx.fill();
     return [x, y];
   };
+  if (state.trail.length) {
+    ctx.strokeStyle = "#dd6b20"; ctx.lineWidth = 2;
+    ctx.beginPath();
+    state.trail.forEach((p, i) => { const [x, y] = xy(p.lat, p.lon); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
+    ctx.stroke();
+    for (const p of state.trail) dot(p.lat, p.lon, "#dd6b20", 3);
+  }
   if (result && result.matches.length) {
     const m = result.matches[0];
     dot(m.lat, m.lon, "#2b6cb0", 4);
@@ -125,7 +133,7 @@ function options() {
   return p;
 }
 
-async function localize() {
+async function localize(extra) {
   const windowMs = parseFloat($("window-ms").value) || 25;
   let url, truth = null;
   const sample = $("samples").hidden ? "" : $("sample").value;
@@ -147,6 +155,7 @@ async function localize() {
     if (h("Lat") !== null) truth = { lat: parseFloat(h("Lat")), lon: parseFloat(h("Lon")) };
     const body = await win.arrayBuffer();
     const p = options();
+    for (const [k, v] of Object.entries(extra || {})) p.set(k, String(v));
     p.set("width", h("Width"));
     p.set("height", h("Height"));
     const resp = await evpr.fetch(`/localize?${p}`, {
@@ -155,15 +164,89 @@ async function localize() {
     const out = await resp.json();
     const took = performance.now() - t0;
     state.last = out;
+    if (!extra) state.trail = [];
+    if (out.sequence) state.trail.push({ lat: out.sequence.location.lat, lon: out.sequence.location.lon });
     showResult(out, truth, took);
     setStatus(`${h("Events")} events in ${windowMs} ms ending at ${h("T-End-Us")} us · answered in ${took.toFixed(0)} ms`);
     document.body.dataset.state = "result";
+    return out;
   } catch (e) {
     setStatus(e.message, true);
     document.body.dataset.state = "error";
+    return null;
   } finally {
     $("go").disabled = false;
   }
+}
+
+// ---- tracks and sessions ----------------------------------------------------------------------
+// Play the uploaded recording as a track: windows every `step` ms in one service session, so
+// each answer carries a sequence estimate; their trail is drawn on the map.
+async function play() {
+  const rec = state.recording;
+  if (!rec) return;
+  const stepUs = Math.max(1, parseFloat($("step-ms").value) || 25) * 1000;
+  const windowUs = (parseFloat($("window-ms").value) || 25) * 1000;
+  const session = `viewer-${rec.id}-${Date.now().toString(36)}`;
+  const ends = [];
+  for (let t = rec.t_first_us + windowUs; t <= rec.t_last_us; t += stepUs) ends.push(Math.round(t));
+  if (!ends.length) ends.push(rec.t_last_us);
+  state.trail = [];
+  state.source = "recording";
+  $("play").disabled = true;
+  document.body.dataset.state = "track";
+  for (let i = 0; i < ends.length; i++) {
+    $("t-end").value = String(ends[i]);
+    const out = await localize({ session, sequence: 10 });
+    if (!out) break;
+    setStatus(`track ${session}: ${i + 1}/${ends.length} windows · sequence estimate ` +
+      `${out.sequence.location.lat.toFixed(6)}, ${out.sequence.location.lon.toFixed(6)} (${out.sequence.method})`);
+  }
+  document.body.dataset.trail = String(state.trail.length);
+  document.body.dataset.state = "track-done";
+  $("play").disabled = false;
+  $("session").dataset.last = session;
+}
+
+async function listSessions() {
+  const data = await (await evpr.fetch("/sessions")).json();
+  const sel = $("session");
+  sel.replaceChildren(evpr.el("option", { value: "" }, `— ${data.count} live sessions —`));
+  for (const s of data.sessions) sel.append(evpr.el("option", { value: s.id }, `${s.id} (${s.queries} queries)`));
+  if (sel.dataset.last && data.sessions.some((s) => s.id === sel.dataset.last)) sel.value = sel.dataset.last;
+}
+
+// Follow a live session (a robot's, or a track's): its trail of sequence estimates, once a second.
+async function followTick() {
+  const id = state.following;
+  if (!id) return;
+  try {
+    const s = await (await evpr.fetch(`/sessions/${encodeURIComponent(id)}`)).json();
+    state.trail = s.trail.map((p) => ({ lat: p.lat, lon: p.lon }));
+    const last = s.trail[s.trail.length - 1];
+    $("follow-status").textContent = `${s.id}: ${s.queries} queries, idle ${s.idle_s.toFixed(1)} s` +
+      (last ? ` · last estimate ${last.lat.toFixed(6)}, ${last.lon.toFixed(6)} (confidence ${last.confidence.toFixed(2)})` : "");
+    drawMap(state.last, null);
+    document.body.dataset.follow = String(s.queries);
+    setTimeout(followTick, 1000);
+  } catch (e) {
+    $("follow-status").textContent = e.message;
+    state.following = null;
+    $("follow").textContent = "Follow";
+  }
+}
+
+function toggleFollow() {
+  if (state.following) {
+    state.following = null;
+    $("follow").textContent = "Follow";
+    return;
+  }
+  const id = $("session").value;
+  if (!id) { $("follow-status").textContent = "list the sessions and pick one"; return; }
+  state.following = id;
+  $("follow").textContent = "Stop";
+  followTick();
 }
 
 async function upload(file) {
@@ -225,7 +308,10 @@ async function init() {
     if (rec) $("t-end-out").textContent = `${((e.target.value - rec.t_first_us) / 1e6).toFixed(3)} s`;
   });
   $("t-end").addEventListener("change", () => { state.source = "recording"; localize(); });
-  $("go").addEventListener("click", localize);
+  $("go").addEventListener("click", () => localize());
+  $("play").addEventListener("click", play);
+  $("refresh-sessions").addEventListener("click", () => listSessions().catch((e) => { $("follow-status").textContent = e.message; }));
+  $("follow").addEventListener("click", toggleFollow);
   try {
     state.info = await (await evpr.fetch("/info")).json();
     if (!state.info.viewer || !state.info.viewer.results) $("results-link").hidden = true;

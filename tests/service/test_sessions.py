@@ -78,6 +78,12 @@ def test_session_answers_grow_and_reset(make_app, windows):
         assert [m["id"] for m in seqs[0]["matches"]] == [m["id"] for m in answers[0]["matches"]]
         info = c.get("/sessions/robot-1").json()
         assert info["queries"] == 4 and info["history"] == 4 and info["history_bytes"] > 0
+        # the trail the viewer follows: each query's sequence estimate, oldest first
+        assert [(p["lat"], p["lon"]) for p in info["trail"]] == [
+            (q["location"]["lat"], q["location"]["lon"]) for q in seqs
+        ]
+        ends = [p["t_end_us"] for p in info["trail"]]
+        assert ends == sorted(ends) and ends[-1] == info["last_t_us"]
         listing = c.get("/sessions").json()
         assert listing["count"] == 1 and listing["sessions"][0]["id"] == "robot-1"
         # sequence=2 uses the last two only

@@ -157,3 +157,24 @@ def test_results_page_draws_curves_and_table(page, server) -> None:
     assert "0.500" in page.inner_text("#table")
     _shot(page, "viewer-results.png")
     assert page.console_errors == []
+
+
+def test_a_recording_played_as_a_track_and_its_session_followed(page, server, real_events_dir):
+    """The uploaded recording localised every 25 ms in one session: each answer's sequence
+    estimate joins the trail; then the viewer follows that live session through /sessions."""
+    page.goto(server.url + "/ui")
+    page.wait_for_selector("body[data-state=ready]", timeout=20_000)
+    page.set_input_files("#file", str(real_events_dir / SPARKLERS))
+    page.wait_for_selector("body[data-state=result]", timeout=30_000)
+    page.click("#play")
+    page.wait_for_selector("body[data-state=track-done]", timeout=60_000)
+    n = int(page.get_attribute("body", "data-trail"))
+    assert n == 3  # 95.9 ms of events, windows of 25 ms every 25 ms
+    assert "sequence estimate" in page.inner_text("#status")
+    page.click("#refresh-sessions")
+    page.wait_for_function("document.getElementById('session').value.startsWith('viewer-')")
+    page.click("#follow")
+    page.wait_for_function("document.body.dataset.follow === '3'", timeout=10_000)
+    assert "3 queries" in page.inner_text("#follow-status")
+    _shot(page, "viewer-track.png")
+    assert page.console_errors == []
