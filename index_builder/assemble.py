@@ -53,6 +53,12 @@ CREATE TABLE images (
 """
 
 
+def faiss_message(exc: BaseException) -> str:
+    """The last line of a FAISS error (its C++ exception text), or ``""``."""
+    text = str(exc).strip()
+    return text.splitlines()[-1] if text else ""
+
+
 def make_index(factory: str, dim: int) -> Any:
     """``faiss.index_factory(dim, factory, L2)``; raises :class:`IndexError_` for a bad string.
 
@@ -63,7 +69,7 @@ def make_index(factory: str, dim: int) -> Any:
     try:
         index = faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
     except RuntimeError as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        msg = faiss_message(exc)
         raise IndexError_(
             f"bad FAISS factory string {factory!r} for {dim}-d descriptors ({msg}); "
             "e.g. Flat, HNSW32, PCAW256,IVF1024,PQ32"
@@ -122,7 +128,7 @@ def train_index(index: Any, sample: np.ndarray, factory: str) -> None:
     try:
         index.train(np.ascontiguousarray(sample, dtype=np.float32))
     except RuntimeError as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        msg = faiss_message(exc)
         raise IndexError_(
             f"cannot train {factory!r} on {len(sample)} descriptors ({msg}); "
             "use a smaller nlist/PQ or the exact 'Flat' index for a database this small"

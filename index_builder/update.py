@@ -31,7 +31,7 @@ import numpy as np
 
 from evpr.errors import IndexError_
 from evpr.runtime.index_store import META_FILE, IndexStore, import_faiss
-from index_builder.assemble import Part, assemble
+from index_builder.assemble import Part, assemble, faiss_message
 from index_builder.atomic import cleanup_stale, fsync_tree, replace_dir, sigterm_raises, tmp_sibling
 from index_builder.sources import ImageRecord, csv_records
 
@@ -61,7 +61,7 @@ def _reconstructor(index: Any):
         if index.ntotal:
             index.reconstruct_n(0, 1)
     except RuntimeError as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
+        msg = faiss_message(exc)
         raise IndexError_(
             f"this index type cannot give its vectors back ({msg}); rebuild it with "
             "'evpr index build --overwrite'"
