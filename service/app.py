@@ -36,6 +36,7 @@ from service.sources_api import router as sources_router
 from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
 from service.viewer import router as viewer_router
 from service.viewer import static_files
+from service.watch import watch_index
 
 log = logging.getLogger(__name__)
 
@@ -253,7 +254,13 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                     holder.fail(str(exc))
             else:
                 holder.fail("no models/index configured (EVPR_MODELS_DIR, EVPR_INDEX_DIR)")
-        yield
+        async with anyio.create_task_group() as tg:
+            if settings.watch_index_s:
+                tg.start_soon(
+                    watch_index, holder, metrics, settings.watch_index_s, runtime_options(settings)
+                )
+            yield
+            tg.cancel_scope.cancel()
         log.info("shutting down (%d requests in flight)", admission.count)
 
     app = FastAPI(title="evpr", version=__version__, lifespan=lifespan)

@@ -108,6 +108,12 @@ class Settings(BaseSettings):
         256 * 1024 * 1024, ge=1024, description="413 for a larger recording uploaded to the viewer"
     )
     max_recordings: int = Field(4, ge=1, description="uploaded recordings kept (LRU)")
+    watch_index_s: float | None = Field(
+        None,
+        gt=0,
+        description="check INDEX_DIR this often (s) and swap a new version in by itself "
+        "(evpr index add/remove); unset: only POST /admin/reload",
+    )
 
 
 def runtime_options(settings: Settings) -> dict:

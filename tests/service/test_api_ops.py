@@ -399,6 +399,31 @@ def test_an_index_update_under_load_fails_no_request(make_app, window, index_dir
     assert seen[-1][1] == new["id"]
 
 
+def test_the_watch_swaps_in_a_new_index_version_by_itself(make_app, window, index_dir, tmp_path):
+    """EVPR_WATCH_INDEX_S (#14): after ``evpr index remove`` rewrites INDEX_DIR, the service
+    serves the new version within a few intervals, with no reload call, and keeps answering."""
+    from evpr.runtime.index_store import IndexStore
+    from index_builder.update import remove
+
+    live = tmp_path / "index"
+    shutil.copytree(index_dir, live)
+    first = IndexStore.load(live).metadata([0])[0]["id"]
+    with TestClient(make_app(watch_index_s=0.1)) as c:
+        assert c.post("/admin/reload", json={"index_dir": str(live)}).status_code == 200
+        old = c.get("/info").json()["index"]
+        remove(live, [first])
+        deadline = time.monotonic() + 20
+        while c.get("/info").json()["index"]["id"] == old["id"]:
+            assert c.post("/localize", **octet(window)).status_code == 200
+            assert time.monotonic() < deadline, "the watch did not pick the new version up"
+            time.sleep(0.05)
+        new = c.get("/info").json()["index"]
+        assert new["count"] == old["count"] - 1
+        r = c.post("/localize", **octet(window, top_k=50))
+        assert r.status_code == 200 and first not in {m["id"] for m in r.json()["matches"]}
+        assert 'evpr_reloads_total{outcome="ok"} 2.0' in c.get("/metrics").text
+
+
 def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
     """EVPR_REQUEST_TIMEOUT_S bounds decoding + computing (#15): a 503 with Retry-After, the
     timeout counted; the service keeps answering."""
