@@ -138,28 +138,6 @@ def recall_by_runtime(
     return out
 
 
-def recall_change(
-    model_dir: Path, query: InputSet, database: InputSet, threads: int | None = None
-) -> dict[str, Any]:
-    """Retrieval Recall@1 (35 m) of the queries against the database, fp32 vs int8 graphs
-    (ONNX Runtime).
-
-    Returns:
-        ``{"fp32", "int8", "drop" (fp32 - int8), "n_queries", "n_unanswerable", "n_database",
-        "radius_m"}``.
-    """
-    pair = [Runtime("onnxruntime", "fp32"), Runtime("onnxruntime", "int8")]
-    rec = recall_by_runtime(model_dir, pair, query, database, threads)
-    out: dict[str, Any] = {}
-    for rt in pair:
-        r = dict(rec[rt.key])
-        out[rt.precision] = r.pop("recall_at_1")
-        out.update(r)
-    out["drop"] = out["fp32"] - out["int8"]
-    out["n_database"] = len(database)
-    return out
-
-
 def verify(model_dir: Path, dataset: Path | None = None, threads: int | None = None) -> dict:
     """Re-check an exported MODEL_DIR: file hashes, checkpoint, fp32 parity (and int8 figures).
 

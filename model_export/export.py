@@ -165,12 +165,11 @@ def _add_int8(
     dataset: Path,
     n_parity: tuple[int, int],
     calib_samples: int,
-    recall_queries: int | None,
-    recall_database: int | None,
     threads: int | None,
 ) -> None:
-    """Quantise both branches into ``tmp`` and record the report in ``meta`` (in place)."""
-    from model_export.checks import int8_parity, parity_inputs, recall_change
+    """Quantise both branches into ``tmp`` and record the report in ``meta`` (in place); its
+    Recall@1 change comes with the runtime table (:func:`_runtimes`)."""
+    from model_export.checks import int8_parity, parity_inputs
     from model_export.inputs import query_and_database
     from model_export.quantize import quantize_graph
 
@@ -198,16 +197,6 @@ def _add_int8(
     _write_json(tmp / MODEL_JSON, meta)
     q, d, _ = parity_inputs(spec, modality, dataset, n_parity[0], n_parity[1])
     report["parity"] = int8_parity(net, tmp, q, d, threads)
-    qe, de = query_and_database(dataset, spec, modality, recall_queries, recall_database)
-    report["recall_at_1"] = recall_change(tmp, qe, de, threads)
-    r = report["recall_at_1"]
-    log.info(
-        "Recall@1 (35 m) fp32 %.3f, int8 %.3f (drop %+.3f) over %d queries",
-        r["fp32"],
-        r["int8"],
-        r["drop"],
-        r["n_queries"],
-    )
 
 
 def _runtimes(
@@ -266,6 +255,7 @@ def main(
     from evpr.model.checkpoint import load_checkpoint
     from model_export.checks import fp32_parity, parity_inputs
     from model_export.graphs import export_graphs, graph_metadata
+    from model_export.runtimes import int8_recall
 
     checkpoint, out = Path(checkpoint), Path(out)
     for name, v, lo, optional in (
@@ -316,8 +306,6 @@ def main(
                 Path(dataset),
                 (parity_queries, parity_database),
                 calib_samples,
-                recall_queries,
-                recall_database,
                 threads,
             )
         _write_json(tmp / MODEL_JSON, meta)
@@ -329,6 +317,8 @@ def main(
             (recall_queries, recall_database),
             threads,
         )
+        if meta.get("quantized"):
+            meta["quantization"]["recall_at_1"] = int8_recall(meta["runtime"])
         meta["serving_precision"] = meta["runtime"]["choice"]["precision"]
         meta["serving_backend"] = meta["runtime"]["choice"]["backend"]
         _write_json(tmp / MODEL_JSON, meta)

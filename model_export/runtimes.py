@@ -60,6 +60,7 @@ def record_runtimes(
     kind = "synthetic" if recall is None else "dataset"
     rows = measure(model_dir, meta, runtimes, ev, im, threads, EXPORT_BUDGET_S, inputs=kind)
     figures: dict[str, dict[str, Any]] = {}
+    measured_on: dict[str, Any] | None = None
     if recall is not None:
         rec = recall_by_runtime(model_dir, runtimes, recall[0], recall[1], threads)
         ref = rec[REFERENCE.key]["recall_at_1"]
@@ -68,6 +69,9 @@ def record_runtimes(
                 "recall_at_1": round(r["recall_at_1"], 4),
                 "recall_drop": round(ref - r["recall_at_1"], 4),
             }
+        first = next(iter(rec.values()))
+        measured_on = {k: first[k] for k in ("n_queries", "n_unanswerable", "radius_m")}
+        measured_on["n_database"] = len(recall[1])
     gate(rows, figures)
     choice = choose(rows)
     for r in rows:
@@ -92,4 +96,30 @@ def record_runtimes(
             "recall_queries": None if recall is None else len(recall[0]),
             "recall_database": None if recall is None else len(recall[1]),
         },
+        "recall_set": measured_on,
     }
+
+
+def int8_recall(record: dict[str, Any]) -> dict[str, Any] | None:
+    """The int8 report's Recall@1 change (``model.json`` ``quantization.recall_at_1``), read
+    from the runtime table: ONNX Runtime fp32 and int8 on the recall queries.
+
+    Returns:
+        ``{"fp32", "int8", "drop" (fp32 - int8), "n_queries", "n_unanswerable", "radius_m",
+        "n_database"}``, or None when Recall@1 was not measured.
+    """
+    rows = {f"{r['backend']}/{r['precision']}": r for r in record["candidates"]}
+    fp32, int8 = rows.get(REFERENCE.key, {}), rows.get("onnxruntime/int8", {})
+    if record.get("recall_set") is None or int8.get("recall_at_1") is None:
+        return None
+    out = {"fp32": fp32["recall_at_1"], "int8": int8["recall_at_1"]}
+    out["drop"] = out["fp32"] - out["int8"]
+    out.update(record["recall_set"])
+    log.info(
+        "Recall@1 (35 m) fp32 %.3f, int8 %.3f (drop %+.3f) over %d queries",
+        out["fp32"],
+        out["int8"],
+        out["drop"],
+        out["n_queries"],
+    )
+    return out

@@ -24,7 +24,7 @@ import onnxruntime as ort
 
 from evpr.errors import ModelError
 from evpr.preprocess import preprocess_event_frames, preprocess_images
-from evpr.runtime.backends import OrtRunner, Runner, check_embedded_spec, open_runner
+from evpr.runtime.backends import Runner, check_embedded_spec, open_runner
 from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.selection import MAX_RECALL_DROP as INT8_MAX_RECALL_DROP  # noqa: F401
 from evpr.runtime.selection import Runtime, resolve
@@ -94,11 +94,6 @@ def resolve_providers(providers: str | Sequence[str] | None) -> list[str]:
     if "CPUExecutionProvider" in out:
         out.remove("CPUExecutionProvider")
     return [*out, "CPUExecutionProvider"]
-
-
-def open_session(path: Path, threads: int | None, providers: list[str]) -> ort.InferenceSession:
-    """An ONNX Runtime session on ``path``; ModelError if ONNX Runtime cannot load it."""
-    return OrtRunner(path, threads, providers).session
 
 
 class ModelBundle:

@@ -33,6 +33,7 @@ import numpy as np
 from evpr.errors import ModelError
 from evpr.runtime.backends import (
     BACKENDS,
+    PRECISIONS,
     available_precisions,
     cpu_fingerprint,
     graphs_of,
@@ -109,8 +110,8 @@ def check_request(backend: str, precision: str) -> None:
     """ModelError naming the problem when ``backend``/``precision`` are not valid choices."""
     if backend != "auto" and backend not in BACKENDS:
         raise ModelError(f"backend must be auto, {', '.join(BACKENDS)}; got {backend!r}")
-    if precision not in ("auto", "fp32", "bf16", "int8"):
-        raise ModelError(f"precision must be auto, fp32, bf16 or int8, got {precision!r}")
+    if precision != "auto" and precision not in PRECISIONS:
+        raise ModelError(f"precision must be auto, {', '.join(PRECISIONS)}; got {precision!r}")
 
 
 def _median_ms(fn, min_runs: int = 3, max_runs: int = 15, budget_s: float = 0.5) -> float:
