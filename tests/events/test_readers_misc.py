@@ -33,6 +33,18 @@ def _events(n=500, t0=1_587_000_000_000_000, seed=0):
     return ev
 
 
+def _mono_words(ev, time_base_ns: int) -> bytes:
+    """A ``mono`` payload packed event by event with struct, from event_camera_codecs'
+    layout (bit 63 polarity, 62..48 y, 47..32 x, 31..0 ns offset from ``time_base``)."""
+    import struct
+
+    return b"".join(
+        struct.pack("<Q", int(e["p"]) << 63 | int(e["y"]) << 48 | int(e["x"]) << 32
+                    | (int(e["t"]) * 1000 - time_base_ns))
+        for e in ev
+    )  # fmt: skip
+
+
 def _array_msgs(store, ev, parts=4, **extra):
     time = store.types["builtin_interfaces/msg/Time"]
     header = store.types["std_msgs/msg/Header"]
@@ -147,14 +159,25 @@ def test_bag_without_events_and_bad_encoding(tmp_path):
         width=W,
         seq=0,
         time_base=0,
-        encoding="mono",
+        encoding="libcaer_cmp",
         is_bigendian=False,
         events=np.zeros(8, np.uint8),
     )
-    bag = tmp_path / "mono.bag"
+    bag = tmp_path / "cmp.bag"
     _write_bag(bag, {"/event_camera/events": (EVENT_PACKET, [(10**9, msg)])}, store)
-    with pytest.raises(EventFormatError, match="'mono' is not supported"):
+    with pytest.raises(EventFormatError, match="'libcaer_cmp' is not supported"):
         read_events(bag)
+    packets = [
+        (10**9 + i, packet(header=header, height=H, width=W, seq=i, time_base=int(part["t"][0]) * 1000,
+                           encoding="mono", is_bigendian=False,
+                           events=np.frombuffer(_mono_words(part, int(part["t"][0]) * 1000), np.uint8)))
+        for i, part in enumerate(np.array_split(_events(300), 3))
+    ]  # fmt: skip
+    bag = tmp_path / "mono.bag"
+    _write_bag(bag, {"/event_camera/events": (EVENT_PACKET, packets)}, store)
+    stream, fmt = read_events(bag)
+    assert fmt == "rosbag1-mono" and (stream.width, stream.height) == (W, H)
+    np.testing.assert_array_equal(stream.events, _events(300))
     empty = tmp_path / "none.bag"
     _write_bag(empty, {"/imu": ("std_msgs/msg/Header", [(10**9, header)])}, store)
     with pytest.raises(EventFormatError, match="no event topic"):

@@ -64,7 +64,20 @@ __all__ = [
 ]
 
 #: file kinds; a RAW file's format name is its encoding (evt2 / evt3), a bag's is rosbag1-*
-FORMATS = ("npy", "npz", "text", "raw", "dat", "aedat4", "rosbag1", "rosbag2", "hdf5", "parquet")
+FORMATS = (
+    "npy",
+    "npz",
+    "text",
+    "raw",
+    "dat",
+    "aedat2",
+    "aedat31",
+    "aedat4",
+    "rosbag1",
+    "rosbag2",
+    "hdf5",
+    "parquet",
+)
 
 _MAGIC = (
     (b"\x93NUMPY", "npy"),
@@ -72,6 +85,8 @@ _MAGIC = (
     (b"\x89HDF\r\n\x1a\n", "hdf5"),
     (b"PAR1", "parquet"),
     (b"#!AER-DAT4", "aedat4"),
+    (b"#!AER-DAT2.0", "aedat2"),
+    (b"#!AER-DAT3.1", "aedat31"),
     (b"#ROSBAG V2.0", "rosbag1"),
 )
 _EXTENSIONS = {
@@ -111,7 +126,10 @@ def detect_format(path: str | Path) -> str:
         if head.startswith(magic):
             return kind
     if head.startswith(b"#!AER-DAT"):
-        raise EventFormatError(f"{path}: only AEDAT 4.0 is supported, not {head[:12]!r}")
+        raise EventFormatError(
+            f"{path}: AEDAT 2.0, 3.1 and 4.0 are supported, not {head[:12]!r} (DV converts "
+            "older AEDAT files to 4.0)"
+        )
     if head.startswith(b"%"):
         from evpr.events.readers.dat import looks_like_dat
 
@@ -126,7 +144,8 @@ def detect_format(path: str | Path) -> str:
     what = f"its extension says {ext} but its content does not match" if ext else "unknown format"
     raise EventFormatError(
         f"{path}: not a recognised event file ({what}; supported: .npy, .npz, text 't x y p', "
-        "Prophesee RAW EVT2/EVT3, AEDAT 4.0, ROS1 .bag, HDF5, parquet)"
+        "Prophesee RAW EVT2/EVT2.1/EVT3, Prophesee DAT, AEDAT 2.0/3.1/4.0, ROS1 .bag, ROS2 bag "
+        "directory, HDF5, parquet)"
     )
 
 
@@ -153,6 +172,10 @@ def open_events(
         from evpr.events.readers.dat import open_dat as opener
     elif kind == "aedat4":
         from evpr.events.readers.aedat4 import open_aedat4 as opener
+    elif kind == "aedat2":
+        from evpr.events.readers.aedat2 import open_aedat2 as opener
+    elif kind == "aedat31":
+        from evpr.events.readers.aedat31 import open_aedat31 as opener
     elif kind == "hdf5":
         from evpr.events.readers.hdf5 import open_hdf5 as opener
     elif kind == "parquet":
@@ -193,9 +216,10 @@ def read_events(
 
     Returns:
         ``(EventStream, format_name)``; format names: ``npy``, ``npz``, ``text``, ``evt2``,
-        ``evt21``, ``evt3``, ``dat``, ``aedat4``, ``rosbag1-dvs``, ``rosbag1-evt3``, ``rosbag1-evt2``,
-        ``rosbag2-dvs``, ``rosbag2-evt3``, ``rosbag2-evt2``, ``rosbag2-evt21``, ``hdf5``,
-        ``parquet``.
+        ``evt21``, ``evt3``, ``dat``, ``aedat2``, ``aedat31``, ``aedat4``, ``rosbag1-dvs``,
+        ``rosbag1-evt3``, ``rosbag1-evt2``, ``rosbag1-evt21``, ``rosbag1-mono``,
+        ``rosbag2-dvs``, ``rosbag2-evt3``, ``rosbag2-evt2``, ``rosbag2-evt21``,
+        ``rosbag2-mono``, ``hdf5``, ``parquet``.
 
     Raises:
         EventFormatError: missing, empty, truncated, garbage file; geometry unknown.

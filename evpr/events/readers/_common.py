@@ -30,7 +30,7 @@ class CorruptEventsError(EventFormatError, EventValidationError):
 
 
 #: formats whose events are decoded from raw words: invalid events there mean corrupt data
-DECODED_FORMATS = ("evt2", "evt3", "rosbag1-evt2", "rosbag1-evt3")
+DECODED_FORMATS = ("evt2", "evt3", "rosbag1-evt2", "rosbag1-evt3", "aedat2", "aedat31")
 
 
 @dataclass
@@ -220,3 +220,27 @@ def slices(arr, n: int = CHUNK_EVENTS) -> Iterator[tuple[int, int]]:
     total = len(arr) if not isinstance(arr, int) else arr
     for start in range(0, total, n):
         yield start, min(start + n, total)
+
+
+class TimeUnwrapper:
+    """Unwraps a ``bits``-bit timestamp counter across chunks: a drop of more than half the
+    range between consecutive stamps counts as one wrap (DAT, AEDAT 2.0 files).
+
+    ``unwrap(t)`` takes the raw stamps of the next chunk (any unsigned integers) and returns
+    int64 times with the wraps so far added (``t + wraps * 2**bits``).
+    """
+
+    def __init__(self, bits: int = 32) -> None:
+        self.bits = int(bits)
+        self.wraps = 0
+        self.last: int | None = None
+
+    def unwrap(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t).astype(np.int64)
+        if t.size == 0:
+            return t
+        first = self.last if self.last is not None else int(t[0])
+        prev = np.concatenate(([first], t[:-1]))
+        wraps = self.wraps + np.cumsum(t < prev - (1 << (self.bits - 1)))
+        self.last, self.wraps = int(t[-1]), int(wraps[-1])
+        return t + (wraps << self.bits)

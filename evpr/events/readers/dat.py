@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from evpr.errors import EventFormatError
-from evpr.events.readers._common import Sensor, Source, resolve_geometry
+from evpr.events.readers._common import Sensor, Source, TimeUnwrapper, resolve_geometry
 from evpr.events.readers.raw_header import header_geometry, parse_raw_header
 from evpr.events.types import EVENT_DTYPE
 
@@ -85,15 +85,11 @@ def open_dat(path: Path, sensor: Sensor | None = None) -> Source:
     )
 
     def chunks() -> Iterator[np.ndarray]:
-        wraps, last = 0, None
+        clock = TimeUnwrapper(32)
         for a in range(0, len(raw), CHUNK_EVENTS):
             part = np.asarray(raw[a : a + CHUNK_EVENTS])
-            t = part["t"].astype(np.int64)
-            prev = np.concatenate(([last if last is not None else t[0]], t[:-1]))
-            wraps_here = wraps + np.cumsum(t < prev - (1 << 31))  # a drop of over half: a wrap
-            last, wraps = int(t[-1]), int(wraps_here[-1])
             ev = _records(part, version)
-            ev["t"] = t + (wraps_here << 32) + t0
+            ev["t"] = clock.unwrap(part["t"]) + t0
             yield ev
 
     src = Source("dat", width, height, chunks())

@@ -6,10 +6,13 @@
   converted to µs (nanoseconds rounded to the nearest µs). When the bag's definition has the
   md5 of ours, messages are decoded straight from their bytes with numpy (13 bytes an event);
   otherwise with rosbags' generic deserialiser, from the bag's own definition.
-- ``event_camera_msgs/EventPacket`` (metavision_driver / event_camera_codecs) with
-  ``encoding`` ``evt3`` or ``evt2``: the packets' ``events`` bytes, joined in order, are one
-  EVT stream, decoded with one stateful decoder (time wraps and the vector state carry
-  across packets). Times are the sensor clock in µs (``time_base`` is not added).
+- ``event_camera_msgs/EventPacket`` (metavision_driver / event_camera_codecs; also under its
+  earlier name ``event_array_msgs/EventArray``) with ``encoding`` ``evt3``, ``evt2`` or
+  ``evt21``: the packets' ``events`` bytes, joined in order, are one EVT stream, decoded with
+  one stateful decoder (time wraps and the vector state carry across packets). Times are the
+  sensor clock in µs (``time_base`` is not added). With ``encoding`` ``mono`` (libcaer
+  drivers) each packet is 8-byte events with ns offsets from its own ``time_base``
+  (:mod:`evpr.events.readers.mono`).
 
 Geometry comes from the messages' ``width`` / ``height`` (else ``sensor``). Messages are
 read in bag order, one at a time: the readers stream.
@@ -29,6 +32,9 @@ from evpr.events.types import EVENT_DTYPE, EventStream, validate_events
 
 EVENT_ARRAY = "dvs_msgs/msg/EventArray"
 EVENT_PACKET = "event_camera_msgs/msg/EventPacket"
+#: the same message under its earlier name (event_array_msgs, before event_camera_msgs)
+LEGACY_PACKET = "event_array_msgs/msg/EventArray"
+PACKET_TYPES = (EVENT_PACKET, LEGACY_PACKET)
 
 #: message definitions (ROS1 .msg text), registered in a rosbags typestore
 MSG_DEFINITIONS = {
@@ -39,14 +45,16 @@ MSG_DEFINITIONS = {
         "string encoding\nbool is_bigendian\nuint8[] events\n"
     ),
 }
+MSG_DEFINITIONS[LEGACY_PACKET] = MSG_DEFINITIONS[EVENT_PACKET]
 #: ROS1 md5 sums of the definitions above (as rosbags computes them)
 MD5 = {
     EVENT_ARRAY: "5e8beee5a6c107e504c2e78903c224b8",
     EVENT_PACKET: "8a6101b351a64529ac77bd8b71074e52",
 }
+MD5[LEGACY_PACKET] = MD5[EVENT_PACKET]
 DEFAULT_TOPICS = ("/dvs/events", "/event_camera/events")
 #: EventPacket encodings read (event_camera_codecs names)
-PACKET_ENCODINGS = ("evt3", "evt2", "evt21")
+PACKET_ENCODINGS = ("evt3", "evt2", "evt21", "mono")
 #: EventPacket payloads are joined up to this size before decoding (the stream is the same)
 PACKET_BATCH_BYTES = 1 << 20
 
@@ -232,10 +240,10 @@ def iter_dvs_event_arrays(
 
 
 def open_bag(path: Path, sensor: Sensor | None = None, topic: str | None = None) -> Source:
-    """Open a ROS1 bag with EventArray or EventPacket (evt2 / evt3) messages."""
+    """Open a ROS1 bag with EventArray or EventPacket (evt2 / evt21 / evt3 / mono) messages."""
     reader = _open_reader(path)
     try:
-        conns = _select(reader, path, topic, (EVENT_ARRAY, EVENT_PACKET))
+        conns = _select(reader, path, topic, (EVENT_ARRAY, *PACKET_TYPES))
         first = next(_messages(reader, conns, path), None)
         if first is None:
             raise EventFormatError(f"{path}: the event topic {conns[0].topic} has no messages")
@@ -244,7 +252,8 @@ def open_bag(path: Path, sensor: Sensor | None = None, topic: str | None = None)
             fmt, encoding, store = "rosbag1-dvs", None, None
         else:
             store = _store_for(first[0])
-            msg = store.deserialize_ros1(first[1], EVENT_PACKET)
+            msgtype = conns[0].msgtype
+            msg = store.deserialize_ros1(first[1], msgtype)
             encoding = str(msg.encoding).lower()
             if encoding not in PACKET_ENCODINGS:
                 raise EventFormatError(
@@ -264,7 +273,7 @@ def open_bag(path: Path, sensor: Sensor | None = None, topic: str | None = None)
         src.chunks = packet_chunks(
             _messages(reader, conns, path),
             path,
-            lambda raw: store.deserialize_ros1(raw, EVENT_PACKET),
+            lambda raw: store.deserialize_ros1(raw, msgtype),
             encoding,
             width,
             height,
@@ -300,6 +309,9 @@ def packet_chunks(
         messages: ``(connection, raw bytes)`` in bag order; deserialize: raw -> message.
         close: called at the end (the bag reader's ``close``).
     """
+    if encoding == "mono":
+        yield from _mono_chunks(messages, path, deserialize, src, close)
+        return
     decoder = make_decoder(encoding, width, height)
     pending: list[bytes] = []
     size = 0
@@ -325,5 +337,37 @@ def packet_chunks(
             raise EventFormatError(f"{path}: {exc}") from None
         src.extra["triggers"] = decoder.trigger_array()
         src.extra["dropped_untimed"] = decoder.dropped_untimed
+    finally:
+        close()
+
+
+def _mono_chunks(messages, path: Path, deserialize, src: Source, close) -> Iterator[np.ndarray]:
+    """Events of ``mono`` EventPackets: each packet decoded on its own with its own
+    ``time_base`` (:mod:`evpr.events.readers.mono`), packets joined up to
+    :data:`PACKET_BATCH_BYTES` of payload a chunk."""
+    from evpr.events.readers.mono import decode_mono
+
+    pending: list[np.ndarray] = []
+    size = 0
+    try:
+        for i, (_conn, raw) in enumerate(messages):
+            msg = deserialize(raw)
+            if str(msg.encoding).lower() != "mono":
+                raise EventFormatError(
+                    f"{path}: packet {i} has encoding {msg.encoding!r}, the first had 'mono'"
+                )
+            if i == 0:
+                src.extra["time_base"] = int(msg.time_base)
+            payload = np.asarray(msg.events, dtype=np.uint8).tobytes()
+            try:
+                pending.append(decode_mono(payload, int(msg.time_base), bool(msg.is_bigendian)))
+            except EventFormatError as exc:
+                raise EventFormatError(f"{path}: packet {i}: {exc}") from None
+            size += len(payload)
+            if size >= PACKET_BATCH_BYTES:
+                yield np.concatenate(pending)
+                pending, size = [], 0
+        if pending:
+            yield np.concatenate(pending)
     finally:
         close()

@@ -2,9 +2,10 @@
 
 The ROS2 driver's standard message, ``event_camera_msgs/msg/EventPacket`` (``std_msgs/Header
 header, uint32 height, uint32 width, uint64 seq, uint64 time_base, string encoding, bool
-is_bigendian, uint8[] events``) with ``encoding`` ``evt3``, ``evt2`` or ``evt21``: the packets'
-``events`` bytes, joined in order, are one EVT stream (as for ROS1 bags; times are the sensor
-clock in µs). And ``dvs_msgs/msg/EventArray`` (``std_msgs/Header header, uint32 height,
+is_bigendian, uint8[] events``; also under its earlier name ``event_array_msgs/msg/EventArray``)
+with ``encoding`` ``evt3``, ``evt2`` or ``evt21``: the packets' ``events`` bytes, joined in
+order, are one EVT stream (as for ROS1 bags; times are the sensor clock in µs); with
+``mono``, 8-byte events with ns offsets from each packet's ``time_base``. And ``dvs_msgs/msg/EventArray`` (``std_msgs/Header header, uint32 height,
 uint32 width, Event[] events``, ``Event = uint16 x, uint16 y, builtin_interfaces/Time ts, bool
 polarity``; times converted to µs, rounded).
 
@@ -25,7 +26,9 @@ from evpr.events.readers._common import Sensor, Source, resolve_geometry
 from evpr.events.readers.rosbag1 import (
     EVENT_ARRAY,
     EVENT_PACKET,
+    LEGACY_PACKET,
     PACKET_ENCODINGS,
+    PACKET_TYPES,
     _select,
     bag_messages,
     event_array_generic,
@@ -41,6 +44,7 @@ MSG_DEFINITIONS = {
         "string encoding\nbool is_bigendian\nuint8[] events\n"
     ),
 }
+MSG_DEFINITIONS[LEGACY_PACKET] = MSG_DEFINITIONS[EVENT_PACKET]
 
 
 def typestore():
@@ -82,14 +86,14 @@ def _messages(reader, conns, bag: Path) -> Iterator[tuple[object, bytes]]:
 
 
 def open_bag2(path: Path, sensor: Sensor | None = None, topic: str | None = None) -> Source:
-    """Open a ROS2 bag with EventPacket (evt2 / evt21 / evt3) or EventArray messages."""
+    """Open a ROS2 bag with EventPacket (evt2 / evt21 / evt3 / mono) or EventArray messages."""
     bag = bag_directory(path)
     if bag is None:
         raise EventFormatError(f"{path}: not a ROS2 bag (no metadata.yaml beside it)")
     store = typestore()
     reader = _open_reader(bag)
     try:
-        conns = _select(reader, bag, topic, (EVENT_ARRAY, EVENT_PACKET))
+        conns = _select(reader, bag, topic, (EVENT_ARRAY, *PACKET_TYPES))
         first = next(_messages(reader, conns, bag), None)
         if first is None:
             raise EventFormatError(f"{bag}: the event topic {conns[0].topic} has no messages")
@@ -97,7 +101,7 @@ def open_bag2(path: Path, sensor: Sensor | None = None, topic: str | None = None
         msg = store.deserialize_cdr(first[1], msgtype)
         w, h = int(msg.width), int(msg.height)
         encoding = None
-        if msgtype == EVENT_PACKET:
+        if msgtype in PACKET_TYPES:
             encoding = str(msg.encoding).lower()
             if encoding not in PACKET_ENCODINGS:
                 raise EventFormatError(
@@ -126,7 +130,7 @@ def open_bag2(path: Path, sensor: Sensor | None = None, topic: str | None = None
         src.chunks = packet_chunks(
             _messages(reader, conns, bag),
             bag,
-            lambda raw: store.deserialize_cdr(raw, EVENT_PACKET),
+            lambda raw: store.deserialize_cdr(raw, msgtype),
             encoding,
             width,
             height,
