@@ -12,7 +12,7 @@ import anyio
 from fastapi import Body, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel, ConfigDict, ValidationError
 from starlette.exceptions import HTTPException
 
@@ -23,15 +23,17 @@ from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
 from service.images_api import router as images_router
 from service.logs import RequestIdMiddleware
-from service.metrics import Metrics, MetricsMiddleware
+from service.metrics import Metrics, MetricsMiddleware, forget_dead_processes, multiprocess_dir
+from service.multiproc import announce_reload, follow_reloads
 from service.pipeline import WindowTooDenseError, localize_with_shortlist
-from service.recordings import DatasetSamples, RecordingStore
+from service.recordings import DatasetSamples, RecordingStore, SharedRecordingStore
 from service.resources import ResourceHolder, Resources, load_resources
 from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeOut
 from service.sessions import SessionStore
 from service.sessions_api import SessionCollector
 from service.sessions_api import router as sessions_router
 from service.settings import Settings, runtime_options
+from service.shared_sessions import SharedSessionStore
 from service.sources_api import router as sources_router
 from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
 from service.viewer import router as viewer_router
@@ -204,6 +206,21 @@ def _options(
     return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
 
 
+def _stores(settings: Settings) -> tuple[SessionStore | SharedSessionStore, RecordingStore]:
+    """The session and upload stores: in this process, or in the shared directory that
+    several processes use (``evpr serve --processes N``)."""
+    bounds = (settings.max_sessions, settings.session_history, settings.session_ttl_s)
+    if not settings.shared_dir:
+        return SessionStore(*bounds), RecordingStore(settings.max_recordings)
+    shared = Path(settings.shared_dir)
+    if metrics_dir := multiprocess_dir():
+        forget_dead_processes(metrics_dir)
+    return (
+        SharedSessionStore(shared / "sessions.db", *bounds),
+        SharedRecordingStore(shared / "recordings", settings.max_recordings),
+    )
+
+
 class Admission:
     """Counts admitted ``/localize`` requests (event-loop only, so no lock is needed)."""
 
@@ -230,8 +247,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     metrics = Metrics()
     admission = Admission(settings.max_queue)
     sequence_params = SequenceParams.from_dict(settings.sequence_params)  # EvprError if bad
-    sessions = SessionStore(settings.max_sessions, settings.session_history, settings.session_ttl_s)
-    metrics.registry.register(SessionCollector(sessions))
+    sessions, recordings = _stores(settings)
+    metrics.local.register(SessionCollector(sessions))
     if resources is not None:
         holder.set(resources)
         metrics.loaded(resources)
@@ -259,6 +276,10 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 tg.start_soon(
                     watch_index, holder, metrics, settings.watch_index_s, runtime_options(settings)
                 )
+            if settings.shared_dir:
+                tg.start_soon(
+                    follow_reloads, holder, metrics, settings.shared_dir, runtime_options(settings)
+                )
             yield
             tg.cancel_scope.cancel()
         log.info("shutting down (%d requests in flight)", admission.count)
@@ -270,7 +291,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     app.state.admission = admission
     app.state.sessions = sessions
     app.state.limiter = None
-    app.state.recordings = RecordingStore(settings.max_recordings)
+    app.state.recordings = recordings
     app.state.samples = DatasetSamples(settings.dataset_dir) if settings.dataset_dir else None
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(RequestIdMiddleware)  # outermost: the id covers every log line
@@ -320,7 +341,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     )
     async def metrics_route(m: MetricsDep):
         """Prometheus text exposition."""
-        return Response(generate_latest(m.registry), media_type=CONTENT_TYPE_LATEST)
+        return Response(m.exposition(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/info")
     async def info(holder: HolderDep, s: SettingsDep) -> dict:
@@ -497,6 +518,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             raise _error(409, f"reload refused ({kept}): {exc}") from None
         m.reloads.labels("ok").inc()
         m.loaded(new)
+        if s.shared_dir:  # the other processes follow (service.multiproc)
+            announce_reload(s.shared_dir, models_dir, index_dir)
         return {"reloaded": True, "model": new.model_info(), "index": new.index_info()}
 
     return app

@@ -17,7 +17,13 @@ def register(subparsers) -> None:
     p.add_argument("--models", type=Path, help="MODEL_DIR (env EVPR_MODELS_DIR)")
     p.add_argument("--host", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8000)")
-    p.add_argument("--workers", type=int, help="requests computed at once")
+    p.add_argument("--workers", type=int, help="requests computed at once per process")
+    p.add_argument(
+        "--processes",
+        type=int,
+        help="serving processes sharing the port, the memory-mapped index, sessions and "
+        "metrics (default 1, EVPR_PROCESSES)",
+    )
     p.add_argument("--max-queue", type=int, help="requests admitted at once; more get 503")
     p.add_argument("--ort-threads", type=int, help="inference threads per graph")
     p.add_argument(
@@ -51,6 +57,7 @@ def settings_from_args(args: argparse.Namespace):
         "host": args.host,
         "port": args.port,
         "workers": args.workers,
+        "processes": getattr(args, "processes", None),
         "max_queue": args.max_queue,
         "ort_threads": args.ort_threads,
         "faiss_threads": args.faiss_threads,
@@ -94,6 +101,9 @@ def _run(args: argparse.Namespace) -> int:
         raise EvprError("evpr serve needs --index INDEX_DIR and --models MODEL_DIR")
     # Load (and cross-check) before binding the port: a broken directory is a CLI error.
     res = load_resources(settings.models_dir, settings.index_dir, **runtime_options(settings))
+    if settings.processes > 1:
+        del res
+        return _run_processes(settings, config)
     app = create_app(settings, resources=res)
     uvicorn.run(
         app,
@@ -104,4 +114,47 @@ def _run(args: argparse.Namespace) -> int:
         access_log=False,  # service.logs writes one access line per request, with its id
         timeout_graceful_shutdown=settings.shutdown_timeout_s,
     )
+    return 0
+
+
+def _run_processes(settings, config: dict) -> int:
+    """``--processes N``: uvicorn's supervisor and N workers (``service.worker.create``), with
+    the shared directory, the prometheus multiprocess directory and per-process thread counts
+    set in the environment they inherit (``service.multiproc``)."""
+    import os
+    import shutil
+
+    import uvicorn
+
+    from service.multiproc import make_shared_dir, settings_env
+
+    made = settings.shared_dir is None
+    shared = make_shared_dir() if made else settings.shared_dir
+    metrics_dir = shared / "prometheus"
+    if not made:  # a given directory: start its metrics afresh
+        shutil.rmtree(metrics_dir, ignore_errors=True)
+        metrics_dir.mkdir(parents=True)
+    cores = os.cpu_count() or 1
+    update = {"shared_dir": shared, "mmap_index": True}
+    if settings.ort_threads is None:  # N processes x T threads: no more than the cores
+        update["ort_threads"] = max(1, cores // settings.processes)
+    if settings.faiss_threads is None:
+        update["faiss_threads"] = 1
+    os.environ.update(settings_env(settings.model_copy(update=update)))
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir)
+    try:
+        uvicorn.run(
+            "service.worker:create",
+            factory=True,
+            workers=settings.processes,
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            log_config=config,
+            access_log=False,
+            timeout_graceful_shutdown=settings.shutdown_timeout_s,
+        )
+    finally:
+        if made:
+            shutil.rmtree(shared, ignore_errors=True)
     return 0

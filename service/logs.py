@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextvars
 import json
 import logging
+import os
 import re
 import time
 import uuid
@@ -102,8 +103,14 @@ def log_config(fmt: str = "json", level: str = "info") -> dict:
     }
 
 
+#: the serving process's pid, on every response (which of ``--processes N`` answered)
+PROCESS_HEADER = b"x-evpr-process"
+_PID = str(os.getpid()).encode()
+
+
 class RequestIdMiddleware:
-    """Pure ASGI: sets the request id, returns it as a header, writes the access line."""
+    """Pure ASGI: sets the request id, returns it (and the process id) as headers, writes the
+    access line."""
 
     def __init__(self, app) -> None:
         self.app = app
@@ -124,7 +131,8 @@ class RequestIdMiddleware:
             if message["type"] == "http.response.start":
                 status = int(message["status"])
                 headers = [h for h in message.get("headers", []) if h[0].lower() != HEADER.encode()]
-                message = {**message, "headers": [*headers, (HEADER.encode(), rid.encode())]}
+                headers += [(HEADER.encode(), rid.encode()), (PROCESS_HEADER, _PID)]
+                message = {**message, "headers": headers}
             await send(message)
 
         try:

@@ -101,6 +101,56 @@ class RecordingStore:
         return len(self._items)
 
 
+class SharedRecordingStore(RecordingStore):
+    """The same store in a directory shared by the service's processes (``--processes N``):
+    a recording is its events as ``<id>.npy`` (memory-mapped when read) beside ``<id>.json``,
+    both written atomically; the least recently used (file time) beyond ``capacity`` go."""
+
+    def __init__(self, directory: Path, capacity: int = 4) -> None:
+        super().__init__(capacity)
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+
+    def add(self, name: str, data: bytes, sensor: tuple[int, int] | None = None) -> Recording:
+        import json
+        import os
+
+        rec = super().add(name, data, sensor)
+        self._items.clear()  # the directory is the store
+        tmp = self.dir / f".{rec.id}.tmp.npy"
+        np.save(tmp, rec.stream.events)
+        os.replace(tmp, self.dir / f"{rec.id}.npy")
+        meta = {"name": rec.name, "format": rec.format, "created": rec.created}
+        meta.update(width=rec.stream.width, height=rec.stream.height)
+        (self.dir / f".{rec.id}.tmp.json").write_text(json.dumps(meta))
+        os.replace(self.dir / f".{rec.id}.tmp.json", self.dir / f"{rec.id}.json")
+        kept = sorted(self.dir.glob("*.json"), key=lambda f: f.stat().st_mtime, reverse=True)
+        for old in kept[self.capacity :]:
+            old.unlink(missing_ok=True)
+            old.with_suffix(".npy").unlink(missing_ok=True)
+            log.info("recording %s evicted (store holds %d)", old.stem, self.capacity)
+        return rec
+
+    def get(self, rec_id: str) -> Recording | None:
+        import json
+        import os
+
+        if not rec_id.isalnum():
+            return None
+        meta_file = self.dir / f"{rec_id}.json"
+        try:
+            meta = json.loads(meta_file.read_text())
+            events = np.load(self.dir / f"{rec_id}.npy", mmap_mode="r")
+            os.utime(meta_file)  # most recently used
+        except (OSError, ValueError):
+            return None
+        stream = EventStream(events, int(meta["width"]), int(meta["height"]))
+        return Recording(rec_id, meta["name"], meta["format"], stream, float(meta["created"]))
+
+    def __len__(self) -> int:
+        return len(list(self.dir.glob("*.json")))
+
+
 def packed_window(stream: EventStream, t_end_us: int | None, window_us: int) -> tuple[bytes, dict]:
     """The events of ``[t_end - window, t_end)`` as packed records, and their description
     (``width``, ``height``, ``t_start_us``, ``t_end_us``, ``events``).

@@ -77,8 +77,12 @@ def load_resources(
     faiss_threads: int | None = None,
     backend: str = "auto",
     precision: str = "auto",
+    mmap_index: bool = False,
 ) -> Resources:
     """Load and cross-check a MODEL_DIR and an INDEX_DIR.
+
+    ``mmap_index`` memory-maps the FAISS index read-only (several processes then share one
+    copy in the page cache) instead of reading it into this process's memory.
 
     With ``precision="auto"`` the runtime is chosen among those reading the graphs the index
     was embedded with (fp32 or int8), so an index and its queries always share a graph family.
@@ -94,7 +98,7 @@ def load_resources(
         import faiss
 
         faiss.omp_set_num_threads(int(faiss_threads))
-    index = IndexStore.load(index_dir)
+    index = IndexStore.load(index_dir, mmap_index=mmap_index)
     models = ModelBundle.load(
         models_dir,
         threads=ort_threads,

@@ -17,7 +17,8 @@ import re
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from evpr.sequence import Observation
@@ -124,6 +125,14 @@ class SessionStore:
                 self._sessions.move_to_end(session_id)
             s.last_used = now
             return s, new
+
+    @contextmanager
+    def hold(self, session_id: str) -> Iterator[tuple[Session, bool]]:
+        """``(session, new)`` with the session's lock held: what a request does to it is
+        atomic (:class:`service.shared_sessions.SharedSessionStore` has the same method)."""
+        session, new = self.acquire(session_id)
+        with session.lock:
+            yield session, new
 
     def get(self, session_id: str) -> Session | None:
         """The live session, or None (unknown or expired); does not mark it used."""

@@ -32,7 +32,20 @@ class Settings(BaseSettings):
         "auto", description="inference precision (auto: the fastest that passes the gate)"
     )
     faiss_threads: int | None = Field(None, ge=1, description="FAISS OpenMP threads")
-    workers: int = Field(2, ge=1, description="requests computed at once (thread pool size)")
+    workers: int = Field(
+        2, ge=1, description="requests computed at once per process (thread pool size)"
+    )
+    processes: int = Field(
+        1, ge=1, le=64, description="serving processes (evpr serve --processes); see shared_dir"
+    )
+    shared_dir: Path | None = Field(
+        None,
+        description="state the processes share (sessions, uploads, metrics, reloads); set by "
+        "evpr serve --processes N, a private temporary directory unless given",
+    )
+    mmap_index: bool = Field(
+        False, description="memory-map the FAISS index (on with several processes)"
+    )
     max_queue: int = Field(16, ge=1, description="requests admitted at once; more get 503")
     max_body_bytes: int = Field(64 * 1024 * 1024, ge=1024, description="413 above this")
     max_events: int = Field(5_000_000, ge=1, description="413 for chunks with more events")
@@ -123,4 +136,5 @@ def runtime_options(settings: Settings) -> dict:
         "faiss_threads": settings.faiss_threads,
         "backend": settings.backend,
         "precision": settings.precision,
+        "mmap_index": settings.mmap_index or settings.processes > 1,
     }

@@ -1,7 +1,7 @@
 """A session's sequence estimate: one query's shortlist added to its history, then matched.
 
-Runs in the request's worker thread, under the session's lock (requests to one session are
-serialised). The costs are the squared retrieval-descriptor distances of the shortlist (the
+Runs in the request's worker thread, holding the session (``store.hold``: its lock, or with
+several processes the shared store's transaction), so requests to one session are serialised. The costs are the squared retrieval-descriptor distances of the shortlist (the
 fused ones for a temporal-window ensemble); see ``docs/sequences.md``.
 """
 
@@ -71,8 +71,7 @@ def sequence_step(
         SessionOrderError: ``obs`` is older than the session's last query.
     """
     index_id = res.index_info()["id"]
-    session, new = store.acquire(session_id)
-    with session.lock:
+    with store.hold(session_id) as (session, new):
         if session.index_id != index_id:  # a reload to another index: rows mean other images
             session.history.clear()
             session.trail.clear()
@@ -88,11 +87,10 @@ def sequence_step(
         session.queries += 1
         queries = session.queries
         history = list(session.history)[-length:]
-    order, prob = rank_last(history, params, method)
-    ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
-    pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
-    loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
-    with session.lock:
+        order, prob = rank_last(history, params, method)
+        ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
+        pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
+        loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
         if session.trail.maxlen != store.history:
             session.trail = deque(session.trail, maxlen=store.history)
         session.trail.append(

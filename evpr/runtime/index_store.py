@@ -126,7 +126,9 @@ class IndexStore:
             verify: also recompute the sha256 of every file against the manifest (reads it all).
             search_params: FAISS ParameterSpace string (e.g. ``"nprobe=32"``, ``"efSearch=128"``)
                 overriding the manifest's ``search_params``.
-            mmap_index: memory-map ``index.faiss`` instead of reading it (Flat/IVF only).
+            mmap_index: memory-map ``index.faiss`` read-only instead of reading it: flat codes
+                (``IO_FLAG_MMAP_IFC``) and IVF lists (``IO_FLAG_MMAP``) stay in the page cache,
+                shared by every process that maps the file.
 
         Raises:
             IndexError_: a file is missing, unreadable, or the counts/dims/checksums disagree.
@@ -142,7 +144,9 @@ class IndexStore:
             if problems:
                 raise IndexError_(f"{index_dir}: {'; '.join(problems)}")
         try:
-            flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_READ_ONLY if mmap_index else 0
+            flags = 0
+            if mmap_index:
+                flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_MMAP_IFC | faiss.IO_FLAG_READ_ONLY
             index = faiss.read_index(str(index_dir / INDEX_FILE), flags)
         except RuntimeError as exc:
             msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
