@@ -138,9 +138,8 @@ def test_shared_store_bounds_lru_ttl_and_two_handles(tmp_path):
         assert new and len(again.history) == 0
     assert one.expired == 2 and one.created == 4
     assert two.reset("a") and not two.reset("a")
-    with pytest.raises(ValueError, match="bad session id"):
-        with one.hold("../etc"):
-            pass
+    with pytest.raises(ValueError, match="bad session id"), one.hold("../etc"):
+        pass
 
 
 def test_shared_store_rolls_back_a_failed_request(tmp_path):
@@ -148,11 +147,10 @@ def test_shared_store_rolls_back_a_failed_request(tmp_path):
     with store.hold("r") as (s, _):
         s.history.append(_obs(1.0))
         s.queries = 1
-    with pytest.raises(RuntimeError):
-        with store.hold("r") as (s, _):
-            s.history.append(_obs(2.0))
-            s.queries = 2
-            raise RuntimeError("the request failed")
+    with pytest.raises(RuntimeError), store.hold("r") as (s, _):
+        s.history.append(_obs(2.0))
+        s.queries = 2
+        raise RuntimeError("the request failed")
     kept = store.get("r")
     assert kept.queries == 1 and [o.t_s for o in kept.history] == [1.0]
 
