@@ -13,6 +13,7 @@ latency is the request time), and no errors at concurrency 8.
 
     .venv/bin/python benchmarks/bench_service.py [--models MODEL_DIR --index INDEX_DIR]
         [--dataset DATASET] [--requests 40] [--concurrency 1,2,4,8] [--workers 2]
+        [--processes 1,2]
 
 Without ``--models/--index`` a randomly initialised ``--preset`` (default lite) network is
 exported and a ``--db-size`` image index built in a scratch directory (weights do not change the
@@ -233,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     add_artifact_args(ap)
     ap.add_argument("--requests", type=int, default=40, help="requests per concurrency level")
     ap.add_argument("--concurrency", default="1,2,4,8")
-    ap.add_argument("--workers", type=int, default=2, help="evpr serve --workers")
+    ap.add_argument(
+        "--workers", type=int, default=None, help="evpr serve --workers (default: the server's)"
+    )
     ap.add_argument("--max-queue", type=int, default=16)
     ap.add_argument("--ort-threads", type=int, default=None)
     ap.add_argument("--top-k", type=int, default=10)
@@ -243,6 +246,12 @@ def main(argv: list[str] | None = None) -> int:
         help="comma-separated servers to measure, one row set each: auto or BACKEND/PRECISION "
         "(e.g. auto,onnxruntime/fp32,openvino/int8); runtimes on other graphs than the index's "
         "are skipped",
+    )
+    ap.add_argument(
+        "--processes",
+        default="1",
+        help="comma-separated evpr serve --processes values, one row set each (e.g. 1,2); the "
+        "last concurrency level's req/s is compared between them",
     )
     args = ap.parse_args(argv)
 
@@ -254,28 +263,35 @@ def main(argv: list[str] | None = None) -> int:
         f"models {models} ({res.models.identity.get('preset')}, in-process {res.models.runtime.key}), "
         f"index {index} ({len(res.index)} images, {res.index.factory}); {source}; "
         f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}), "
-        f"evpr serve --workers {args.workers}, threads {args.ort_threads or 'default'}"
+        f"evpr serve --workers {args.workers or 'default'}, threads {args.ort_threads or 'default'}"
     )
 
     rows = [("in-process", in_process(res, windows, args.top_k, args.requests))]
-    extra = ["--workers", str(args.workers), "--max-queue", str(args.max_queue)]
+    extra = ["--max-queue", str(args.max_queue)]
+    if args.workers:
+        extra += ["--workers", str(args.workers)]
     if args.ort_threads:
         extra += ["--ort-threads", str(args.ort_threads)]
     floor: dict[str, list[float]] = {}
     firsts = []  # (runtime label, its c=1 row)
-    for spec in args.runtimes.split(","):
-        label = spec.strip()
+    by_processes: dict[int, dict] = {}  # processes -> the last level's row (first runtime)
+    runs = [(spec.strip(), int(p)) for p in args.processes.split(",") for spec in args.runtimes.split(",")]  # fmt: skip
+    for spec, procs in runs:
+        label = spec
         backend, precision = ([*label.split("/"), "auto"] if label != "auto" else [label] * 2)[:2]
         graphs = "int8" if precision == "int8" else "fp32"
         if precision != "auto" and res.index.graphs and graphs != res.index.graphs:
             print(f"skipping {label}: the index was embedded with the {res.index.graphs} graphs")
             continue
         run_args = [*extra, "--backend", backend, "--precision", precision]
+        run_args += ["--processes", str(procs)]
         with start_server(index, models, extra_args=run_args, timeout_s=300) as server:
             info = httpx.get(server.url + "/info", trust_env=False).json()["model"]
             label = (
                 f"{label} -> {info['backend']}/{info['precision']}" if label == "auto" else label
             )
+            if procs > 1:
+                label = f"{procs} proc {label}"
             if not floor:
                 floor = http_floor(server.url, windows[0], args.requests)
             for c in levels:
@@ -283,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((f"{label} c={c}", r))
                 if c == 1:
                     firsts.append((label, r))
+            by_processes.setdefault(procs, r)
 
     head = "| run                                |    n |  p50 ms |  p95 ms |  p99 ms |  req/s |  err | "
     head += " | ".join(f"{s:>6}" for s in STAGES) + " | srv tot |"
@@ -311,6 +328,17 @@ def main(argv: list[str] | None = None) -> int:
             f"{embed:.1f} ms, rerank {rerank:.1f} ms, of {total:.1f} ms; in-process pipeline "
             f"{statistics.median(base['lat']):.1f} ms) -> {'PASS' if share < 0.10 else 'FAIL'} (< 10 %)"
         )
+    if len(by_processes) > 1:
+        base_p = min(by_processes)
+        rps = {p: len(r["lat"]) / r["wall"] for p, r in by_processes.items()}
+        for p in sorted(by_processes):
+            if p != base_p:
+                ratio = rps[p] / rps[base_p]
+                print(
+                    f"{p} processes vs {base_p} at c={levels[-1]}: {rps[p]:.1f} vs "
+                    f"{rps[base_p]:.1f} req/s = {ratio:.2f}x -> {'PASS' if ratio >= 1.6 else 'FAIL'}"
+                    " (>= 1.6x)"
+                )
     last = rows[-1]
     errs = last[1]["errors"]
     print(

@@ -23,6 +23,7 @@ import argparse
 import os
 import statistics
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -69,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--requests", type=int, default=200, help="requests per row")
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--ort-threads", type=int, default=None)
+    ap.add_argument(
+        "--shared",
+        action="store_true",
+        help="sessions in the SQLite store that evpr serve --processes N shares",
+    )
     args = ap.parse_args(argv)
 
     from fastapi.testclient import TestClient
@@ -79,16 +85,22 @@ def main(argv: list[str] | None = None) -> int:
 
     models, index, res, windows, source, scratch = load_or_build(args, "bench-sessions-")
     defaults = Settings()
+    shared = tempfile.TemporaryDirectory(prefix="bench-sessions-shared-") if args.shared else None
     settings = Settings(
-        models_dir=models, index_dir=index, default_rerank=False, session_history=50
-    )  # room for the sequence-50 row
+        models_dir=models,
+        index_dir=index,
+        default_rerank=False,
+        session_history=50,  # room for the sequence-50 row
+        shared_dir=Path(shared.name) if shared else None,
+    )
     app = create_app(settings, resources=res)
     order = res.index.route_order() is not None
     print(
         f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
         f"{index} ({len(res.index)} images, {res.index.factory}, route order: {order}); "
         f"{source}; {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); "
-        f"sequence depth {settings.sequence_depth}, retrieval order (no re-ranking)"
+        f"sequence depth {settings.sequence_depth}, retrieval order (no re-ranking); sessions "
+        f"{'in the shared SQLite store' if shared else 'in memory'}"
     )
     bodies = []
     for w in windows:

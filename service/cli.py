@@ -140,6 +140,8 @@ def _run_processes(settings, config: dict) -> int:
         update["ort_threads"] = max(1, cores // settings.processes)
     if settings.faiss_threads is None:
         update["faiss_threads"] = 1
+    if "workers" not in settings.model_fields_set:  # one request at a time per core's process
+        update["workers"] = max(1, cores // settings.processes)
     os.environ.update(settings_env(settings.model_copy(update=update)))
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir)
     try:

@@ -10,13 +10,17 @@ service's private run directory (WAL journal):
   session, let the request update it, write it back, commit. Writers wait for each other
   (``busy_timeout``), so requests to a session, from any process, are serialised, and a
   process killed mid-request leaves the last committed state (the transaction rolls back).
-- A session is stored as a pickle of its history (the :class:`~evpr.sequence.Observation`
-  shortlists, with the matching caches), trail, index id and count. The file is written only
-  by the service, in a directory only its user can read (``mkdtemp``).
+- A session is a row (times, count, index id, trail) and one row per history entry: a pickle
+  of the :class:`~evpr.sequence.Observation` shortlist with its matching caches (keyed by
+  content, :attr:`~evpr.sequence.Observation.fingerprint`, so they stay valid in another
+  process). A request writes only the entry it adds; entries never change once written, so
+  each process keeps the ones it decoded (:data:`LOCAL_ENTRIES`) and reads only those another
+  process added since. The file is written only by the service, in a directory only its user
+  can read (``mkdtemp``).
 
-Costs: one transaction per session request (a few hundred µs: ``benchmarks/bench_sessions.py``)
-and, since all session writes share the database lock, session requests are serialised across
-the service (the filter itself runs in well under a millisecond).
+Costs: one transaction per session request (``benchmarks/bench_sessions.py --shared``) and,
+since all session writes share the database lock, session requests are serialised across the
+service (the filter itself runs in well under a millisecond).
 """
 
 from __future__ import annotations
@@ -25,22 +29,28 @@ import pickle
 import sqlite3
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from evpr.sequence import Observation
 from service.sessions import SESSION_ID, Session
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS sessions (
     id TEXT PRIMARY KEY, created REAL, last_used REAL, queries INTEGER, index_id TEXT,
-    state BLOB
+    next_seq INTEGER, trail BLOB
 );
 CREATE INDEX IF NOT EXISTS sessions_lru ON sessions (last_used);
+CREATE TABLE IF NOT EXISTS entries (
+    session_id TEXT, seq INTEGER, obs BLOB, PRIMARY KEY (session_id, seq)
+);
 CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER);
 INSERT OR IGNORE INTO counters VALUES ('created', 0), ('evicted', 0), ('expired', 0);
 """
+#: decoded history entries a process keeps (they never change once written)
+LOCAL_ENTRIES = 4096
 
 
 class SharedSessionStore:
@@ -66,8 +76,9 @@ class SharedSessionStore:
         self.max_sessions, self.history, self.ttl_s = int(max_sessions), int(history), float(ttl_s)
         self._clock = clock
         self._local = threading.local()
-        with self._connection() as db:
-            db.executescript(_SCHEMA)
+        self._entries: OrderedDict[tuple, Observation] = OrderedDict()
+        self._entries_lock = threading.Lock()
+        self._connection().executescript(_SCHEMA)
 
     def _connection(self) -> sqlite3.Connection:
         db = getattr(self._local, "db", None)
@@ -79,57 +90,100 @@ class SharedSessionStore:
         return db
 
     # --- the session of a request -------------------------------------------------------
-    def _expire(self, db: sqlite3.Connection, now: float) -> None:
-        n = db.execute("DELETE FROM sessions WHERE last_used < ?", (now - self.ttl_s,)).rowcount
-        if n:
-            db.execute("UPDATE counters SET value = value + ? WHERE name = 'expired'", (n,))
+    def _drop(self, db: sqlite3.Connection, where: str, args: tuple, counter: str) -> None:
+        """Delete the sessions ``where`` selects (and their entries), counted as ``counter``."""
+        ids = [r[0] for r in db.execute(f"SELECT id FROM sessions WHERE {where}", args)]
+        if ids:
+            marks = ",".join("?" * len(ids))
+            db.execute(f"DELETE FROM entries WHERE session_id IN ({marks})", ids)
+            db.execute(f"DELETE FROM sessions WHERE id IN ({marks})", ids)
+            sql = "UPDATE counters SET value = value + ? WHERE name = ?"
+            db.execute(sql, (len(ids), counter))
 
-    def _decode(self, row) -> Session:
-        sid, created, last_used, queries, index_id, state = row
-        history, trail = pickle.loads(state)
-        s = Session(sid, deque(history, maxlen=self.history), index_id, created, last_used)
-        s.queries = queries
-        s.trail = deque(trail, maxlen=self.history)
-        return s
+    def _observations(self, db, sid: str, created: float) -> list[tuple[int, Observation]]:
+        """``(seq, observation)`` of the session's kept entries, oldest first; decoded ones
+        come from this process's cache."""
+        seqs = [r[0] for r in db.execute(
+            "SELECT seq FROM entries WHERE session_id = ? ORDER BY seq", (sid,)
+        )]  # fmt: skip
+        with self._entries_lock:
+            have = {q: self._entries.get((sid, created, q)) for q in seqs}
+        missing = [q for q, ob in have.items() if ob is None]
+        if missing:
+            marks = ",".join("?" * len(missing))
+            rows = db.execute(
+                f"SELECT seq, obs FROM entries WHERE session_id = ? AND seq IN ({marks})",
+                (sid, *missing),
+            )
+            for q, blob in rows:
+                have[q] = pickle.loads(blob)
+        with self._entries_lock:
+            for q in seqs:
+                self._entries[(sid, created, q)] = have[q]
+                self._entries.move_to_end((sid, created, q))
+            while len(self._entries) > LOCAL_ENTRIES:
+                self._entries.popitem(last=False)
+        return [(q, have[q]) for q in seqs]
+
+    def _session(self, db, row) -> tuple[Session, dict[int, int]]:
+        """The session of a ``sessions`` row, and ``id(observation) -> seq`` of its entries."""
+        sid, created, last_used, queries, index_id, _next, trail = row
+        entries = self._observations(db, sid, created)
+        s = Session(sid, deque((o for _, o in entries), maxlen=self.history), index_id, created)
+        s.last_used, s.queries = last_used, queries
+        s.trail = deque(pickle.loads(trail), maxlen=self.history)
+        return s, {id(o): q for q, o in entries}
 
     @contextmanager
     def hold(self, session_id: str) -> Iterator[tuple[Session, bool]]:
         """``(session, new)`` inside one write transaction; what the caller changes is written
-        back when the block ends (rolled back if it raises)."""
+        back when the block ends (rolled back if it raises). Only history entries the request
+        added are written; those it dropped are deleted."""
         if not SESSION_ID.match(session_id):
             raise ValueError(f"bad session id {session_id!r}")
         db = self._connection()
         db.execute("BEGIN IMMEDIATE")
         try:
             now = self._clock()
-            self._expire(db, now)
+            self._drop(db, "last_used < ?", (now - self.ttl_s,), "expired")
             row = db.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
             new = row is None
             if new:
                 (count,) = db.execute("SELECT COUNT(*) FROM sessions").fetchone()
-                excess = count - self.max_sessions + 1
-                if excess > 0:
-                    db.execute(
-                        "DELETE FROM sessions WHERE id IN "
-                        "(SELECT id FROM sessions ORDER BY last_used LIMIT ?)",
-                        (excess,),
-                    )
-                    db.execute(
-                        "UPDATE counters SET value = value + ? WHERE name = 'evicted'", (excess,)
-                    )
+                if count >= self.max_sessions:
+                    lru = "id IN (SELECT id FROM sessions ORDER BY last_used LIMIT ?)"
+                    self._drop(db, lru, (count - self.max_sessions + 1,), "evicted")
                 db.execute("UPDATE counters SET value = value + 1 WHERE name = 'created'")
-                session = Session(session_id, deque(maxlen=self.history), created=now)
+                session, stored, next_seq = Session(session_id, deque(maxlen=self.history)), {}, 0
+                session.created = now
             else:
-                session = self._decode(row)
+                session, stored = self._session(db, row)
+                next_seq = row[5]
             session.last_used = now
             yield session, new
-            state = pickle.dumps(
-                (list(session.history), list(session.trail)), protocol=pickle.HIGHEST_PROTOCOL
-            )
+            kept = []
+            for ob in session.history:
+                q = stored.get(id(ob))
+                if q is None:
+                    q, next_seq = next_seq, next_seq + 1
+                    blob = pickle.dumps(ob, protocol=pickle.HIGHEST_PROTOCOL)
+                    db.execute("INSERT INTO entries VALUES (?, ?, ?)", (session.id, q, blob))
+                    with self._entries_lock:
+                        self._entries[(session.id, session.created, q)] = ob
+                kept.append(q)
+            gone = [q for q in stored.values() if q not in set(kept)]
+            if gone:
+                marks = ",".join("?" * len(gone))
+                db.execute(
+                    f"DELETE FROM entries WHERE session_id = ? AND seq IN ({marks})",
+                    (session.id, *gone),
+                )
+            trail = pickle.dumps(list(session.trail), protocol=pickle.HIGHEST_PROTOCOL)
             db.execute(
-                "INSERT OR REPLACE INTO sessions VALUES (?, ?, ?, ?, ?, ?)",
-                (session.id, session.created, now, session.queries, session.index_id, state),
-            )
+                "INSERT OR REPLACE INTO sessions VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (session.id, session.created, now, session.queries, session.index_id,
+                 next_seq, trail),
+            )  # fmt: skip
             db.execute("COMMIT")
         except BaseException:
             db.execute("ROLLBACK")
@@ -143,7 +197,7 @@ class SharedSessionStore:
             f"SELECT * FROM sessions WHERE last_used >= ? {where} ORDER BY last_used",
             (cutoff, *args),
         ).fetchall()
-        return [self._decode(r) for r in rows]
+        return [self._session(db, r)[0] for r in rows]
 
     def get(self, session_id: str) -> Session | None:
         """The live session, or None (unknown or expired); does not mark it used."""
@@ -154,11 +208,21 @@ class SharedSessionStore:
         """Forget a live session; False if there was none."""
         db = self._connection()
         cutoff = self._clock() - self.ttl_s
-        sql = "DELETE FROM sessions WHERE id = ? AND last_used >= ?"
-        return db.execute(sql, (session_id, cutoff)).rowcount > 0
+        db.execute("BEGIN IMMEDIATE")
+        n = db.execute(
+            "DELETE FROM sessions WHERE id = ? AND last_used >= ?", (session_id, cutoff)
+        ).rowcount
+        db.execute("DELETE FROM entries WHERE session_id = ?", (session_id,))
+        db.execute("COMMIT")
+        return n > 0
 
     def clear(self) -> int:
-        return self._connection().execute("DELETE FROM sessions").rowcount
+        db = self._connection()
+        db.execute("BEGIN IMMEDIATE")
+        n = db.execute("DELETE FROM sessions").rowcount
+        db.execute("DELETE FROM entries")
+        db.execute("COMMIT")
+        return n
 
     def __len__(self) -> int:
         cutoff = self._clock() - self.ttl_s

@@ -18,7 +18,6 @@ several shortlisted images gathers their belief, as a density would.
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -64,14 +63,14 @@ def transition_weights(
     session, each request computes only the transition to its new query.
     """
     hit = cur.cache.get(("transition", params))
-    if hit is not None and hit[0]() is prev:
+    if hit is not None and hit[0] == prev.fingerprint:
         return hit[1]
     dt = abs(cur.t_s - prev.t_s)
     reach = params.max_speed_mps * dt
     g = prev.distances_m(cur)
     over = np.maximum(0.0, g - reach) / params.position_sigma_m
     w = (np.exp(-0.5 * over**2) + params.jump_probability).astype(np.float32)
-    cur.cache[("transition", params)] = (weakref.ref(prev), w)
+    cur.cache[("transition", params)] = (prev.fingerprint, w)
     return w
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -70,6 +71,14 @@ class Observation:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @cached_property
+    def fingerprint(self) -> tuple[float, bytes]:
+        """``(t_s, BLAKE2b digest of the candidates' positions)``: what a transition to or from
+        this query depends on. Caches key on it rather than on the object, so that they stay
+        valid for a copy (a session read back from the shared store of several processes); the
+        digest, unlike ``hash()``, is the same in every process."""
+        return self.t_s, hashlib.blake2b(self.latlon.tobytes(), digest_size=16).digest()
 
     @cached_property
     def unit_xyz(self) -> np.ndarray:
