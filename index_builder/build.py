@@ -171,6 +171,8 @@ def main(
     search_params: str | None = None,
     work_dir: Path | None = None,
     seed: int = 0,
+    ray: str | None = None,
+    workers: int = 2,
 ) -> Path:
     """Build the index of a database of images; returns ``out``.
 
@@ -189,6 +191,10 @@ def main(
         threads: inference threads (None: the backend's default).
         precision, backend: the runtime embedding the images (``auto``: as the service picks
             it, the fastest that passes the gate; see :mod:`evpr.runtime.selection`).
+        ray: embed on Ray (:mod:`index_builder.ray_embed`): ``"local"`` starts a local Ray
+            (or uses the one this process started), else a cluster address (``auto``,
+            ``ray://head:10001``). None: in this process.
+        workers: with ``ray``, embedding actors (each with ``threads`` CPUs, default 1).
     """
     t_start = time.perf_counter()
     if batch_size < 1 or shard_size < 1:
@@ -217,6 +223,11 @@ def main(
             first, f"{len(missing)} of {len(records)} database images missing; {SKIP_HINT}"
         )
 
+    if ray is not None:
+        from index_builder.ray_embed import import_ray
+
+        import_ray()  # before any work: a clear error when the extra is missing
+
     from evpr.runtime.models import ModelBundle
 
     bundle = ModelBundle.load(models, threads=threads, precision=precision, backend=backend)
@@ -236,7 +247,16 @@ def main(
         work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
         ok = False
         try:
-            stats = embed_all(bundle, records, work, shard_size, batch_size, skip_bad)
+            if ray is None:
+                stats = embed_all(bundle, records, work, shard_size, batch_size, skip_bad)
+            else:
+                from index_builder.ray_embed import embed_all_ray
+
+                stats = embed_all_ray(
+                    bundle, models, records, work, shard_size, batch_size, skip_bad,
+                    ray, workers, threads,
+                )  # fmt: skip
+                stats["ray"] = {"address": ray, "workers": workers}
             n_shards = (len(records) + shard_size - 1) // shard_size
             metas = [work.read_meta(i) for i in range(n_shards)]  # arrays stay closed
             counts = [len(m["rows"]) for m in metas]

@@ -49,6 +49,18 @@ def register(subparsers) -> None:
         default="auto",
         help="inference backend (openvino: pip install 'evpr[openvino]')",
     )
+    b.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="embed on Ray: a local Ray without ADDRESS, else a cluster (auto, ray://head:10001); "
+        "needs pip install 'evpr[scale]'",
+    )
+    b.add_argument(
+        "--workers", type=int, default=2, help="with --ray: embedding actors (each --threads CPUs)"
+    )
     b.add_argument("--train-size", type=int, default=None, help="descriptors to train IVF/PCA on")
     b.add_argument("--search-params", default=None, help="e.g. nprobe=32 or efSearch=128")
     b.add_argument("--skip-bad", action="store_true", help="skip missing/unreadable images")
@@ -110,6 +122,8 @@ def _build(args: argparse.Namespace) -> int:
         resume=args.resume,
         train_size=args.train_size,
         search_params=args.search_params,
+        ray=args.ray,
+        workers=args.workers,
     )
     print(out)
     return 0

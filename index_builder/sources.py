@@ -33,6 +33,9 @@ class BadImageError(EvprError):
         self.path, self.reason = path, reason
         super().__init__(f"{path}: {reason}")
 
+    def __reduce__(self):  # picklable (raised on a Ray actor, re-raised by the driver)
+        return type(self), (self.path, self.reason)
+
 
 @dataclass(frozen=True)
 class ImageRecord:
