@@ -83,6 +83,21 @@ def read_manifest(index_dir: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
+def _read_faiss(faiss, path: Path, mmap_index: bool):
+    """``faiss.read_index``; memory-mapped with the first flag set this index accepts."""
+    ro = faiss.IO_FLAG_READ_ONLY
+    tries = [faiss.IO_FLAG_MMAP | faiss.IO_FLAG_MMAP_IFC | ro, faiss.IO_FLAG_MMAP | ro]
+    for k, flags in enumerate(tries if mmap_index else [0]):
+        try:
+            return faiss.read_index(str(path), flags)
+        except RuntimeError as exc:
+            if mmap_index and k + 1 < len(tries) and "mmap only supported" in str(exc):
+                continue  # IVF: its inverted lists are mapped by IO_FLAG_MMAP alone
+            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
+            raise IndexError_(f"{path}: unreadable FAISS index ({msg})") from None
+    raise AssertionError("unreachable")
+
+
 class IndexStore:
     """An opened INDEX_DIR: FAISS search, classification features and metadata by row id.
 
@@ -127,8 +142,9 @@ class IndexStore:
             search_params: FAISS ParameterSpace string (e.g. ``"nprobe=32"``, ``"efSearch=128"``)
                 overriding the manifest's ``search_params``.
             mmap_index: memory-map ``index.faiss`` read-only instead of reading it: flat codes
-                (``IO_FLAG_MMAP_IFC``) and IVF lists (``IO_FLAG_MMAP``) stay in the page cache,
-                shared by every process that maps the file.
+                (``IO_FLAG_MMAP_IFC``; Flat, HNSW storage, PCA+Flat) or IVF lists
+                (``IO_FLAG_MMAP``; FAISS refuses the two flags together on IVF) stay in the
+                page cache, shared by every process that maps the file.
 
         Raises:
             IndexError_: a file is missing, unreadable, or the counts/dims/checksums disagree.
@@ -143,14 +159,7 @@ class IndexStore:
             problems = checksum_problems(index_dir, manifest)
             if problems:
                 raise IndexError_(f"{index_dir}: {'; '.join(problems)}")
-        try:
-            flags = 0
-            if mmap_index:
-                flags = faiss.IO_FLAG_MMAP | faiss.IO_FLAG_MMAP_IFC | faiss.IO_FLAG_READ_ONLY
-            index = faiss.read_index(str(index_dir / INDEX_FILE), flags)
-        except RuntimeError as exc:
-            msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
-            raise IndexError_(f"{index_dir / INDEX_FILE}: unreadable FAISS index ({msg})") from None
+        index = _read_faiss(faiss, index_dir / INDEX_FILE, mmap_index)
         try:
             feats = np.load(index_dir / CLS_FILE, mmap_mode="r")
         except (OSError, ValueError) as exc:

@@ -232,3 +232,16 @@ def test_route_order(flat_dir, tmp_path):
     assert routes[:4].tolist() == [0, 1, -1, 0] and positions[3] == 3.0
     assert np.isnan(positions[2]) and store.route_order()[0] is routes  # read once
     assert not routes.flags.writeable and not store.locations().flags.writeable
+
+
+@pytest.mark.parametrize("factory", ["Flat", "IVF4,Flat", "PCA8,IVF4,SQ8", "HNSW8", "PCA8,Flat"])
+def test_memory_mapped_load_of_every_kind(tmp_path, factory):
+    """``mmap_index`` (several serving processes) loads every kind of factory and searches as
+    the in-memory index does: IVF indexes refuse IO_FLAG_MMAP_IFC and are mapped with
+    IO_FLAG_MMAP alone."""
+    d = write_index(tmp_path / "idx", factory)
+    q = _data()[0][:12]
+    mem = IndexStore.load(d).search(q, 5)
+    mapped = IndexStore.load(d, mmap_index=True).search(q, 5)
+    np.testing.assert_array_equal(mapped[1], mem[1])
+    np.testing.assert_allclose(mapped[0], mem[0], rtol=1e-6)
