@@ -126,8 +126,9 @@ def embed_all_ray(
     threads: int | None,
 ) -> dict[str, float]:
     """Embed every shard not yet in ``work`` on Ray; the same contract and statistics as
-    :func:`index_builder.embed.embed_all` (``bundle``: the driver's, for the runtime it chose).
-    """
+    :func:`index_builder.embed.embed_all` (``bundle``: the driver's, for the runtime it chose),
+    plus ``steady_images_per_s``: the rate after the first shard arrived, once the actors are
+    up (``images_per_s`` includes starting them and loading their models)."""
     if workers < 1:
         raise IndexError_(f"--workers must be >= 1, got {workers}")
     ray = import_ray()
@@ -165,17 +166,34 @@ def embed_all_ray(
             num_cpus=threads or 1,
         )
         log.info("embedding %d shards on Ray with %d actors", len(todo), workers)
+        t_first, after_first = None, 0
         with tqdm(total=total, unit="img", desc="embedding (ray)", disable=None) as bar:
             for row in ds.iter_rows():
                 shard = pickle.loads(row["shard_pickle"])
                 if isinstance(shard, EvprError):
                     raise shard
                 work.write(int(row["shard"]), shard)
-                bar.update(len(shard.rows) + len(shard.bad))
+                n = len(shard.rows) + len(shard.bad)
+                bar.update(n)
+                if t_first is None:
+                    t_first = time.perf_counter()
+                else:
+                    after_first += n
     finally:
         if started:
             ray.shutdown()
-    dt = time.perf_counter() - t0
+    t_end = time.perf_counter()
+    dt = t_end - t0
     rate = total / dt if dt > 0 else 0.0
-    log.info("embedded %d images on Ray in %.1f s (%.1f images/s)", total, dt, rate)
-    return {"images": total, "seconds": round(dt, 3), "images_per_s": round(rate, 2)}
+    # after the first shard: the actors are up, the rate a longer build approaches
+    steady = after_first / (t_end - t_first) if t_first and t_end > t_first else rate
+    log.info(
+        "embedded %d images on Ray in %.1f s (%.1f images/s; %.1f after the first shard)",
+        total, dt, rate, steady,
+    )  # fmt: skip
+    return {
+        "images": total,
+        "seconds": round(dt, 3),
+        "images_per_s": round(rate, 2),
+        "steady_images_per_s": round(steady, 2),
+    }
