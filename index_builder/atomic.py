@@ -133,3 +133,24 @@ def sigterm_raises() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def staged_dir(out: Path) -> Iterator[Path]:
+    """A fresh temporary sibling of ``out`` (:func:`tmp_sibling`) to write its next version in.
+
+    When the block ends normally the directory is fsynced and swapped in (:func:`replace_dir`);
+    when it raises, SIGTERM included (:func:`sigterm_raises`), it is removed and ``out`` stays
+    as it was. A SIGKILL leaves it behind for :func:`cleanup_stale`.
+    """
+    tmp = tmp_sibling(out)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        with sigterm_raises():
+            yield tmp
+            fsync_tree(tmp)
+            replace_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

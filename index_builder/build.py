@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +19,7 @@ import numpy as np
 from evpr.errors import IndexError_, ModelError
 from evpr.runtime.index_store import read_manifest, sha256_file
 from index_builder.assemble import assemble, make_index
-from index_builder.atomic import cleanup_stale, fsync_tree, replace_dir, sigterm_raises, tmp_sibling
+from index_builder.atomic import cleanup_stale, sigterm_raises, staged_dir
 from index_builder.embed import SKIP_HINT, embed_all
 from index_builder.shards import WorkDir, default_work_dir
 from index_builder.sources import (
@@ -242,7 +241,6 @@ def main(
         "source": source["fingerprint"],
         "shard_size": shard_size,
     }
-    tmp = tmp_sibling(out)
     with sigterm_raises():
         work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
         ok = False
@@ -283,8 +281,6 @@ def main(
                     sh = work.read(i)
                     yield sh.retr, sh.cls, [records[r] for r in sh.rows]
 
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
             extra = {
                 "models": {**ident, "identity": getattr(bundle, "identity", None)},
                 "source": source,
@@ -299,15 +295,12 @@ def main(
                     "embedding": stats,
                 },
             }
-            manifest = assemble(
-                tmp, parts, count, dims[0], dims[1], factory, sample, search_params, extra
-            )
-            fsync_tree(tmp)
-            replace_dir(tmp, out)
+            with staged_dir(out) as tmp:
+                manifest = assemble(
+                    tmp, parts, count, dims[0], dims[1], factory, sample, search_params, extra
+                )
             ok = True
         finally:
-            if not ok:
-                shutil.rmtree(tmp, ignore_errors=True)
             work.close(remove=ok)
     log.info(
         "wrote %s: %d images, %s, %d-d (%.1f s)",

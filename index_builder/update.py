@@ -18,7 +18,6 @@ one).
 from __future__ import annotations
 
 import logging
-import shutil
 import sqlite3
 import time
 from collections.abc import Iterator, Sequence
@@ -32,7 +31,7 @@ import numpy as np
 from evpr.errors import IndexError_
 from evpr.runtime.index_store import META_FILE, IndexStore, import_faiss
 from index_builder.assemble import Part, assemble, faiss_message
-from index_builder.atomic import cleanup_stale, fsync_tree, replace_dir, sigterm_raises, tmp_sibling
+from index_builder.atomic import cleanup_stale, staged_dir
 from index_builder.sources import ImageRecord, csv_records
 
 log = logging.getLogger(__name__)
@@ -112,29 +111,18 @@ def _write_version(
         parent=old.get("index_id"),
         updates=history[-100:],
     )
-    tmp = tmp_sibling(index_dir)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    ok = False
-    try:
-        with sigterm_raises():
-            assemble(
-                tmp,
-                parts,
-                count,
-                store.retrieval_dim,
-                store.cls_dim,
-                store.factory,
-                search_params=old.get("search_params"),
-                extra=extra,
-                index=_empty_clone(store.faiss_index),
-            )
-            fsync_tree(tmp)
-            replace_dir(tmp, index_dir)
-            ok = True
-    finally:
-        if not ok:
-            shutil.rmtree(tmp, ignore_errors=True)
+    with staged_dir(index_dir) as tmp:
+        assemble(
+            tmp,
+            parts,
+            count,
+            store.retrieval_dim,
+            store.cls_dim,
+            store.factory,
+            search_params=old.get("search_params"),
+            extra=extra,
+            index=_empty_clone(store.faiss_index),
+        )
     return index_dir
 
 

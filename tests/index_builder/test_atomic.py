@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 DRIVER = """
 import sys, time
-import index_builder.build as B, index_builder.embed as E
+import index_builder.atomic as A, index_builder.embed as E
 phase = sys.argv[1]
 def pause():
     print("READY", flush=True)
@@ -38,11 +38,11 @@ if phase == "embed":
         return real(*a, **k)
     E.embed_shard = embed_shard
 else:
-    real_replace = B.replace_dir
+    real_replace = A.replace_dir
     def replace_dir(*a, **k):
         pause()
         return real_replace(*a, **k)
-    B.replace_dir = replace_dir
+    A.replace_dir = replace_dir  # staged_dir looks it up in index_builder.atomic
 from evpr.cli import main
 sys.exit(main(["index", "build", *sys.argv[2:]]))
 """

@@ -12,7 +12,6 @@ import pytest
 
 from evpr.errors import IndexError_
 from evpr.runtime.index_store import IndexStore
-from index_builder import update as update_mod
 from index_builder.update import add, remove
 
 
@@ -87,7 +86,9 @@ def test_a_killed_update_leaves_the_old_version(
     def die(tmp, out):
         raise KeyboardInterrupt("killed while swapping")
 
-    monkeypatch.setattr(update_mod, "replace_dir", die)
+    import index_builder.atomic as atomic
+
+    monkeypatch.setattr(atomic, "replace_dir", die)  # what staged_dir swaps the version in with
     with pytest.raises(KeyboardInterrupt):
         add(index_copy, new_images_csv, tiny_models)
     assert (index_copy / "manifest.json").read_text() == manifest
