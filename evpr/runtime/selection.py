@@ -22,7 +22,9 @@ the ``paper`` preset) and re-applies the gate with the recorded Recall@1 changes
 
 from __future__ import annotations
 
+import json
 import logging
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -283,6 +285,13 @@ def synthetic_inputs(
     return preprocess_event_frames(frames, ev), preprocess_images(images, im)
 
 
+#: measurements made at load in this process, by (model files, candidates, machine): a reload
+#: (``POST /admin/reload``, an index update picked up by the watch) of the same models reuses
+#: them instead of measuring again
+_MEASURED: dict[str, list[dict[str, Any]]] = {}
+_MEASURED_LOCK = threading.Lock()
+
+
 def machine(threads: int | None) -> dict[str, Any]:
     """What a recorded measurement is valid for: this CPU and the inference thread count."""
     return {"cpu": cpu_fingerprint(), "threads": threads}
@@ -332,10 +341,23 @@ def resolve(
         rows = [r for r in rec.get("candidates") or [] if Runtime.parse(r) in cands]
         if {Runtime.parse(r) for r in rows} == set(cands):
             return choose(rows), {"how": "recorded at export on this CPU", "candidates": rows}
+    memo_key = json.dumps(
+        [meta.get("files"), sorted(c.key for c in cands), here], sort_keys=True, default=str
+    )
+    with _MEASURED_LOCK:
+        rows = _MEASURED.get(memo_key)
+    if rows is not None:  # a reload of the same models: the same measurement
+        return choose(rows), {
+            "how": "measured at load (earlier in this process)",
+            "candidates": rows,
+            "machine": here,
+        }
     log.info("measuring %d runtimes on this CPU (%s)", len(cands), here["cpu"]["cpu"])
     ev, im = synthetic_inputs(meta["preprocess"])
     rows = measure(model_dir, meta, cands, ev, im, threads)
     gate(rows, recorded_recall(meta))
+    with _MEASURED_LOCK:
+        _MEASURED[memo_key] = rows
     rt = choose(rows)
     log.info(
         "runtime %s; %s",

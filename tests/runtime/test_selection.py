@@ -14,6 +14,7 @@ import pytest
 
 import evpr.runtime.backends as backends
 from evpr.errors import ModelError
+from evpr.runtime import selection
 from evpr.runtime.models import ModelBundle
 from evpr.runtime.selection import (
     MAX_RECALL_DROP,
@@ -148,3 +149,22 @@ def test_openvino_matches_onnxruntime(tiny_models) -> None:
         outs = list(pool.map(lambda _: ov_b.embed_event_frames(frames)[0], range(8)))
     for o in outs:
         np.testing.assert_array_equal(o, want)
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="one runtime only: nothing is measured")
+def test_a_reload_reuses_the_measurement(tiny_models, tmp_path, monkeypatch) -> None:
+    """The second load of the same models on the same CPU and threads (a reload) takes the
+    first load's measurement instead of measuring again."""
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    meta = json.loads((models / "model.json").read_text())
+    meta["runtime"]["machine"]["threads"] = 7  # recorded with other threads: measured at load
+    (models / "model.json").write_text(json.dumps(meta))
+    first = ModelBundle.load(models, threads=3)
+    assert first.selection["how"] == "measured at load"
+    calls = []
+    monkeypatch.setattr(selection, "measure", lambda *a, **k: calls.append(a) or [])
+    again = ModelBundle.load(models, threads=3)
+    assert again.selection["how"] == "measured at load (earlier in this process)" and not calls
+    assert again.selection["candidates"] == first.selection["candidates"]
+    assert again.runtime == first.runtime
