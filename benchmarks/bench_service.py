@@ -195,6 +195,66 @@ def over_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
     }
 
 
+def over_raw_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
+    """The same load from a lean client: the standard library's ``http.client`` on one kept-alive
+    connection per thread, bodies packed once beforehand, only ``timings_ms`` read from the
+    answers. It leaves the cores to the server (``evpr.client.Localizer`` encodes each window
+    and builds result objects: a few ms of the client's own CPU per request)."""
+    import http.client
+    import json
+    from urllib.parse import urlencode, urlsplit
+
+    parts = urlsplit(url)
+    bodies = []
+    for w in windows:
+        q = {"width": w.width, "height": w.height, "top_k": top_k, "rerank": "true"}
+        bodies.append((f"/localize?{urlencode(q)}", np.ascontiguousarray(w.events).tobytes()))
+    lat, stages, errors = [], {s: [] for s in (*STAGES, "total")}, []
+    lock = threading.Lock()
+    counter = iter(range(n))
+    headers = {"content-type": "application/octet-stream"}
+
+    def loop() -> None:
+        conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=60)
+        conn.request("POST", bodies[0][0], body=bodies[0][1], headers=headers)
+        conn.getresponse().read()  # connect + warm-up, not counted
+        while True:
+            with lock:
+                i = next(counter, None)
+            if i is None:
+                conn.close()
+                return
+            path, body = bodies[i % len(bodies)]
+            t0 = time.perf_counter()
+            conn.request("POST", path, body=body, headers=headers)
+            resp = conn.getresponse()
+            data = resp.read()
+            ms = (time.perf_counter() - t0) * 1e3
+            if resp.status != 200:
+                with lock:
+                    errors.append(f"{resp.status} {data[:80]!r}")
+                continue
+            timings = json.loads(data)["timings_ms"]
+            with lock:
+                lat.append(ms)
+                for s in stages:
+                    stages[s].append(timings.get(s, 0.0))
+
+    threads = [threading.Thread(target=loop) for _ in range(conc)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return {
+        "lat": lat,
+        "stages": stages,
+        "errors": errors,
+        "wall": time.perf_counter() - t0,
+        "n": n,
+    }
+
+
 def http_floor(url: str, window, n: int) -> dict[str, list[float]]:
     """Round trips that skip the pipeline: ``GET /healthz``, and the same event body POSTed with
     an unknown Content-Type (read, admitted, handed to a worker, refused with 415)."""
@@ -248,6 +308,13 @@ def main(argv: list[str] | None = None) -> int:
         "are skipped",
     )
     ap.add_argument(
+        "--client",
+        choices=("localizer", "raw"),
+        default="localizer",
+        help="localizer: evpr.client.Localizer, as users call it; raw: a lean http.client load "
+        "generator that leaves the cores to the server",
+    )
+    ap.add_argument(
         "--processes",
         default="1",
         help="comma-separated evpr serve --processes values, one row set each (e.g. 1,2); the "
@@ -294,8 +361,9 @@ def main(argv: list[str] | None = None) -> int:
                 label = f"{procs} proc {label}"
             if not floor:
                 floor = http_floor(server.url, windows[0], args.requests)
+            send = over_raw_http if args.client == "raw" else over_http
             for c in levels:
-                r = over_http(server.url, windows, args.top_k, c, args.requests)
+                r = send(server.url, windows, args.top_k, c, args.requests)
                 rows.append((f"{label} c={c}", r))
                 if c == 1:
                     firsts.append((label, r))

@@ -118,14 +118,16 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_processes(settings, config: dict) -> int:
-    """``--processes N``: uvicorn's supervisor and N workers (``service.worker.create``), with
-    the shared directory, the prometheus multiprocess directory and per-process thread counts
-    set in the environment they inherit (``service.multiproc``)."""
+    """``--processes N``: N serving processes (``service.worker.create``) under
+    :mod:`service.supervisor`, with the shared directory, the prometheus multiprocess directory
+    and per-process thread counts set in the environment they inherit (``service.multiproc``).
+    """
     import os
     import shutil
 
     import uvicorn
 
+    from service import supervisor
     from service.multiproc import make_shared_dir, settings_env
 
     made = settings.shared_dir is None
@@ -144,19 +146,19 @@ def _run_processes(settings, config: dict) -> int:
         update["workers"] = max(1, cores // settings.processes)
     os.environ.update(settings_env(settings.model_copy(update=update)))
     os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(metrics_dir)
+    options = {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        "log_config": config,
+        "access_log": False,
+        "timeout_graceful_shutdown": settings.shutdown_timeout_s,
+    }
     try:
-        uvicorn.run(
-            "service.worker:create",
-            factory=True,
-            workers=settings.processes,
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            log_config=config,
-            access_log=False,
-            timeout_graceful_shutdown=settings.shutdown_timeout_s,
-        )
+        if supervisor.reuse_port_supported():  # one socket a process: the kernel balances
+            return supervisor.run(settings.processes, options)
+        uvicorn.run("service.worker:create", factory=True, workers=settings.processes, **options)
+        return 0
     finally:
         if made:
             shutil.rmtree(shared, ignore_errors=True)
-    return 0

@@ -1,7 +1,7 @@
 """Several serving processes (``evpr serve --processes N``): what they share, and how.
 
-uvicorn's supervisor binds the port once and starts N worker processes that accept on the same
-socket; each builds the app from the ``EVPR_*`` environment the CLI sets
+:mod:`service.supervisor` starts N processes, each listening on the port with its own
+``SO_REUSEPORT`` socket; each builds the app from the ``EVPR_*`` environment the CLI sets
 (:func:`settings_env`) and loads the models and the index itself. What must be one service
 rather than N lives in the **shared directory** (``EVPR_SHARED_DIR``, a private ``mkdtemp``
 made by the CLI unless given):

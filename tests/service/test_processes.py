@@ -5,7 +5,9 @@ is served by the other, and a reload reaches both. And the shared session store 
 from __future__ import annotations
 
 import multiprocessing
+import os
 import re
+import signal
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -95,6 +97,20 @@ def test_two_processes(artifacts, windows, tmp_path):
                 break
             time.sleep(0.25)
         assert _metric(text, "evpr_reloads_total", outcome="ok") == 2
+
+        # a process that dies is replaced, and the service keeps answering meanwhile
+        victim = int(sorted(pids)[0])
+        os.kill(victim, signal.SIGKILL)
+        replaced, deadline = set(), time.monotonic() + 60
+        with ThreadPoolExecutor(4) as pool:
+            while time.monotonic() < deadline and not replaced:
+                answers = list(pool.map(post, range(8)))
+                assert {code for code, _ in answers} == {200}
+                replaced = {pid for _, pid in answers} - pids
+        assert replaced, server.log()[-3000:]
+        text = httpx.get(url + "/metrics", trust_env=False).text
+        assert _metric(text, "evpr_requests_in_flight") == 0  # the dead one's gauge is gone
+    assert server.process.returncode in (0, -signal.SIGTERM), server.log()[-2000:]
     print(f"{sent} requests over {len(pids)} processes; the session's over {len(seen)}")
 
 
