@@ -23,17 +23,15 @@ from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, HolderDep, MetricsDep, ResourcesDep, SettingsDep
 from service.images_api import router as images_router
 from service.logs import RequestIdMiddleware
-from service.metrics import Metrics, MetricsMiddleware, forget_dead_processes, multiprocess_dir
-from service.multiproc import announce_reload, follow_reloads
+from service.metrics import Metrics, MetricsMiddleware
+from service.multiproc import announce_reload, follow_reloads, stores
 from service.pipeline import WindowTooDenseError, localize_with_shortlist
-from service.recordings import DatasetSamples, RecordingStore, SharedRecordingStore
+from service.recordings import DatasetSamples
 from service.resources import ResourceHolder, Resources, load_resources
 from service.schemas import ErrorOut, LocalizeJsonIn, LocalizeOptions, LocalizeOut
-from service.sessions import SessionStore
 from service.sessions_api import SessionCollector
 from service.sessions_api import router as sessions_router
 from service.settings import Settings, runtime_options
-from service.shared_sessions import SharedSessionStore
 from service.sources_api import router as sources_router
 from service.tracking import SessionOrderError, observation, resolve_method, sequence_step
 from service.viewer import router as viewer_router
@@ -206,21 +204,6 @@ def _options(
     return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
 
 
-def _stores(settings: Settings) -> tuple[SessionStore | SharedSessionStore, RecordingStore]:
-    """The session and upload stores: in this process, or in the shared directory that
-    several processes use (``evpr serve --processes N``)."""
-    bounds = (settings.max_sessions, settings.session_history, settings.session_ttl_s)
-    if not settings.shared_dir:
-        return SessionStore(*bounds), RecordingStore(settings.max_recordings)
-    shared = Path(settings.shared_dir)
-    if metrics_dir := multiprocess_dir():
-        forget_dead_processes(metrics_dir)
-    return (
-        SharedSessionStore(shared / "sessions.db", *bounds),
-        SharedRecordingStore(shared / "recordings", settings.max_recordings),
-    )
-
-
 class Admission:
     """Counts admitted ``/localize`` requests (event-loop only, so no lock is needed)."""
 
@@ -247,7 +230,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     metrics = Metrics()
     admission = Admission(settings.max_queue)
     sequence_params = SequenceParams.from_dict(settings.sequence_params)  # EvprError if bad
-    sessions, recordings = _stores(settings)
+    sessions, recordings = stores(settings)
     metrics.local.register(SessionCollector(sessions))
     if resources is not None:
         holder.set(resources)

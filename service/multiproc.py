@@ -96,3 +96,24 @@ async def follow_reloads(holder, metrics, shared_dir: Path, options: dict) -> No
         metrics.reloads.labels("ok").inc()
         metrics.loaded(new)
         log.info("followed the reload of process %s to %s", note["pid"], index_dir)
+
+
+def stores(settings) -> tuple:
+    """``(sessions, uploads)``: the stores of this process, or, with a shared directory (several
+    processes), the SQLite session store and the upload directory in it; the metrics files of
+    processes that died are dropped first (:func:`service.metrics.forget_dead_processes`)."""
+    from service.metrics import forget_dead_processes, multiprocess_dir
+    from service.recordings import RecordingStore, SharedRecordingStore
+    from service.sessions import SessionStore
+    from service.shared_sessions import SharedSessionStore
+
+    bounds = (settings.max_sessions, settings.session_history, settings.session_ttl_s)
+    if not settings.shared_dir:
+        return SessionStore(*bounds), RecordingStore(settings.max_recordings)
+    shared = Path(settings.shared_dir)
+    if metrics_dir := multiprocess_dir():
+        forget_dead_processes(metrics_dir)
+    return (
+        SharedSessionStore(shared / "sessions.db", *bounds),
+        SharedRecordingStore(shared / "recordings", settings.max_recordings),
+    )
