@@ -171,7 +171,7 @@ def main(
     work_dir: Path | None = None,
     seed: int = 0,
     ray: str | None = None,
-    workers: int = 2,
+    workers: int | None = None,
 ) -> Path:
     """Build the index of a database of images; returns ``out``.
 
@@ -193,7 +193,8 @@ def main(
         ray: embed on Ray (:mod:`index_builder.ray_embed`): ``"local"`` starts a local Ray
             (or uses the one this process started), else a cluster address (``auto``,
             ``ray://head:10001``). None: in this process.
-        workers: with ``ray``, embedding actors (each with ``threads`` CPUs, default 1).
+        workers: with ``ray``, embedding actors (default 2), each with ``threads`` CPUs
+            (default 1); without ``ray`` an error (a local build is one process).
     """
     t_start = time.perf_counter()
     if batch_size < 1 or shard_size < 1:
@@ -202,6 +203,11 @@ def main(
         raise IndexError_(f"--train-size must be >= 1, got {train_size}")
     if threads is not None and threads < 1:
         raise IndexError_(f"--threads must be >= 1, got {threads}")
+    if workers is not None and ray is None:
+        raise IndexError_(
+            "--workers sets the embedding actors of --ray; a local build is one process"
+        )
+    workers = 2 if workers is None else workers
     out = Path(out).expanduser().absolute()
     models = Path(models).expanduser().absolute()
     records, source = _records(dataset, traverse, split, images, images_csv)

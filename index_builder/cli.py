@@ -59,7 +59,10 @@ def register(subparsers) -> None:
         "needs pip install 'evpr[scale]'",
     )
     b.add_argument(
-        "--workers", type=int, default=2, help="with --ray: embedding actors (each --threads CPUs)"
+        "--workers",
+        type=int,
+        default=None,
+        help="with --ray: embedding actors, each of --threads CPUs (default 2)",
     )
     b.add_argument("--train-size", type=int, default=None, help="descriptors to train IVF/PCA on")
     b.add_argument("--search-params", default=None, help="e.g. nprobe=32 or efSearch=128")

@@ -175,6 +175,11 @@ def test_bad_image_on_ray(local_ray, toy_models, tmp_path):
     assert manifest["count"] == 29 and manifest["skipped"]["count"] == 1
 
 
+def test_workers_without_ray_is_an_error(db, toy_models, tmp_path):
+    with pytest.raises(IndexError_, match="--workers sets the embedding actors of --ray"):
+        build_main(images_csv=db, models=toy_models, out=tmp_path / "idx", workers=4)
+
+
 def test_without_ray_a_clear_error(db, toy_models, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     with pytest.raises(IndexError_, match=r"needs Ray; install the scale extra: pip install"):
