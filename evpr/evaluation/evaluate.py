@@ -361,7 +361,10 @@ def main(
             results["fusion"] = fusion
         db, qs = runner.embed(model, ckpt, sp, role)
         fu = results.get("fusion") if role == "cross_modal" else None
-        depth = max(max(ns), k or 0, (fu or {}).get("depth", 0))
+        served = _served(ckpt) if role == "cross_modal" else None
+        if served is not None:
+            results["served"] = served
+        depth = max(max(ns), k or 0, (fu or {}).get("depth", 0), (served or {}).get("depth", 0))
         retrieved = {t: M.retrieve(q.retr, db.retr, depth) for t, q in qs.items()}
         keys = {"cross_modal": "retrieval"}.get(role, role)
         results["methods"][keys] = {"label": T.METHOD_LABELS[keys], **_score(sp, retrieved)}
@@ -382,6 +385,16 @@ def main(
                 results["methods"]["fused"] = {
                     "label": T.METHOD_LABELS["fused"],
                     **_score(sp, fused),
+                }
+            if served is not None:  # what POST /localize re-ranks with by default
+                sk, sw = served["depth"], served["distance_weight"]
+                ranked = {
+                    t: M.hybrid_ranking(model, qs[t], db, r, sk, dev, sw)
+                    for t, r in retrieved.items()
+                }
+                results["methods"]["served"] = {
+                    "label": T.METHOD_LABELS["served"],
+                    **_score(sp, ranked),
                 }
             if sequence or windows_ms:
                 extra, info = _sequence_methods(
@@ -404,6 +417,21 @@ def main(
     # keep the method order of the tables regardless of the order checkpoints were given
     results["methods"] = {k: results["methods"][k] for k in T.method_order(results["methods"])}
     return _write(results, out)
+
+
+def _served(ckpt: dict) -> dict | None:
+    """The re-ranking the service applies by default to this checkpoint's export: the depth and
+    weight its re-ranker stage chose on val (``model.json``'s ``rerank_depth`` and
+    ``rerank_distance_weight``), or None for a checkpoint without that choice."""
+    m = ckpt.get("metrics") or {}
+    if not m.get("best_rerank_k"):
+        return None
+    return {
+        "depth": int(m["best_rerank_k"]),
+        "distance_weight": float(m.get("rerank_distance_weight") or 0.0),
+        "helps": m.get("rerank_helps"),
+        "how": "the checkpoint's choice on val (model.json rerank_depth, rerank_distance_weight)",
+    }
 
 
 def _model_fusion(ckpt: dict, k: int) -> dict | None:

@@ -32,9 +32,10 @@ METHOD_LABELS: dict[str, str] = {
     "retrieval": "Ours (retrieval)",
     "hybrid": "Ours (hybrid)",
     "fused": "Ours (hybrid, fused score)",
+    "served": "Ours (as served: the checkpoint's depth and weight)",
 }
 TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid", "fused")
-TABLE_III_METHODS = ("retrieval", "hybrid", "fused")
+TABLE_III_METHODS = ("retrieval", "hybrid", "fused", "served")
 
 
 def method_order(methods) -> list[str]:

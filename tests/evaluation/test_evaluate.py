@@ -60,12 +60,22 @@ def test_outputs_written(evaluated):
     assert (evaluated / "recall_curves.png").stat().st_size > 10_000
 
 
+def tiny_checkpoint_path(res: dict) -> str:
+    return res["checkpoints"]["cross_modal"]["path"]
+
+
 def test_protocol_counts_and_values(evaluated, tiny_dataset):
     res = json.loads((evaluated / "results.json").read_text())
     ds = Dataset.open(tiny_dataset)
     db = ds.samples("daytime", "test")
     assert res["protocol"]["database_size"] == len(db)
-    assert set(res["methods"]) == {"rgb", "aps", "events", "retrieval", "hybrid", "fused"}
+    assert set(res["methods"]) == {
+        "rgb", "aps", "events", "retrieval", "hybrid", "fused", "served"
+    }  # fmt: skip
+    # "served": the depth and weight the checkpoint chose, as the service re-ranks by default
+    metrics = torch.load(tiny_checkpoint_path(res), weights_only=False)["metrics"]
+    assert res["served"]["depth"] == metrics["best_rerank_k"]
+    assert res["served"]["distance_weight"] == float(metrics["rerank_distance_weight"] or 0.0)
     assert res["rerank_k"] >= 1 and "val" in res["rerank_k_selection"]["how"]
     # the fused score's depth and weight are chosen on val too, from the grid (w = 0: the
     # classifier's order, then equal to the hybrid at that depth)
@@ -114,7 +124,8 @@ def test_skip_existing_then_cli_with_fixed_k(evaluated, tiny_dataset, tiny_check
     assert cli([*argv, "--out", str(out), "--rerank-k", "5", "--device", "cpu"]) == 0
     assert "Table III" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
-    assert res["rerank_k"] == 5 and set(res["methods"]) - {"fused"} == {"retrieval", "hybrid"}
+    assert res["rerank_k"] == 5
+    assert set(res["methods"]) - {"fused"} == {"retrieval", "hybrid", "served"}
     # a given K: the fused row uses the checkpoint's own weight, when it chose one
     w = torch.load(tiny_checkpoint, weights_only=False)["metrics"]["rerank_distance_weight"]
     assert ("fused" in res["methods"]) == (w > 0)
