@@ -89,6 +89,23 @@ def embed_shard(
     return Shard(np.concatenate(retr_parts), np.concatenate(cls_parts), rows, bad)
 
 
+def shards_to_do(
+    records: Sequence[ImageRecord], work: WorkDir, shard_size: int
+) -> tuple[list[int], int]:
+    """``(shard indices not yet in work, images in them)``; logs a resumed build."""
+    n_shards = (len(records) + shard_size - 1) // shard_size
+    todo = [i for i in range(n_shards) if not work.done(i)]
+    if len(todo) < n_shards:
+        log.info("resuming: %d of %d shards already embedded", n_shards - len(todo), n_shards)
+    return todo, sum(len(records[i * shard_size : (i + 1) * shard_size]) for i in todo)
+
+
+def embedding_stats(images: int, seconds: float) -> dict[str, float]:
+    """The manifest's ``build.embedding``: images, seconds, images/s."""
+    rate = images / seconds if seconds > 0 and images else 0.0
+    return {"images": images, "seconds": round(seconds, 3), "images_per_s": round(rate, 2)}
+
+
 def embed_all(
     bundle: Any,
     records: Sequence[ImageRecord],
@@ -98,11 +115,7 @@ def embed_all(
     skip_bad: bool,
 ) -> dict[str, float]:
     """Embed every shard not yet in ``work``; returns {"images", "seconds", "images_per_s"}."""
-    n_shards = (len(records) + shard_size - 1) // shard_size
-    todo = [i for i in range(n_shards) if not work.done(i)]
-    if len(todo) < n_shards:
-        log.info("resuming: %d of %d shards already embedded", n_shards - len(todo), n_shards)
-    total = sum(len(records[i * shard_size : (i + 1) * shard_size]) for i in todo)
+    todo, total = shards_to_do(records, work, shard_size)
     t0 = time.perf_counter()
     with (
         ThreadPoolExecutor(max_workers=2, thread_name_prefix="decode") as pool,
@@ -112,8 +125,12 @@ def embed_all(
             part = records[i * shard_size : (i + 1) * shard_size]
             shard = embed_shard(bundle, part, i * shard_size, batch_size, skip_bad, pool, bar)
             work.write(i, shard)
-    dt = time.perf_counter() - t0
-    rate = total / dt if dt > 0 and total else 0.0
+    stats = embedding_stats(total, time.perf_counter() - t0)
     if total:
-        log.info("embedded %d images in %.1f s (%.1f images/s)", total, dt, rate)
-    return {"images": total, "seconds": round(dt, 3), "images_per_s": round(rate, 2)}
+        log.info(
+            "embedded %d images in %.1f s (%.1f images/s)",
+            total,
+            stats["seconds"],
+            stats["images_per_s"],
+        )
+    return stats

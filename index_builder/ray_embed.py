@@ -35,6 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from evpr.errors import EvprError, IndexError_
+from index_builder.embed import embed_shard, embedding_stats, shards_to_do
 from index_builder.shards import WorkDir
 from index_builder.sources import ImageRecord
 
@@ -81,8 +82,6 @@ class ShardEmbedder:
         self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="decode")
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, Any]:
-        from index_builder.embed import embed_shard
-
         shards, payloads = [], []
         for i, first, blob in zip(
             batch["shard"], batch["first_row"], batch["records"], strict=True
@@ -132,13 +131,9 @@ def embed_all_ray(
     if workers < 1:
         raise IndexError_(f"--workers must be >= 1, got {workers}")
     ray = import_ray()
-    n_shards = (len(records) + shard_size - 1) // shard_size
-    todo = [i for i in range(n_shards) if not work.done(i)]
-    if len(todo) < n_shards:
-        log.info("resuming: %d of %d shards already embedded", n_shards - len(todo), n_shards)
-    total = sum(len(records[i * shard_size : (i + 1) * shard_size]) for i in todo)
+    todo, total = shards_to_do(records, work, shard_size)
     if not todo:
-        return {"images": 0, "seconds": 0.0, "images_per_s": 0.0}
+        return embedding_stats(0, 0.0)
     started = connect(address)
     t0 = time.perf_counter()
     try:
@@ -183,17 +178,12 @@ def embed_all_ray(
         if started:
             ray.shutdown()
     t_end = time.perf_counter()
-    dt = t_end - t0
-    rate = total / dt if dt > 0 else 0.0
+    stats = embedding_stats(total, t_end - t0)
     # after the first shard: the actors are up, the rate a longer build approaches
-    steady = after_first / (t_end - t_first) if t_first and t_end > t_first else rate
+    steady = after_first / (t_end - t_first) if t_first and t_end > t_first else None
+    stats["steady_images_per_s"] = round(steady, 2) if steady else stats["images_per_s"]
     log.info(
         "embedded %d images on Ray in %.1f s (%.1f images/s; %.1f after the first shard)",
-        total, dt, rate, steady,
+        total, stats["seconds"], stats["images_per_s"], stats["steady_images_per_s"],
     )  # fmt: skip
-    return {
-        "images": total,
-        "seconds": round(dt, 3),
-        "images_per_s": round(rate, 2),
-        "steady_images_per_s": round(steady, 2),
-    }
+    return stats
