@@ -215,6 +215,20 @@ def concat(chunks: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(chunks)
 
 
+def joined(parts: Iterator[np.ndarray], n: int = CHUNK_EVENTS) -> Iterator[np.ndarray]:
+    """Consecutive event arrays (a format's packets) joined into chunks of at least ``n``
+    events (the last one smaller), so that tiny packets do not make tiny chunks."""
+    pending, count = [], 0
+    for ev in parts:
+        pending.append(ev)
+        count += ev.size
+        if count >= n:
+            yield np.concatenate(pending)
+            pending, count = [], 0
+    if pending:
+        yield np.concatenate(pending)
+
+
 def slices(arr, n: int = CHUNK_EVENTS) -> Iterator[tuple[int, int]]:
     """``(start, stop)`` ranges covering ``range(n_total)`` in steps of ``n``."""
     total = len(arr) if not isinstance(arr, int) else arr

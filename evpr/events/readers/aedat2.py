@@ -89,6 +89,16 @@ def parse_aedat_header(head: bytes) -> tuple[str, list[str], int]:
     return version, lines, pos
 
 
+def read_aedat_header(path: Path) -> tuple[str, list[str], int]:
+    """:func:`parse_aedat_header` of the file's first MiB, errors naming ``path``."""
+    with path.open("rb") as f:
+        head = f.read(_HEADER_PROBE)
+    try:
+        return parse_aedat_header(head)
+    except EventFormatError as exc:
+        raise EventFormatError(f"{path}: {exc}") from None
+
+
 def chip_of(lines: list[str]) -> str | None:
     """The jAER chip class named by ``# AEChip: a.b.Davis346B`` (its last part), or None."""
     for line in lines:
@@ -129,12 +139,7 @@ def _decode(part: np.ndarray, layout: str, size: tuple[int, int] | None) -> np.n
 
 def open_aedat2(path: Path, sensor: Sensor | None = None) -> Source:
     """Open an AEDAT 2.0 file: header, chip, geometry; stream its polarity events."""
-    with path.open("rb") as f:
-        head = f.read(_HEADER_PROBE)
-    try:
-        version, lines, offset = parse_aedat_header(head)
-    except EventFormatError as exc:
-        raise EventFormatError(f"{path}: {exc}") from None
+    version, lines, offset = read_aedat_header(path)
     if version != "2.0":
         raise EventFormatError(f"{path}: AEDAT {version}, not 2.0")
     size = path.stat().st_size - offset

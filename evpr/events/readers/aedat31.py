@@ -28,11 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from evpr.errors import EventFormatError
-from evpr.events.readers._common import CHUNK_EVENTS, Sensor, Source, resolve_geometry
-from evpr.events.readers.aedat2 import parse_aedat_header
+from evpr.events.readers._common import Sensor, Source, joined, resolve_geometry
+from evpr.events.readers.aedat2 import read_aedat_header
 from evpr.events.types import EVENT_DTYPE
 
-_HEADER_PROBE = 1 << 20
 PACKET_HEADER = np.dtype(
     [
         ("type", "<i2"),
@@ -113,26 +112,9 @@ def _packets(path: Path, offset: int, source: int | None) -> Iterator[np.ndarray
             yield out
 
 
-def _joined(packets: Iterator[np.ndarray], n: int = CHUNK_EVENTS) -> Iterator[np.ndarray]:
-    pending, count = [], 0
-    for ev in packets:
-        pending.append(ev)
-        count += ev.size
-        if count >= n:
-            yield np.concatenate(pending)
-            pending, count = [], 0
-    if pending:
-        yield np.concatenate(pending)
-
-
 def open_aedat31(path: Path, sensor: Sensor | None = None) -> Source:
     """Open an AEDAT 3.1 file: header, source, geometry; stream its polarity events."""
-    with path.open("rb") as f:
-        head = f.read(_HEADER_PROBE)
-    try:
-        version, lines, offset = parse_aedat_header(head)
-    except EventFormatError as exc:
-        raise EventFormatError(f"{path}: {exc}") from None
+    version, lines, offset = read_aedat_header(path)
     if version != "3.1":
         raise EventFormatError(
             f"{path}: AEDAT {version} is not supported (AEDAT 2.0, 3.1 and 4.0 are; DV "
@@ -146,9 +128,9 @@ def open_aedat31(path: Path, sensor: Sensor | None = None) -> Source:
     geo = device_geometry(src_line[1]) if src_line else None
 
     def sample() -> np.ndarray:
-        return next(_joined(_packets(path, offset, source), 1 << 16), np.empty(0, EVENT_DTYPE))
+        return next(joined(_packets(path, offset, source), 1 << 16), np.empty(0, EVENT_DTYPE))
 
     width, height = resolve_geometry(path, "AEDAT 3.1", geo, sensor, sample)
-    src = Source("aedat31", width, height, _joined(_packets(path, offset, source)))
+    src = Source("aedat31", width, height, joined(_packets(path, offset, source)))
     src.extra.update(aedat_source=src_line[1] if src_line else None)
     return src

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from evpr.errors import EventFormatError, EventValidationError
-from evpr.events.readers._common import Sensor, Source, resolve_geometry
+from evpr.events.readers._common import Sensor, Source, joined, resolve_geometry
 from evpr.events.readers.prophesee_raw import make_decoder
 from evpr.events.types import EVENT_DTYPE, EventStream, validate_events
 
@@ -344,12 +344,10 @@ def packet_chunks(
 def _mono_chunks(messages, path: Path, deserialize, src: Source, close) -> Iterator[np.ndarray]:
     """Events of ``mono`` EventPackets: each packet decoded on its own with its own
     ``time_base`` (:mod:`evpr.events.readers.mono`), packets joined up to
-    :data:`PACKET_BATCH_BYTES` of payload a chunk."""
-    from evpr.events.readers.mono import decode_mono
+    :data:`PACKET_BATCH_BYTES` of payload (8 bytes an event) a chunk."""
+    from evpr.events.readers.mono import WORD_BYTES, decode_mono
 
-    pending: list[np.ndarray] = []
-    size = 0
-    try:
+    def packets() -> Iterator[np.ndarray]:
         for i, (_conn, raw) in enumerate(messages):
             msg = deserialize(raw)
             if str(msg.encoding).lower() != "mono":
@@ -360,14 +358,11 @@ def _mono_chunks(messages, path: Path, deserialize, src: Source, close) -> Itera
                 src.extra["time_base"] = int(msg.time_base)
             payload = np.asarray(msg.events, dtype=np.uint8).tobytes()
             try:
-                pending.append(decode_mono(payload, int(msg.time_base), bool(msg.is_bigendian)))
+                yield decode_mono(payload, int(msg.time_base), bool(msg.is_bigendian))
             except EventFormatError as exc:
                 raise EventFormatError(f"{path}: packet {i}: {exc}") from None
-            size += len(payload)
-            if size >= PACKET_BATCH_BYTES:
-                yield np.concatenate(pending)
-                pending, size = [], 0
-        if pending:
-            yield np.concatenate(pending)
+
+    try:
+        yield from joined(packets(), PACKET_BATCH_BYTES // WORD_BYTES)
     finally:
         close()
