@@ -151,6 +151,23 @@ def in_process(res, windows: list, top_k: int, reps: int) -> dict:
     return {"lat": lat, "stages": stages, "errors": 0, "wall": sum(lat) / 1e3, "n": reps}
 
 
+def _run_clients(loop, conc: int, lat: list, stages: dict, errors: list, n: int) -> dict:
+    """Run ``loop`` in ``conc`` client threads; the row of what they recorded, with the wall time."""
+    threads = [threading.Thread(target=loop) for _ in range(conc)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return {
+        "lat": lat,
+        "stages": stages,
+        "errors": errors,
+        "wall": time.perf_counter() - t0,
+        "n": n,
+    }
+
+
 def over_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
     """``n`` requests from ``conc`` client threads; latency measured around ``localize``."""
     from evpr.client import Localizer
@@ -180,19 +197,7 @@ def over_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
                     for s in stages:
                         stages[s].append(out.timings_ms.get(s, 0.0))
 
-    threads = [threading.Thread(target=loop) for _ in range(conc)]
-    t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return {
-        "lat": lat,
-        "stages": stages,
-        "errors": errors,
-        "wall": time.perf_counter() - t0,
-        "n": n,
-    }
+    return _run_clients(loop, conc, lat, stages, errors, n)
 
 
 def over_raw_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dict:
@@ -240,19 +245,7 @@ def over_raw_http(url: str, windows: list, top_k: int, conc: int, n: int) -> dic
                 for s in stages:
                     stages[s].append(timings.get(s, 0.0))
 
-    threads = [threading.Thread(target=loop) for _ in range(conc)]
-    t0 = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    return {
-        "lat": lat,
-        "stages": stages,
-        "errors": errors,
-        "wall": time.perf_counter() - t0,
-        "n": n,
-    }
+    return _run_clients(loop, conc, lat, stages, errors, n)
 
 
 def http_floor(url: str, window, n: int) -> dict[str, list[float]]:

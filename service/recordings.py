@@ -9,7 +9,9 @@ with their ground-truth positions. Both hand out windows as packed 13-byte event
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import secrets
 import tempfile
 import threading
@@ -60,6 +62,23 @@ def _suffix(name: str) -> str:
     return suffix if suffix and set(suffix) <= _SAFE_SUFFIX and len(suffix) <= 16 else ""
 
 
+def decode_upload(name: str, data: bytes, sensor: tuple[int, int] | None = None) -> Recording:
+    """A new :class:`Recording` of an uploaded file's bytes (``name``: its file name).
+
+    Raises:
+        EvprError: the readers cannot decode it (the message names the problem).
+    """
+    from evpr.events.readers import read_events
+
+    with tempfile.TemporaryDirectory(prefix="evpr-upload-") as tmp:
+        path = Path(tmp) / f"recording{_suffix(name)}"
+        path.write_bytes(data)
+        stream, fmt = read_events(path, sensor=sensor)
+    if len(stream.events) == 0:
+        raise EvprError(f"{name}: the recording holds no events")
+    return Recording(secrets.token_hex(8), Path(name).name[:200], fmt, stream, time.time())
+
+
 class RecordingStore:
     """At most ``capacity`` decoded recordings, least recently used evicted first."""
 
@@ -74,15 +93,7 @@ class RecordingStore:
         Raises:
             EvprError: the readers cannot decode it (the message names the problem).
         """
-        from evpr.events.readers import read_events
-
-        with tempfile.TemporaryDirectory(prefix="evpr-upload-") as tmp:
-            path = Path(tmp) / f"recording{_suffix(name)}"
-            path.write_bytes(data)
-            stream, fmt = read_events(path, sensor=sensor)
-        if len(stream.events) == 0:
-            raise EvprError(f"{name}: the recording holds no events")
-        rec = Recording(secrets.token_hex(8), Path(name).name[:200], fmt, stream, time.time())
+        rec = decode_upload(name, data, sensor)
         with self._lock:
             self._items[rec.id] = rec
             while len(self._items) > self.capacity:
@@ -101,22 +112,18 @@ class RecordingStore:
         return len(self._items)
 
 
-class SharedRecordingStore(RecordingStore):
+class SharedRecordingStore:
     """The same store in a directory shared by the service's processes (``--processes N``):
     a recording is its events as ``<id>.npy`` (memory-mapped when read) beside ``<id>.json``,
     both written atomically; the least recently used (file time) beyond ``capacity`` go."""
 
     def __init__(self, directory: Path, capacity: int = 4) -> None:
-        super().__init__(capacity)
+        self.capacity = capacity
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
 
     def add(self, name: str, data: bytes, sensor: tuple[int, int] | None = None) -> Recording:
-        import json
-        import os
-
-        rec = super().add(name, data, sensor)
-        self._items.clear()  # the directory is the store
+        rec = decode_upload(name, data, sensor)
         tmp = self.dir / f".{rec.id}.tmp.npy"
         np.save(tmp, rec.stream.events)
         os.replace(tmp, self.dir / f"{rec.id}.npy")
@@ -132,9 +139,6 @@ class SharedRecordingStore(RecordingStore):
         return rec
 
     def get(self, rec_id: str) -> Recording | None:
-        import json
-        import os
-
         if not rec_id.isalnum():
             return None
         meta_file = self.dir / f"{rec_id}.json"

@@ -24,7 +24,7 @@ from fastapi.responses import Response
 
 from evpr.errors import EvprError
 from service.deps import AuthDep, SettingsDep
-from service.recordings import DatasetSamples, RecordingStore, packed_window
+from service.recordings import DatasetSamples, RecordingStore, SharedRecordingStore, packed_window
 from service.schemas import ErrorOut
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,7 @@ router = APIRouter(
 WindowMs = Annotated[float, Query(gt=0, le=10_000, description="window length, ms")]
 
 
-def get_recordings(request: Request) -> RecordingStore:
+def get_recordings(request: Request) -> RecordingStore | SharedRecordingStore:
     return request.app.state.recordings
 
 
@@ -49,7 +49,7 @@ def get_samples(request: Request) -> DatasetSamples:
     return samples
 
 
-RecordingsDep = Annotated[RecordingStore, Depends(get_recordings)]
+RecordingsDep = Annotated[RecordingStore | SharedRecordingStore, Depends(get_recordings)]
 SamplesDep = Annotated[DatasetSamples, Depends(get_samples)]
 
 

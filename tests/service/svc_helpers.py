@@ -126,3 +126,20 @@ def mismatched_copy(index_dir: Path, out: Path) -> Path:
         models["identity"]["files"] = dict(models["files"])
     path.write_text(json.dumps(manifest, indent=1))
     return out
+
+
+def tiny_observation(t: float):
+    """A two-candidate shortlist at ``t`` seconds, for the session stores' tests."""
+    from evpr.sequence import Observation
+
+    return Observation(t, np.array([1, 2]), np.zeros((2, 2)), np.array([0.1, 0.2]))
+
+
+class FakeClock:
+    """A clock the test moves by hand (``clock.t += 10``)."""
+
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t

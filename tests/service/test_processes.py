@@ -14,9 +14,8 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
-from svc_helpers import octet
+from svc_helpers import FakeClock, octet, tiny_observation
 
-from evpr.sequence import Observation
 from service.runner import start_server
 from service.shared_sessions import SharedSessionStore
 
@@ -114,18 +113,6 @@ def test_two_processes(artifacts, windows, tmp_path):
     print(f"{sent} requests over {len(pids)} processes; the session's over {len(seen)}")
 
 
-def _obs(t: float) -> Observation:
-    return Observation(t, np.array([1, 2]), np.zeros((2, 2)), np.array([0.1, 0.2]))
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 def test_shared_store_bounds_lru_ttl_and_two_handles(tmp_path):
     clock = FakeClock()
     db = tmp_path / "sessions.db"
@@ -134,7 +121,7 @@ def test_shared_store_bounds_lru_ttl_and_two_handles(tmp_path):
     with one.hold("a") as (a, new):
         assert new
         for t in range(5):
-            a.history.append(_obs(float(t)))
+            a.history.append(tiny_observation(float(t)))
         a.queries = 5
     with two.hold("a") as (a2, new):  # another handle (process) sees what the first wrote
         assert not new and [o.t_s for o in a2.history] == [2.0, 3.0, 4.0] and a2.queries == 5
@@ -161,10 +148,10 @@ def test_shared_store_bounds_lru_ttl_and_two_handles(tmp_path):
 def test_shared_store_rolls_back_a_failed_request(tmp_path):
     store = SharedSessionStore(tmp_path / "s.db", 10, 5, 60.0)
     with store.hold("r") as (s, _):
-        s.history.append(_obs(1.0))
+        s.history.append(tiny_observation(1.0))
         s.queries = 1
     with pytest.raises(RuntimeError), store.hold("r") as (s, _):
-        s.history.append(_obs(2.0))
+        s.history.append(tiny_observation(2.0))
         s.queries = 2
         raise RuntimeError("the request failed")
     kept = store.get("r")
@@ -176,7 +163,7 @@ def _hammer(path: str, n: int) -> None:
     for _ in range(n):
         with store.hold("shared") as (s, _):
             s.queries += 1
-            s.history.append(_obs(float(s.queries)))
+            s.history.append(tiny_observation(float(s.queries)))
 
 
 def test_shared_store_serialises_processes(tmp_path):

@@ -6,25 +6,11 @@ from __future__ import annotations
 import asyncio
 
 import httpx
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import json_body, octet
+from svc_helpers import FakeClock, json_body, octet, tiny_observation
 
-from evpr.sequence import Observation
 from service.sessions import SessionStore
-
-
-def _obs(t: float) -> Observation:
-    return Observation(t, np.array([1, 2]), np.zeros((2, 2)), np.array([0.1, 0.2]))
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 def test_store_bounds_lru_and_ttl():
@@ -33,9 +19,9 @@ def test_store_bounds_lru_and_ttl():
     a, new = store.acquire("a")
     assert new and len(store) == 1
     for t in range(5):
-        a.history.append(_obs(float(t)))
+        a.history.append(tiny_observation(float(t)))
     assert [o.t_s for o in a.history] == [2.0, 3.0, 4.0]  # history bounded, oldest dropped
-    assert a.nbytes() == 3 * _obs(0).nbytes
+    assert a.nbytes() == 3 * tiny_observation(0).nbytes
     clock.t += 1
     store.acquire("b")
     clock.t += 1
