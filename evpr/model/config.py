@@ -23,6 +23,10 @@ VGG16_CONV5_3: list[int | str] = [64, 64, "M", 128, 128, "M", 256, 256, 256, "M"
 VGG16_CONV5_3 += [512, 512, 512, "M", 512, 512, 512]
 
 
+#: What the classification head may read (``ModelConfig.cls_input``).
+CLS_INPUTS = ("backbone", "retrieval")
+
+
 @dataclass
 class ModelConfig:
     """Everything needed to rebuild a :class:`evpr.model.network.CrossModalNet`.
@@ -40,6 +44,13 @@ class ModelConfig:
             before its final L2 normalisation (not in the paper; see docs/training.md).
         vlad_center_mode: ``"batch"`` (training subtracts the batch mean) or ``"running"``
             (training subtracts the running mean, as inference does); see ``NetVLAD``.
+        cls_input: what the classification head ``f_omega`` reads: ``"backbone"``, the
+            backbone maps ``f_theta(I)`` (the paper, Sec. III-E), or ``"retrieval"``, the
+            retrieval head's local features (the ``f_phi`` output, projected and L2-normalised
+            per location: NetVLAD's input, trained by the triplet loss). ``lite``'s re-ranker
+            stage builds its heads on ``"retrieval"``: on two routes they overfitted less
+            (train/val near-far AUC 0.72/0.76 against 0.88/0.74) and re-ranked better
+            (docs/training.md).
         cls_channels: output channels of the convs of the classification head ``f_omega``
             (the first one has stride 2).
         cls_pool: (h, w) of the adaptive average pool before the fully connected layer.
@@ -68,6 +79,7 @@ class ModelConfig:
     vlad_dim: int = 64
     vlad_center: bool = False
     vlad_center_mode: str = "batch"
+    cls_input: str = "backbone"
     cls_channels: list[int] = field(default_factory=list)
     cls_pool: list[int] = field(default_factory=lambda: [2, 2])
     cls_dim: int = 256
@@ -100,6 +112,8 @@ class ModelConfig:
             raise ModelError(f"backbone={self.backbone}: needs at least one conv")
         if self.input_width < 16 or self.input_height < 16:
             raise ModelError(f"input {self.input_width}x{self.input_height} is too small")
+        if self.cls_input not in CLS_INPUTS:
+            raise ModelError(f"cls_input={self.cls_input!r}: expected one of {CLS_INPUTS}")
         self.cls_pool = [int(v) for v in self.cls_pool]
         self.backbone = [c if c == "M" else int(c) for c in self.backbone]
 
@@ -112,6 +126,11 @@ class ModelConfig:
     def backbone_channels(self) -> int:
         """Channels of the backbone's output feature map."""
         return [c for c in self.backbone if c != "M"][-1]
+
+    @property
+    def cls_in_channels(self) -> int:
+        """Channels of the classification head's input (``cls_input``)."""
+        return self.vlad_dim if self.cls_input == "retrieval" else self.backbone_channels
 
     @property
     def query_channels(self) -> int:

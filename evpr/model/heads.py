@@ -56,6 +56,11 @@ class RetrievalHead(nn.Module):
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.netvlad(self.convs(feat))
 
+    def forward_with_local(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(forward(feat), local_features(feat))`` in one pass: (B, K*D), (B, D, h, w)."""
+        local = self.local_features(feat)
+        return self.netvlad.pool(local), local
+
 
 class ClassificationHead(nn.Module):
     """``f_omega``: convs (the first with stride 2), adaptive average pool to ``pool``, FC.

@@ -87,7 +87,10 @@ class NetVLAD(nn.Module):
     def intra_normalised(self, x: torch.Tensor) -> torch.Tensor:
         """(B, in_channels, H, W) -> (B, K*D): the residual sums, each cluster's block
         L2-normalised (norm sqrt(K) in all), before centring and the final normalisation."""
-        x = self.local_features(x)
+        return self._intra(self.local_features(x))
+
+    def _intra(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`intra_normalised` of local features ``x`` (B, D, H, W)."""
         b, d = x.shape[0], x.shape[1]
         a = F.softmax(self.assign(x).flatten(2), dim=1)  # (B, K, N)
         xf = x.flatten(2)  # (B, D, N)
@@ -97,7 +100,12 @@ class NetVLAD(nn.Module):
         return vlad.reshape(b, self.num_clusters * d)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        vlad = self.intra_normalised(x)
+        return self.pool(self.local_features(x))
+
+    def pool(self, local: torch.Tensor) -> torch.Tensor:
+        """The descriptor (B, K*D) of local features ``local`` (B, D, H, W), as returned by
+        :meth:`local_features` (``forward(x) == pool(local_features(x))``)."""
+        vlad = self._intra(local)
         if self.center:
             if self.training and vlad.shape[0] > 1:
                 m = vlad.mean(dim=0)

@@ -60,8 +60,9 @@ class Branch(nn.Module):
             config.vlad_center,
             config.vlad_center_mode,
         )
+        self.cls_input = config.cls_input
         self.classification = ClassificationHead(
-            c,
+            config.cls_in_channels,
             config.cls_channels,
             config.cls_pool,
             config.cls_dim,
@@ -71,7 +72,22 @@ class Branch(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         feat = self.backbone(x)
-        return self.retrieval(feat), self.classification(feat)
+        if self.cls_input == "backbone":
+            return self.retrieval(feat), self.classification(feat)
+        desc, local = self.retrieval.forward_with_local(feat)
+        return desc, self.classification(local)
+
+    def heads_from_backbone(
+        self, feat: torch.Tensor, descriptor: bool = True
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """Backbone maps (B, C, h, w) -> (retrieval descriptor (B, K*D), or None without
+        ``descriptor``; the classification head's input: ``feat`` itself, or the retrieval
+        head's local features (B, D, h, w) with ``cls_input = "retrieval"``)."""
+        if self.cls_input == "backbone":
+            return (self.retrieval(feat) if descriptor else None), feat
+        if not descriptor:
+            return None, self.retrieval.local_features(feat)
+        return self.retrieval.forward_with_local(feat)
 
     @torch.no_grad()
     def local_features(self, x: torch.Tensor) -> torch.Tensor:

@@ -236,3 +236,31 @@ def test_netvlad_centering_batch():
     nv.eval()
     torch.testing.assert_close(nv(x), want)  # eval: the running mean
     np.testing.assert_allclose(nv(x[:1]).norm(dim=1).detach().numpy(), 1.0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("cls_input", ["backbone", "retrieval"])
+def test_classification_input(tiny, cls_input):
+    """``cls_input`` picks what the classification head reads: the backbone maps (the paper)
+    or the retrieval head's local features (NetVLAD's input); the descriptor is the same
+    function either way, and ``heads_from_backbone`` gives exactly the head's input."""
+    cfg = ModelConfig.from_dict({**tiny.to_dict(), "cls_input": cls_input})
+    torch.manual_seed(0)
+    branch = Branch(cfg, 1).eval()
+    x = torch.randn(3, 1, cfg.input_height, cfg.input_width)
+    with torch.no_grad():
+        desc, cls = branch(x)
+        feat = branch.backbone(x)
+        d2, head_in = branch.heads_from_backbone(feat)
+        none, head_in2 = branch.heads_from_backbone(feat, descriptor=False)
+        local = branch.retrieval.local_features(feat)
+    expected_in = feat if cls_input == "backbone" else local
+    assert head_in.shape[1] == cfg.cls_in_channels
+    torch.testing.assert_close(head_in, expected_in)
+    torch.testing.assert_close(head_in2, expected_in)
+    assert none is None
+    torch.testing.assert_close(d2, desc)
+    torch.testing.assert_close(desc, branch.retrieval(feat))
+    torch.testing.assert_close(desc, branch.retrieval.netvlad.pool(local))
+    torch.testing.assert_close(cls, branch.classification(expected_in))
+    with pytest.raises(ModelError, match="cls_input"):
+        get_preset("tiny", cls_input="pixels")

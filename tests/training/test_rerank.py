@@ -21,15 +21,23 @@ def _metrics(path):
 
 
 # --- feature cache -----------------------------------------------------------------------------
-@pytest.mark.parametrize("spill", [False, True])
-def test_feature_cache(tiny_checkpoint, tiny_dataset, tmp_path, spill):
-    """View 0 is the backbone of the serving view, the others random crops; the descriptors
-    are the branch's; a cache over the memory limit is a memory-mapped file, deleted on close."""
+@pytest.mark.parametrize(
+    "spill, cls_input", [(False, "backbone"), (True, "backbone"), (False, "retrieval")]
+)
+def test_feature_cache(tiny_checkpoint, tiny_dataset, tmp_path, spill, cls_input):
+    """View 0 is the classification head's input of the serving view (the backbone maps, or
+    the retrieval head's local features), the others random crops; the descriptors are the
+    branch's; a cache over the memory limit is a memory-mapped file, deleted on close."""
     from evpr.events.frame import FrameConfig
+    from evpr.model.config import ModelConfig
     from evpr.training.data import InputStore
     from evpr.training.rerank.features import build_feature_cache
+    from evpr.training.rerank.stage import _load_model
 
     model, meta = load_checkpoint(tiny_checkpoint, "cpu")
+    if cls_input != "backbone":
+        cfg = ModelConfig.from_dict({**meta["config"], "cls_input": cls_input})
+        model = _load_model(cfg, model.state_dict(), new_heads=True).eval()
     ds = Dataset.open(tiny_dataset)
     spec = meta["preprocess"]
     store = InputStore(ds, spec, FrameConfig.from_dict(spec["event"]["frame"]))
@@ -50,6 +58,8 @@ def test_feature_cache(tiny_checkpoint, tiny_dataset, tmp_path, spill):
     x = torch.from_numpy(store.batch(samples, "rgb"))
     with torch.no_grad():
         f = model.image_branch.backbone(x)
+        if cls_input == "retrieval":
+            f = model.image_branch.retrieval.local_features(f)
         r, _ = model.image_branch(x)
     assert cache.feats.shape == (len(samples), 3, *f.shape[1:])
     assert cache.feats.dtype == np.float16
@@ -166,9 +176,11 @@ def test_classifier_learns_on_the_shortlists(tiny_checkpoint, tiny_dataset, tmp_
         rerank_val_split="train",
         rerank_lr=3e-3,
         rerank_residual_weight=0.0,  # the paper's BCE on the logit: the AUC is the logit's
+        rerank_select="val",
     )
     m = _metrics(tmp_path / "stage" / "metrics.jsonl")
     assert [x["epoch"] for x in m] == list(range(26))
+    assert len(m[-1]["fusion"]["table"]) == 10  # every weight: the loss was on the logit
     assert m[-1]["train_auc"] >= 0.75 and m[-1]["train_auc"] > m[0]["train_auc"] + 0.1
     assert m[-1]["val_auc"] >= 0.75
     _, meta = load_checkpoint(best)
@@ -311,3 +323,72 @@ def test_an_interrupted_stage_resumes_after_a_finished_retrieval(tiny_checkpoint
     m = _metrics(run / "rerank" / "metrics.jsonl")
     assert [x["epoch"] for x in m] == list(range(n)) + [n, n + 1]
     assert (run / "rerank" / "done.json").is_file()
+
+
+def test_lite_heads_read_the_retrieval_features():
+    """``lite``'s stage builds its heads on the retrieval head's local features; a ``heads``
+    option is merged into that, and ``cls_input="backbone"`` undoes it."""
+    from evpr.training.rerank.config import rerank_config
+
+    assert rerank_config("lite").heads == {"cls_input": "retrieval"}
+    assert rerank_config("lite", heads={"cls_pool": [4, 4]}).heads == {
+        "cls_input": "retrieval", "cls_pool": [4, 4]
+    }  # fmt: skip
+    assert rerank_config("lite", heads={"cls_input": "backbone"}).heads == {"cls_input": "backbone"}
+    assert rerank_config("tiny").heads == {} and rerank_config("paper").heads == {}
+    with pytest.raises(EvprError, match="heads"):
+        rerank_config("lite", heads={"backbone": [8]})
+
+
+def test_heads_on_retrieval_features_learn_and_export(tiny_checkpoint, tiny_dataset, tmp_path):
+    """Fresh heads on the local features, started alike in both branches, learn the train
+    shortlists (near/far AUC clearly above chance), and the network exports with the parity
+    check passing (the service runs the same function)."""
+    from model_export.export import main as export_main
+
+    best = train_main(
+        dataset=tiny_dataset,
+        out=tmp_path / "stage",
+        stage="rerank",
+        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
+        device="cpu",
+        rerank_epochs=25,
+        rerank_val_split="train",
+        rerank_lr=3e-3,
+        rerank_residual_weight=0.0,
+        rerank_heads={"cls_input": "retrieval"},
+    )
+    m = _metrics(tmp_path / "stage" / "metrics.jsonl")
+    assert m[-1]["train_auc"] >= 0.75 and m[-1]["train_auc"] > m[0]["train_auc"] + 0.1
+    model, meta = load_checkpoint(best)
+    assert meta["config"]["cls_input"] == "retrieval"
+    assert meta["metrics"]["epoch"] == 25  # select="last": the final epoch, val's K and w
+    assert model.event_branch.classification.fc.in_features == 16 * 2 * 2  # tiny: 16 ch, 2x2
+    before = torch.load(tiny_checkpoint.parent / "retrieval.pt", weights_only=False)["state_dict"]
+    after = model.state_dict()
+    for k, v in before.items():  # retrieval frozen: same descriptors, same index
+        if ".classification." not in k and not k.startswith("reranker."):
+            assert torch.equal(after[k], v), k
+    out = export_main(checkpoint=best, out=tmp_path / "models", dataset=tiny_dataset)
+    mj = json.loads((out / "model.json").read_text())
+    assert mj["config"]["cls_input"] == "retrieval"
+
+
+def test_fused_weights_start_at_the_trained_one(tiny_checkpoint, tiny_dataset, tmp_path):
+    """With the loss on the fused score, val is offered the classifier's order (0), the learnt
+    weight and the grid's weights above the trained one, never a smaller one."""
+    train_main(
+        dataset=tiny_dataset,
+        out=tmp_path / "stage",
+        stage="rerank",
+        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
+        device="cpu",
+        rerank_epochs=2,
+        rerank_residual_weight=8.0,
+    )
+    for x in _metrics(tmp_path / "stage" / "metrics.jsonl"):
+        ws = sorted(float(w) for w in x["fusion"]["table"])
+        learnt = x["learnt_distance_weight"]
+        assert ws[0] == 0.0 and round(learnt, 3) in ws
+        assert all(w >= min(learnt, 8.0) - 1e-3 for w in ws[1:])
+        assert {16.0, 32.0, 64.0, 128.0} <= set(ws) and 4.0 not in ws

@@ -12,8 +12,8 @@ from evpr.errors import EvprError
 PREFIX = "rerank_"
 #: Model config fields ``RerankConfig.heads`` may change: the re-ranker's trainable part.
 HEAD_FIELDS = frozenset(
-    {"cls_channels", "cls_pool", "cls_dim", "cls_normalize", "sketch_dim", "sketch_seed",
-     "mlp_hidden", "mlp_init"}
+    {"cls_input", "cls_channels", "cls_pool", "cls_dim", "cls_normalize", "sketch_dim",
+     "sketch_seed", "mlp_hidden", "mlp_init"}
 )  # fmt: skip
 
 
@@ -48,9 +48,20 @@ class RerankConfig:
         warmup_steps, final_lr: see ``lr``.
         fusion: also choose a fused score (logit - w * squared descriptor distance) on val,
             besides the paper's classifier order; the service then uses the chosen weight.
+            When the loss is on the fused score (``residual_weight`` > 0), the weights
+            offered are 0 (the classifier's order) and those at least the trained weight: the
+            logit was learnt as a residual over that much distance, and a smaller weight
+            trusts it further than its training did.
         val_every: validate every this many epochs (and after the last).
-        select_window: the epoch kept is the one whose val gain averaged over it and the
-            ``select_window - 1`` validations before it is the highest (1: its gain alone).
+        select: which epoch the stage keeps: ``"last"`` (default), the final one, with the
+            depth and weight chosen on val for it; or ``"val"``, the one whose val gain
+            averaged over ``select_window`` validations is the highest. On two routes the
+            val-chosen epoch gained less on test than the last one (+0.01/+0.07 against
+            +0.03/+0.06, docs/training.md): with 30 places a traverse, choosing the epoch too
+            is one more way to fit val's noise.
+        select_window: with ``select="val"``, the epoch kept is the one whose val gain
+            averaged over it and the ``select_window - 1`` validations before it is the
+            highest (1: its gain alone).
         val_split: the split the choice is made on (``val``; another only for experiments on
             a route whose val stretch is too short, like the tests' tiny one).
         calib_batches: batches of cached train features over which the heads' BatchNorm
@@ -85,6 +96,7 @@ class RerankConfig:
     fusion: bool = True
     val_every: int = 1
     val_split: str = "val"
+    select: str = "last"
     select_window: int = 3
     calib_batches: int = 8
     max_memory_gib: float = 2.0
@@ -118,6 +130,8 @@ class RerankConfig:
             raise EvprError(f"rerank lr must be positive, got {self.lr!r}")
         if not self.radius_m > 0:
             raise EvprError(f"rerank radius_m must be positive, got {self.radius_m!r}")
+        if self.select not in ("last", "val"):
+            raise EvprError(f"rerank select={self.select!r}: expected 'last' or 'val'")
         if self.val_split not in ("train", "val", "test"):
             raise EvprError(f"rerank val_split={self.val_split!r}: expected train, val or test")
         if not 0.0 <= self.feature_dropout < 1.0:
@@ -138,15 +152,20 @@ class RerankConfig:
 #: Per-preset defaults (the stage's epochs take seconds each for ``lite`` on a CPU).
 RERANK_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"batch_size": 16, "views": 2, "epochs": 20, "batch_embed": 16},
-    "lite": {},
+    # heads on the retrieval head's local features: less overfitting (docs/training.md)
+    "lite": {"heads": {"cls_input": "retrieval"}},
     "tiny": {"epochs": 6, "batch_size": 8, "shortlist_k": 10, "views": 2, "calib_batches": 2},
 }
 
 
 def rerank_config(preset: str, **options: Any) -> RerankConfig:
-    """The preset's stage defaults with ``options`` (field names, None ignored) applied."""
+    """The preset's stage defaults with ``options`` (field names, None ignored) applied;
+    ``heads`` is merged into the preset's (``{"cls_input": "backbone"}`` undoes ``lite``'s)."""
     d = dict(RERANK_DEFAULTS.get(preset, {}))
-    d.update({k: v for k, v in options.items() if v is not None})
+    given = {k: v for k, v in options.items() if v is not None}
+    if isinstance(given.get("heads"), dict):  # merged into the preset's heads, not instead
+        given["heads"] = {**d.get("heads", {}), **given["heads"]}
+    d.update(given)
     bad = sorted(set(d) - RerankConfig.fields())
     if bad:
         raise EvprError(

@@ -2,7 +2,7 @@
 
 The retrieval side is frozen, so the val ranking (database = val images of the database
 traverse, queries = val inputs of every traverse; Ji et al., Sec. IV-B, on val) is computed
-once; each validation only re-embeds the classification features from the cached backbone maps
+once; each validation only re-embeds the classification features from the cached head inputs
 and re-scores the top ``max(depths)`` candidates. Every (depth, distance weight) pair is scored
 (:func:`evpr.scoring.choose_fusion`): weight 0 is the paper's classifier order.
 """

@@ -2,8 +2,9 @@
 
 With the backbones and the retrieval heads frozen, the re-ranker's trainable part (the
 classification heads f_omega + FC of both branches and the MLP g_tau; Ji et al., Sec. III-E)
-only ever sees the backbone's output F_i = f_theta(I_i). That is computed once per input view
-and kept as float16 ``(N, V, C, h, w)``: view 0 is the evaluation view (the serving
+only ever sees its input: the backbone's output F_i = f_theta(I_i), or with ``cls_input =
+"retrieval"`` the retrieval head's local features (NetVLAD's input). That is computed once per
+input view and kept as float16 ``(N, V, C, h, w)``: view 0 is the evaluation view (the serving
 preprocessing), views 1.. are random crops (the training augmentation of
 :func:`evpr.training.data.random_crop`). An epoch then runs only the small heads, seconds on a
 CPU. Caches larger than ``max_memory_bytes`` are memory-mapped from a file instead of held in
@@ -82,7 +83,8 @@ def build_feature_cache(
     spill_dir: Path | None = None,
     desc: str = "features",
 ) -> FeatureCache:
-    """Backbone maps of ``samples`` (``views`` views each) and their view-0 descriptors.
+    """Classification-head inputs of ``samples`` (``views`` views each) and their view-0
+    descriptors (:meth:`evpr.model.network.Branch.heads_from_backbone`).
 
     Args:
         branch: an :class:`evpr.model.network.Branch` (kept in eval mode: frozen statistics).
@@ -109,8 +111,9 @@ def build_feature_cache(
             x = store.batch(chunk, modality, rng if v else None, min_crop)
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=amp):
                 f = branch.backbone(torch.from_numpy(x).to(device))
-                if v == 0:
-                    descs.append(branch.retrieval(f).float().cpu().numpy())
+                desc_v, f = branch.heads_from_backbone(f, descriptor=v == 0)
+                if desc_v is not None:
+                    descs.append(desc_v.float().cpu().numpy())
             f = f.float().cpu().numpy().astype(np.float16)
             if feats is None:
                 shape = (n, views, *f.shape[1:])

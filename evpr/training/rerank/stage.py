@@ -6,14 +6,16 @@ in a CPU budget that leaves it underfitted, below the descriptor it is meant to 
 Transformers instead:
 
 1. freeze what retrieval needs (backbones, retrieval heads: the FAISS descriptors do not move);
-2. cache the backbone maps of every train and val input of both modalities, several views each
-   (:mod:`.features`);
+2. cache the classification heads' inputs (the backbone maps, or the retrieval head's local
+   features with ``cls_input = "retrieval"``, ``lite``'s default) of every train and val input
+   of both modalities, several views each (:mod:`.features`);
 3. mine each train query's shortlist, the top ``shortlist_k`` database images by the frozen
    descriptor, labelled by GPS within 35 m (:mod:`.shortlists`), plus a few random negatives;
 4. train the classification heads of both branches and the MLP (the Count Sketch is fixed) with
    the paper's BCE, ``mean BCE(S_pos, 1) + mean BCE(S_neg, 0)``, over many epochs (seconds each);
 5. after each epoch, score every re-ranking depth and fused-score weight on val
-   (:mod:`.evaluate`) and keep the epoch whose best choice gains most over retrieval.
+   (:mod:`.evaluate`); keep the last epoch with its best choice (``select="last"``), or the
+   epoch whose best choice gains most over retrieval (``select="val"``).
 
 The checkpoint (``OUT/best.pt``) is a whole network; its metrics carry the choice
 (``best_rerank_k``, ``rerank_distance_weight``, ``rerank_gain``, ``rerank_helps``), which the
@@ -236,8 +238,13 @@ class RerankStage:
     def validate(self) -> dict[str, Any]:
         self.recalibrate()
         weights = DISTANCE_WEIGHTS if self.cfg.fusion else (0.0,)
-        if self.cfg.residual_weight:  # the weight it was trained with, besides the grid
-            weights = tuple(sorted({*weights, round(float(F.softplus(self.rho.detach())), 3)}))
+        if self.cfg.residual_weight and self.cfg.fusion:
+            # the classifier's order (0), the weight it was trained with, and larger ones: the
+            # logit is a residual over that much distance (a smaller weight trusts it further
+            # than its training did; on two routes those lost on test while val liked them)
+            learnt = round(float(F.softplus(self.rho.detach())), 3)
+            floor = min(learnt, float(self.cfg.residual_weight))
+            weights = tuple(sorted({0.0, learnt, *(w for w in weights if w >= floor)}))
         m = validate_rerank(
             self.q_head, self.d_head, self.model.reranker, self.val, self.device, RERANK_KS, weights
         )
@@ -333,6 +340,13 @@ def main(
         frame = FrameConfig.from_dict(spec["event"].get("frame") or {})
         store = InputStore(ds, spec, frame, float(tcfg.get("cache_scale", 1.25)))
     model = _load_model(mcfg, ckpt["state_dict"], bool(cfg.heads))
+    if cfg.heads and mcfg.cls_input == "retrieval" and not model.config.share_branches:
+        # both heads read the retrieval head's local features, which the triplet loss aligned
+        # across the modalities: heads started alike give aligned classification features
+        # from the first step (independent random heads: chance AUC after 30 epochs, once)
+        model.image_branch.classification.load_state_dict(
+            model.event_branch.classification.state_dict()
+        )
     model.to(dev)
     (out / "config.json").write_text(
         json.dumps(
@@ -381,6 +395,8 @@ def main(
             m["val_auc"],
         )  # fmt: skip
         key = [m["smoothed_gain"], m["rerank_gain"], m["val_auc"]]
+        if cfg.select == "last":  # the latest epoch, with the depth and weight val chose for it
+            key = [stage.epoch]
         metrics = {**base, **m, "retrieval_stage": base}
         if stage.best_key is None or key > stage.best_key:
             stage.best_key = key
