@@ -26,6 +26,7 @@ import numpy as np
 
 from evpr.datasets.format import Dataset
 from evpr.datasets.geo import distance_m
+from evpr.errors import EvprError
 
 log = logging.getLogger("evpr.demo")
 
@@ -40,6 +41,22 @@ def _stage(name: str, done: Path, overwrite: bool) -> bool:
         return False
     log.info("[%s] running", name)
     return True
+
+
+def _check_route_seed(dataset_json: Path, seed: int, overwrite: bool) -> None:
+    """Refuse to reuse a generated route of another seed (every later stage would be skipped
+    on the wrong route)."""
+    if overwrite or not dataset_json.is_file():
+        return
+    try:
+        have = json.loads(dataset_json.read_text())["provenance"]["seed"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # not a simulated route: the stage check reports what is there
+    if int(have) != int(seed):
+        raise EvprError(
+            f"{dataset_json.parent} holds the route of seed {have}, not {seed}: "
+            "use another --out or --overwrite"
+        )
 
 
 def replay(
@@ -196,11 +213,14 @@ def main(
     keep_serving: bool = False,
     device: str = "auto",
     sequence: int = 5,
+    seed: int = 0,
 ) -> Path:
     """Run the demo into ``out``; returns the path of ``report.json``.
 
     ``sequence``: the length of the sequence-matching replay (the retrieval order's candidates
-    of up to that many consecutive queries, one session per traverse).
+    of up to that many consecutive queries, one session per traverse). ``seed``: the route
+    (``evpr simulate --seed``; 0 is the demo route, any other a route the defaults were never
+    tuned on).
     """
     from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
@@ -215,8 +235,9 @@ def main(
 
     t = time.perf_counter()
     data = out / "data"
+    _check_route_seed(data / "dataset.json", seed, overwrite)
     if _stage("simulate", data / "dataset.json", overwrite):
-        simulate(data, preset="demo", seed=0, overwrite=True)
+        simulate(data, preset="demo", seed=seed, overwrite=True)
     timings["simulate_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -304,10 +325,12 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--keep-serving", action="store_true")
     p.add_argument("--device", default="auto")
     p.add_argument("--sequence", type=int, default=5, help="length of the sequence-matching replay")
+    p.add_argument(
+        "--seed", type=int, default=0, help="route seed (0: the demo route; others: unseen routes)"
+    )
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per replayed query otherwise
-    from evpr.errors import EvprError
 
     try:
         main(
@@ -318,6 +341,7 @@ def cli(argv: list[str] | None = None) -> int:
             keep_serving=a.keep_serving,
             device=a.device,
             sequence=a.sequence,
+            seed=a.seed,
         )
     except EvprError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)

@@ -80,3 +80,21 @@ def test_replay_in_a_session_scores_the_sequence(tiny_dataset, tiny_models, tiny
             assert one["traverses"][trav][f"recall@{n}"] == block[f"recall@{n}"]
         assert three["traverses"][trav]["errors"] == 0
         assert three["traverses"][trav]["answered"] == block["answered"]
+
+
+def test_a_route_of_another_seed_is_not_reused(tmp_path):
+    """``--seed`` with a cached route of another seed is an error naming both, not a demo that
+    silently skips every stage on the wrong route; ``--overwrite`` or the same seed pass."""
+    import json
+
+    from evpr.demo import _check_route_seed
+    from evpr.errors import EvprError
+
+    ds = tmp_path / "data" / "dataset.json"
+    _check_route_seed(ds, 2, overwrite=False)  # nothing there yet
+    ds.parent.mkdir()
+    ds.write_text(json.dumps({"provenance": {"seed": 0}}))
+    _check_route_seed(ds, 0, overwrite=False)
+    _check_route_seed(ds, 2, overwrite=True)
+    with pytest.raises(EvprError, match="seed 0, not 2"):
+        _check_route_seed(ds, 2, overwrite=False)
