@@ -91,6 +91,14 @@ def served_depth(res) -> int:
     return default_rerank_depth(Settings(), res)
 
 
+def served_distance_weight(res) -> float:
+    """The fused-score weight the service re-ranks with by default with these resources."""
+    from service.app import rerank_distance_weight
+    from service.settings import Settings
+
+    return rerank_distance_weight(Settings(), res)
+
+
 def reference_ranking(
     res,
     stream: EventStream,
@@ -98,8 +106,14 @@ def reference_ranking(
     depth: int,
     rerank: bool = True,
     t_end_us: int | None = None,
+    distance_weight: float | None = None,
 ) -> tuple[list[str], np.ndarray]:
-    """(image ids best first, scores or distances) computed in-process from the runtime API."""
+    """(image ids best first, scores or distances) computed in-process from the runtime API.
+
+    Re-ranked candidates are ordered by ``logit - distance_weight * squared distance``
+    (:func:`evpr.scoring.rerank_order`), by default with the service's default weight."""
+    from evpr.scoring import rerank_order
+
     frame = reference_frame(res, stream, t_end_us)
     retr, cls = res.models.embed_event_frames(frame[None])
     k = min(max(top_k, depth) if rerank else top_k, len(res.index))
@@ -107,8 +121,9 @@ def reference_ranking(
     dist, ids = dist[0], ids[0]
     values = dist
     if rerank:
+        w = served_distance_weight(res) if distance_weight is None else distance_weight
         logits = res.models.rerank(cls[0], res.index.cls_features(ids)).astype(np.float64)
-        order = np.argsort(-logits, kind="stable")
+        order = rerank_order(logits, dist, w)
         ids, values = ids[order], 1.0 / (1.0 + np.exp(-logits[order]))
     meta = res.index.metadata(ids[:top_k])
     return [str(m["id"]) for m in meta], values[:top_k]

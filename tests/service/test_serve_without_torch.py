@@ -25,7 +25,10 @@ from service.app import create_app
 from service.settings import Settings
 
 models, index, events, w, h = sys.argv[1:6]
-app = create_app(Settings(models_dir=models, index_dir=index, ort_threads=1))
+# re-rank whatever the tiny model's val recommended (as the conftest's clients do)
+app = create_app(
+    Settings(models_dir=models, index_dir=index, ort_threads=1, default_rerank=True)
+)
 with TestClient(app) as c:
     ready = c.get("/readyz")
     r = c.post(
