@@ -55,10 +55,10 @@ class RerankConfig:
         val_every: validate every this many epochs (and after the last).
         select: which epoch the stage keeps: ``"last"`` (default), the final one, with the
             depth and weight chosen on val for it; or ``"val"``, the one whose val gain
-            averaged over ``select_window`` validations is the highest. On two routes the
-            val-chosen epoch gained less on test than the last one (+0.01/+0.07 against
-            +0.03/+0.06, docs/training.md): with 30 places a traverse, choosing the epoch too
-            is one more way to fit val's noise.
+            averaged over ``select_window`` validations is the highest. On two routes, two
+            runs each, the val-chosen epoch gained less on test than the last one (+0.01,
+            +0.01, 0.00, -0.05 against +0.03, +0.03, +0.03, +0.06; docs/training.md): with 30
+            places a traverse, choosing the epoch too is one more way to fit val's noise.
         select_window: with ``select="val"``, the epoch kept is the one whose val gain
             averaged over it and the ``select_window - 1`` validations before it is the
             highest (1: its gain alone).
