@@ -343,7 +343,8 @@ def main(
     if cfg.heads and mcfg.cls_input == "retrieval" and not model.config.share_branches:
         # both heads read the retrieval head's local features, which the triplet loss aligned
         # across the modalities: heads started alike give aligned classification features
-        # from the first step (independent random heads: chance AUC after 30 epochs, once)
+        # from the first step (independently drawn heads: +0.025 on test against +0.034, four
+        # runs each on two routes; docs/training.md)
         model.image_branch.classification.load_state_dict(
             model.event_branch.classification.state_dict()
         )
