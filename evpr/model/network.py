@@ -71,11 +71,8 @@ class Branch(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        feat = self.backbone(x)
-        if self.cls_input == "backbone":
-            return self.retrieval(feat), self.classification(feat)
-        desc, local = self.retrieval.forward_with_local(feat)
-        return desc, self.classification(local)
+        desc, head_in = self.heads_from_backbone(self.backbone(x))
+        return desc, self.classification(head_in)
 
     def heads_from_backbone(
         self, feat: torch.Tensor, descriptor: bool = True
