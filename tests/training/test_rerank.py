@@ -20,6 +20,25 @@ def _metrics(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
+def _stage(tiny_checkpoint, tiny_dataset, out, **options):
+    """The re-ranker stage alone on the tiny checkpoint's retrieval network, into ``out``."""
+    return train_main(
+        dataset=tiny_dataset,
+        out=out,
+        stage="rerank",
+        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
+        device="cpu",
+        **options,
+    )
+
+
+#: A run that learns the tiny route's train shortlists, scored on them (its val stretch of 5
+#: places cannot measure generalisation), with the paper's BCE on the logit.
+LEARNING_RUN = dict(
+    rerank_epochs=25, rerank_val_split="train", rerank_lr=3e-3, rerank_residual_weight=0.0
+)
+
+
 # --- feature cache -----------------------------------------------------------------------------
 @pytest.mark.parametrize(
     "spill, cls_input", [(False, "backbone"), (True, "backbone"), (False, "retrieval")]
@@ -166,17 +185,9 @@ def test_classifier_learns_on_the_shortlists(tiny_checkpoint, tiny_dataset, tmp_
     tiny route's val stretch (5 places) cannot measure generalisation, so the train split
     is scored, as the retrieval stage's test does; the demo route's figures are in
     docs/training.md."""
-    best = train_main(
-        dataset=tiny_dataset,
-        out=tmp_path / "stage",
-        stage="rerank",
-        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
-        device="cpu",
-        rerank_epochs=25,
-        rerank_val_split="train",
-        rerank_lr=3e-3,
-        rerank_residual_weight=0.0,  # the paper's BCE on the logit: the AUC is the logit's
-        rerank_select="val",
+    # the paper's BCE on the logit: the AUC is the logit's
+    best = _stage(
+        tiny_checkpoint, tiny_dataset, tmp_path / "stage", **LEARNING_RUN, rerank_select="val"
     )
     m = _metrics(tmp_path / "stage" / "metrics.jsonl")
     assert [x["epoch"] for x in m] == list(range(26))
@@ -195,18 +206,11 @@ def test_classifier_learns_on_the_shortlists(tiny_checkpoint, tiny_dataset, tmp_
 
 def test_stage_resumes(tiny_checkpoint, tiny_dataset, tmp_path):
     out = tmp_path / "stage"
-    kw = dict(
-        dataset=tiny_dataset,
-        out=out,
-        stage="rerank",
-        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
-        device="cpu",
-    )
-    train_main(**kw, rerank_epochs=2)
+    _stage(tiny_checkpoint, tiny_dataset, out, rerank_epochs=2)
     (out / "done.json").unlink()
     with pytest.raises(EvprError, match="--resume"):
-        train_main(**kw, rerank_epochs=4)
-    train_main(**kw, rerank_epochs=4, resume=True)
+        _stage(tiny_checkpoint, tiny_dataset, out, rerank_epochs=4)
+    _stage(tiny_checkpoint, tiny_dataset, out, rerank_epochs=4, resume=True)
     m = _metrics(out / "metrics.jsonl")
     assert [x["epoch"] for x in m] == [0, 1, 2, 3, 4]
     assert [x["step"] for x in m] == sorted(x["step"] for x in m) and m[-1]["step"] > m[2]["step"]
@@ -346,16 +350,11 @@ def test_heads_on_retrieval_features_learn_and_export(tiny_checkpoint, tiny_data
     check passing (the service runs the same function)."""
     from model_export.export import main as export_main
 
-    best = train_main(
-        dataset=tiny_dataset,
-        out=tmp_path / "stage",
-        stage="rerank",
-        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
-        device="cpu",
-        rerank_epochs=25,
-        rerank_val_split="train",
-        rerank_lr=3e-3,
-        rerank_residual_weight=0.0,
+    best = _stage(
+        tiny_checkpoint,
+        tiny_dataset,
+        tmp_path / "stage",
+        **LEARNING_RUN,
         rerank_heads={"cls_input": "retrieval"},
     )
     m = _metrics(tmp_path / "stage" / "metrics.jsonl")
@@ -377,15 +376,10 @@ def test_heads_on_retrieval_features_learn_and_export(tiny_checkpoint, tiny_data
 def test_fused_weights_start_at_the_trained_one(tiny_checkpoint, tiny_dataset, tmp_path):
     """With the loss on the fused score, val is offered the classifier's order (0), the learnt
     weight and the grid's weights above the trained one, never a smaller one."""
-    train_main(
-        dataset=tiny_dataset,
-        out=tmp_path / "stage",
-        stage="rerank",
-        from_checkpoint=tiny_checkpoint.parent / "retrieval.pt",
-        device="cpu",
-        rerank_epochs=2,
+    _stage(
+        tiny_checkpoint, tiny_dataset, tmp_path / "stage", rerank_epochs=2,
         rerank_residual_weight=8.0,
-    )
+    )  # fmt: skip
     for x in _metrics(tmp_path / "stage" / "metrics.jsonl"):
         ws = sorted(float(w) for w in x["fusion"]["table"])
         learnt = x["learnt_distance_weight"]
