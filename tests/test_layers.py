@@ -57,3 +57,42 @@ def test_cli_registers_every_stage() -> None:
 
     for name in STAGES:
         assert name in out.stdout
+
+
+def _imported_modules(path: Path, package: str) -> set[str]:
+    """The ``package.*`` modules that ``path`` imports anywhere: at the top, inside functions
+    and under ``TYPE_CHECKING`` alike (a deferred import hides a cycle, it does not remove it)."""
+    import ast
+
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            found.add(node.module)
+            found.update(f"{node.module}.{a.name}" for a in node.names)
+    return {m for m in found if m.startswith(package + ".")}
+
+
+@pytest.mark.parametrize("package", ["evpr.datasets.simulate", "evpr.sequence", "evpr.runtime"])
+def test_package_modules_import_no_cycle(package: str) -> None:
+    """The modules of a package import one another without a cycle (the simulator had two:
+    world <-> textures, render <-> vehicles)."""
+    root = REPO.joinpath(*package.split("."))
+    modules = {f"{package}.{p.stem}": p for p in root.glob("*.py") if p.stem != "__init__"}
+    graph = {m: _imported_modules(p, package) & set(modules) for m, p in modules.items()}
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+
+    def visit(m: str, path: list[str]) -> None:
+        state[m] = 1
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                cycle = path[path.index(n) :] + [n] if n in path else [m, n]
+                raise AssertionError("import cycle: " + " -> ".join(cycle))
+            if n not in state:
+                visit(n, path + [n])
+        state[m] = 2
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])

@@ -37,6 +37,14 @@ log = logging.getLogger(__name__)
 
 BACKENDS = ("onnxruntime", "openvino")
 PRECISIONS = ("fp32", "bf16", "int8")
+#: The exported graphs of a model directory, by role: float32 (``evpr export``) and the static
+#: int8 QDQ ones (``evpr export --quantize``); the re-ranker has no int8 graph.
+FP32_FILES = {
+    "event": "event_branch.onnx",
+    "image": "image_branch.onnx",
+    "reranker": "reranker.onnx",
+}
+INT8_FILES = {"event": "event_branch.int8.onnx", "image": "image_branch.int8.onnx"}
 META_PREPROCESS = "evpr.preprocess"  # ONNX metadata_props key holding the preprocessing spec
 _CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8")
 

@@ -24,7 +24,13 @@ import onnxruntime as ort
 
 from evpr.errors import ModelError
 from evpr.preprocess import preprocess_event_frames, preprocess_images
-from evpr.runtime.backends import Runner, check_embedded_spec, open_runner
+from evpr.runtime.backends import (  # noqa: F401  (the graph files, re-exported)
+    FP32_FILES,
+    INT8_FILES,
+    Runner,
+    check_embedded_spec,
+    open_runner,
+)
 from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.selection import MAX_RECALL_DROP as INT8_MAX_RECALL_DROP  # noqa: F401
 from evpr.runtime.selection import Runtime, resolve
@@ -33,12 +39,6 @@ log = logging.getLogger(__name__)
 
 MODEL_FORMAT = "evpr-models/1"
 MODEL_JSON = "model.json"
-FP32_FILES = {
-    "event": "event_branch.onnx",
-    "image": "image_branch.onnx",
-    "reranker": "reranker.onnx",
-}
-INT8_FILES = {"event": "event_branch.int8.onnx", "image": "image_branch.int8.onnx"}
 
 _PROVIDER_ALIASES = {"cpu": "CPUExecutionProvider", "cuda": "CUDAExecutionProvider"}
 

@@ -35,6 +35,8 @@ import numpy as np
 from evpr.errors import ModelError
 from evpr.runtime.backends import (
     BACKENDS,
+    FP32_FILES,
+    INT8_FILES,
     PRECISIONS,
     available_precisions,
     cpu_fingerprint,
@@ -90,8 +92,6 @@ def runtimes_here(
 ) -> list[Runtime]:
     """The runtimes this machine can run for ``model_dir``, filtered by the requested backend,
     precision and graph family (``"fp32"``/``"int8"``), in :data:`PREFERENCE` order."""
-    from evpr.runtime.models import INT8_FILES
-
     have_int8 = bool(meta.get("quantized")) and all(
         n in meta.get("files", {}) and (Path(model_dir) / n).is_file() for n in INT8_FILES.values()
     )
@@ -171,8 +171,6 @@ def measure(
         ``image_ms_per_image``, ``max_rel``, ``min_cosine`` (both branches, both outputs).
     """
     import gc
-
-    from evpr.runtime.models import FP32_FILES, INT8_FILES
 
     order = [REFERENCE, *[r for r in runtimes if r != REFERENCE]]
     share = budget_s / len(order)

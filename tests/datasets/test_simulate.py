@@ -184,7 +184,7 @@ def test_deterministic_for_a_seed(tiny_dataset):
     from evpr.datasets.simulate import PRESETS
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.world import build_world
+    from evpr.datasets.simulate.worldgen import build_world
 
     p = PRESETS["tiny"]
     layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)
@@ -242,7 +242,7 @@ def test_sample_does_not_depend_on_what_the_worker_rendered_before(traverse):
     from evpr.datasets.simulate import PRESETS
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.world import build_world
+    from evpr.datasets.simulate.worldgen import build_world
 
     p = PRESETS["tiny"]
     layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)
@@ -267,7 +267,7 @@ def test_grey_render_of_one_pose_equals_the_whole_image_path(traverse):
     from evpr.datasets.simulate import PRESETS
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.world import build_world
+    from evpr.datasets.simulate.worldgen import build_world
 
     p = PRESETS["tiny"]
     layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)

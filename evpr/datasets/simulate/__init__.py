@@ -93,7 +93,7 @@ def simulate(
     from evpr.datasets.simulate import illumination as IL
     from evpr.datasets.simulate import route as R
     from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS
-    from evpr.datasets.simulate.world import build_world
+    from evpr.datasets.simulate.worldgen import build_world
 
     out = Path(out)
     if preset not in PRESETS:

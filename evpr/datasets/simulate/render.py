@@ -104,7 +104,9 @@ class Renderer:
         self._sky(L, sc, g, poses, lit, color)
         L = self._furniture(L, g, lit, color)
         if vehicles:
-            draw_vehicles(self, L, poses, lit, g, vehicles, color)
+            draw_vehicles(
+                L, poses, lit, g, vehicles, color, world, self.intr.height, self._headlights
+            )
         H, Wd = self.intr.height, self.intr.width
         N = len(poses)
         out = cv2.merge(L).reshape(N, H, Wd, 3) if color else L[0].reshape(N, H, Wd)

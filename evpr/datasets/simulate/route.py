@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from evpr.datasets.geo import EARTH_RADIUS_M
-from evpr.datasets.simulate.render import Pose, Vehicle
+from evpr.datasets.simulate.geometry import Pose
+from evpr.datasets.simulate.vehicles import Vehicle
 
 ORIGIN_LATLON = (-27.5010, 152.9540)  # fictional start, Brisbane's western suburbs
 MIN_SELF_DISTANCE_M = 120.0

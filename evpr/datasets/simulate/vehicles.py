@@ -11,17 +11,14 @@ nearest and farthest of those columns), which is a small part of the image.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evpr.datasets.simulate import illumination as IL
 from evpr.datasets.simulate import world as W
-
-if TYPE_CHECKING:
-    from evpr.datasets.simulate.geometry import Geometry, Pose
-    from evpr.datasets.simulate.render import Renderer
+from evpr.datasets.simulate.geometry import Geometry, Pose
 
 _LUM = np.array([0.299, 0.587, 0.114], np.float32)
 _F = np.float32
@@ -62,13 +59,29 @@ def _window(b: np.ndarray, t: np.ndarray, uc: np.ndarray, h: float, height: floa
     return slice(r0, r1), slice(c0, c1)
 
 
+#: The renderer's low beams: ``(scenario, b_rows, depth, columns) -> irradiance or None``.
+Headlights = Callable[..., "np.ndarray | None"]
+
+
 def draw_vehicles(
-    rend: Renderer, L: list, poses: list[Pose], lit: IL.Lighting, g: Geometry, vehicles, color
+    L: list,
+    poses: list[Pose],
+    lit: IL.Lighting,
+    g: Geometry,
+    vehicles,
+    color: bool,
+    world: W.World,
+    height: int,
+    headlights: Headlights,
 ) -> None:
-    """Draw ``vehicles`` into the radiance planes ``L`` (N*H, W) of ``poses`` (in place)."""
+    """Draw ``vehicles`` into the radiance planes ``L`` (N*H, W) of ``poses`` (in place).
+
+    ``world`` and ``height`` (image rows H) are the renderer's, ``headlights`` its low beams
+    (``Renderer._headlights``), passed in so that this module does not import the renderer,
+    which imports it.
+    """
     sc = lit.scenario
-    H = rend.intr.height
-    world = rend.world
+    H = height
     for n, pose in enumerate(poses):
         b, fwd, lat = g.b[n], g.fwd[n], g.lat[n]
         for v in vehicles:
@@ -97,7 +110,7 @@ def draw_vehicles(
             alb[(vv > 0.6) & (vv < 0.92) & (uu > 0.08) & (uu < 0.92)] = (0.04, 0.05, 0.06)
             alb[vv < 0.25] *= 0.3  # bumper, shadow underneath
             td = np.broadcast_to(t[cs][None, :], m.shape)[m].astype(_F)
-            eh = rend._headlights(sc, b[rs], np.broadcast_to(tf, m.shape), cs)
+            eh = headlights(sc, b[rs], np.broadcast_to(tf, m.shape), cs)
             rad = alb * (e + (eh[m][:, None] if eh is not None else 0))
             lamp = (vv > 0.4) & (vv < 0.55) & ((uu < 0.16) | (uu > 0.84))
             if sc.lamps > 0 or sc.headlights > 0:

@@ -15,17 +15,15 @@ Cross-section, from the road centre outwards on each side::
 Everything a camera sees lies on planar, textured surfaces: the ground plane, building front
 faces (``x = +-d``) and near side walls (``s = s0``), and the furniture planes
 (``x = +-FURNITURE_D_M``, with alpha). Their textures live in one atlas indexed by ``s`` (see
-:class:`World`); :mod:`.textures` draws them, :mod:`.render` ray-casts them.
+:class:`World`); :mod:`.textures` draws them, :mod:`.render` ray-casts them; :mod:`.worldgen`
+puts the plan and the paint together.
 """
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-
-log = logging.getLogger(__name__)
 
 RES_M = 0.1  # texel size of every texture band, metres
 BACK_M = 12.0  # atlas starts this far before s = 0
@@ -277,48 +275,3 @@ def plan_lamps(rng: np.random.Generator, s_lo: float, s_hi: float) -> np.ndarray
             s += rng.uniform(26, 38)
     lamps = np.array(out, dtype=np.float64).reshape(-1, 3)
     return lamps[np.argsort(lamps[:, 0])]
-
-
-def build_world(length_m: float, seed: int) -> World:
-    """Generate the world of a route of ``length_m`` metres, deterministically from ``seed``.
-
-    Memory is about 0.2 GB per km of route (the atlases, uint8).
-    """
-    from evpr.datasets.simulate import textures
-
-    rng = np.random.default_rng([seed, 0x57EE7])
-    s_lo, s_hi = -BACK_M, float(length_m) + FAR_M
-    districts = plan_districts(rng, s_lo, s_hi)
-    inter = plan_intersections(rng, s_lo, s_hi)
-    rows = {}
-    for side in (-1, 1):
-        rows[(side, "front")] = plan_front_row(rng, s_lo, s_hi, districts, inter)
-        rows[(side, "bg")] = plan_bg_row(rng, s_lo, s_hi)
-    lamps = plan_lamps(rng, s_lo, s_hi)
-    bands, n_atlas, n_fur = band_layout()
-    width = int(np.ceil((s_hi - s_lo) / RES_M)) + 2
-    world = World(
-        length_m=float(length_m),
-        s_origin=s_lo,
-        atlas_rgb=np.zeros((n_atlas, width, 3), np.uint8),
-        atlas_y=np.zeros((n_atlas, width), np.uint8),
-        atlas_id=np.zeros((n_atlas, width), np.uint8),
-        fur_rgba=np.zeros((n_fur, width, 4), np.uint8),
-        fur_ya=np.zeros((n_fur, width, 2), np.uint8),
-        fur_id=np.zeros((n_fur, width), np.uint8),
-        bands=bands,
-        rows=rows,
-        lamps=lamps,
-        intersections=inter,
-        districts=districts,
-    )
-    textures.paint_world(world, np.random.default_rng([seed, 0x7E47]))
-    log.debug(
-        "world: %.0f m, %d districts, %d cross streets, %d lamps, atlas %s",
-        length_m,
-        len(districts),
-        len(inter),
-        len(lamps),
-        world.atlas_rgb.shape,
-    )
-    return world

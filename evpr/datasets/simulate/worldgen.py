@@ -1,0 +1,58 @@
+"""Generate a route's street world: :mod:`.world` plans it, :mod:`.textures` paints it.
+
+Kept apart from both so that neither imports the other (the painters read the plan's types).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from evpr.datasets.simulate import textures
+from evpr.datasets.simulate import world as W
+
+log = logging.getLogger(__name__)
+
+
+def build_world(length_m: float, seed: int) -> W.World:
+    """Generate the world of a route of ``length_m`` metres, deterministically from ``seed``.
+
+    Memory is about 0.2 GB per km of route (the atlases, uint8).
+    """
+    rng = np.random.default_rng([seed, 0x57EE7])
+    s_lo, s_hi = -W.BACK_M, float(length_m) + W.FAR_M
+    districts = W.plan_districts(rng, s_lo, s_hi)
+    inter = W.plan_intersections(rng, s_lo, s_hi)
+    rows = {}
+    for side in (-1, 1):
+        rows[(side, "front")] = W.plan_front_row(rng, s_lo, s_hi, districts, inter)
+        rows[(side, "bg")] = W.plan_bg_row(rng, s_lo, s_hi)
+    lamps = W.plan_lamps(rng, s_lo, s_hi)
+    bands, n_atlas, n_fur = W.band_layout()
+    width = int(np.ceil((s_hi - s_lo) / W.RES_M)) + 2
+    world = W.World(
+        length_m=float(length_m),
+        s_origin=s_lo,
+        atlas_rgb=np.zeros((n_atlas, width, 3), np.uint8),
+        atlas_y=np.zeros((n_atlas, width), np.uint8),
+        atlas_id=np.zeros((n_atlas, width), np.uint8),
+        fur_rgba=np.zeros((n_fur, width, 4), np.uint8),
+        fur_ya=np.zeros((n_fur, width, 2), np.uint8),
+        fur_id=np.zeros((n_fur, width), np.uint8),
+        bands=bands,
+        rows=rows,
+        lamps=lamps,
+        intersections=inter,
+        districts=districts,
+    )
+    textures.paint_world(world, np.random.default_rng([seed, 0x7E47]))
+    log.debug(
+        "world: %.0f m, %d districts, %d cross streets, %d lamps, atlas %s",
+        length_m,
+        len(districts),
+        len(inter),
+        len(lamps),
+        world.atlas_rgb.shape,
+    )
+    return world
