@@ -74,10 +74,19 @@ def _imported_modules(path: Path, package: str) -> set[str]:
     return {m for m in found if m.startswith(package + ".")}
 
 
-@pytest.mark.parametrize("package", ["evpr.datasets.simulate", "evpr.sequence", "evpr.runtime"])
+#: Every package of the project (a folder with an ``__init__.py``, tests aside).
+PACKAGES = sorted(
+    ".".join(p.parent.relative_to(REPO).parts)
+    for top in ("evpr", "service", "index_builder", "model_export")
+    for p in (REPO / top).glob("**/__init__.py")
+)
+
+
+@pytest.mark.parametrize("package", PACKAGES)
 def test_package_modules_import_no_cycle(package: str) -> None:
-    """The modules of a package import one another without a cycle (the simulator had two:
-    world <-> textures, render <-> vehicles)."""
+    """The modules of a package import one another without a cycle. There were four, hidden by
+    deferred imports: the simulator's world <-> textures and render <-> vehicles, the
+    runtime's models <-> selection and the client's localizer <-> track."""
     root = REPO.joinpath(*package.split("."))
     modules = {f"{package}.{p.stem}": p for p in root.glob("*.py") if p.stem != "__init__"}
     graph = {m: _imported_modules(p, package) & set(modules) for m, p in modules.items()}

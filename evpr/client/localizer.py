@@ -14,6 +14,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from evpr.client.errors import LocalizerError
+from evpr.client.track import track
 from evpr.errors import EvprError
 from evpr.events.types import EVENT_DTYPE, EventStream, validate_events
 
@@ -29,15 +31,6 @@ _OPTIONS = (
     "sequence",
     "sequence_method",
 )
-
-
-class LocalizerError(EvprError):
-    """The service answered with an error (``status`` and the service's ``detail``)."""
-
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(f"HTTP {status}: {detail}")
-        self.status = status
-        self.detail = detail
 
 
 @dataclass(frozen=True)
@@ -221,8 +214,6 @@ class Localizer:
     def track(self, stream: EventStream, **kw: Any) -> list:
         """Stream a whole recording through one session: a list of
         :class:`evpr.client.track.TrackPoint` (arguments: :func:`evpr.client.track.track`)."""
-        from evpr.client.track import track
-
         return track(self, stream, **kw)
 
     def reset_session(self, session: str) -> bool:

@@ -14,15 +14,20 @@ import uuid
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from evpr.client.errors import LocalizerError
 from evpr.errors import EvprError
 from evpr.events.types import EventStream
 
-if TYPE_CHECKING:
-    from evpr.client.localizer import Localizer
+
+class Localizer(Protocol):
+    """What a track needs of a client: :meth:`evpr.client.Localizer.localize` (this module
+    does not import the client class, which imports it for ``Localizer.track``)."""
+
+    def localize(self, events: EventStream | np.ndarray, sensor=None, **options: Any) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -128,8 +133,6 @@ def track_windows(
 ) -> list[TrackPoint]:
     """The requests of a track: ``windows`` are ``(t_end_us, events)`` in time order."""
     from tqdm import tqdm
-
-    from evpr.client.localizer import LocalizerError
 
     session = session or f"track-{uuid.uuid4().hex[:12]}"
     points: list[TrackPoint] = []
