@@ -64,6 +64,14 @@ def _history_bytes(res, depth: int, method: str, entries: int = 1000) -> float:
     return total / entries
 
 
+def defaults_of(res) -> tuple[int, float]:
+    """The re-ranking depth and fused weight the service uses with these models."""
+    from service.app import default_rerank_depth, rerank_distance_weight
+    from service.settings import Settings
+
+    return default_rerank_depth(Settings(), res), rerank_distance_weight(Settings(), res)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_artifact_args(ap)
@@ -99,21 +107,29 @@ def main(argv: list[str] | None = None) -> int:
         f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
         f"{index} ({len(res.index)} images, {res.index.factory}, route order: {order}); "
         f"{source}; {os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); "
-        f"sequence depth {settings.sequence_depth}, retrieval order (no re-ranking); sessions "
+        f"sequence depth {settings.sequence_depth}; sessions "
         f"{'in the shared SQLite store' if shared else 'in memory'}"
     )
     bodies = []
     for w in windows:
         body = np.ascontiguousarray(w.events, EVENT_DTYPE).tobytes()
         bodies.append((body, int(w.t_last_us), w.width, w.height))
-    rows = [
-        ("session, hmm, sequence 10", {"sequence_method": "hmm", "sequence": 10}),
-        ("session, seqslam, sequence 10", {"sequence_method": "seqslam", "sequence": 10}),
-        ("session, seqslam, sequence 50", {"sequence_method": "seqslam", "sequence": 50}),
-    ]
+    rr = {"rerank": "true"}
+    rows = [  # (name, single-burst options, the session's options)
+        ("session, hmm, sequence 10", {}, {"sequence_method": "hmm", "sequence": 10}),
+        ("session, seqslam, sequence 10", {}, {"sequence_method": "seqslam", "sequence": 10}),
+        ("session, seqslam, sequence 50", {}, {"sequence_method": "seqslam", "sequence": 50}),
+        # both re-ranked at the served depth; the session also scores its whole shortlist
+        # when the model has a fused weight (its costs: see the costs column)
+        ("re-ranked: session, seqslam, sequence 10", rr, {**rr, "sequence_method": "seqslam",
+                                                           "sequence": 10}),
+        ("re-ranked: session, hmm, sequence 10", rr, {**rr, "sequence_method": "hmm",
+                                                       "sequence": 10}),
+    ]  # fmt: skip
     if not order:
         rows = [r for r in rows if "seqslam" not in r[0]]
     with TestClient(app) as c:
+        costs: dict[str, str] = {}
 
         def post(i: int, extra: dict) -> float:
             body, t_end, w, h = bodies[i % len(bodies)]
@@ -123,28 +139,38 @@ def main(argv: list[str] | None = None) -> int:
             dt = (time.perf_counter() - t0) * 1e3
             if r.status_code != 200:
                 raise SystemExit(f"request failed: {r.status_code} {r.text}")
+            if "session" in extra:
+                costs[extra["session"]] = r.json()["sequence"].get("costs", "distance")
             return dt
 
         for i in range(10):  # warm-up
             post(i, {})
         table = []
-        for name, extra in rows:
+        for name, one, extra in rows:
             single, sess, added = [], [], []
             session = f"bench-{len(table)}"
             for i in range(args.requests):
                 if i % len(bodies) == 0:  # the windows start over: time goes back, start afresh
                     c.delete(f"/sessions/{session}")
-                a = post(i, {})
+                a = post(i, one)
                 b = post(i, {"session": session, **extra})
                 single.append(a)
                 sess.append(b)
                 added.append(b - a)
-            table.append((name, statistics.median(single), statistics.median(sess), added))
-    print(f"\n{args.requests} request pairs per row, top_k {args.top_k}\n")
-    print("| request | single burst ms (median) | in a session ms (median) | added ms (median) |")
-    print("|---|---:|---:|---:|")
-    for name, a, b, added in table:
-        print(f"| {name} | {a:.2f} | {b:.2f} | {statistics.median(added):+.2f} |")
+            row = (name, costs[session], statistics.median(single), statistics.median(sess))
+            table.append((*row, added))
+    depth, weight = defaults_of(res)
+    print(
+        f"\n{args.requests} request pairs per row, top_k {args.top_k}; re-ranked rows: depth "
+        f"{depth}, fused weight {weight:g}\n"
+    )
+    print(
+        "| request | costs | single burst ms (median) | in a session ms (median) "
+        "| added ms (median) |"
+    )
+    print("|---|---|---:|---:|---:|")
+    for name, cost, a, b, added in table:
+        print(f"| {name} | {cost} | {a:.2f} | {b:.2f} | {statistics.median(added):+.2f} |")
     hist, most = defaults.session_history, defaults.max_sessions
     print(f"\nmemory per history entry ({settings.sequence_depth} candidates), and at the defaults")
     print(f"(EVPR_SESSION_HISTORY={hist}, EVPR_MAX_SESSIONS={most}):\n")

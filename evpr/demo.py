@@ -172,7 +172,8 @@ def format_report(report: dict) -> str:
     if seq:
         name = groups[-1][0]
         seq_txt = (
-            f"; {name} (one session per traverse, {seq.get('method', 'auto')}) "
+            f"; {name} (one session per traverse, {seq.get('method', 'auto')}, "
+            f"{seq.get('costs', 'distance')} costs) "
             f"{mean[name]:.2f}, p50 {seq['latency_ms_p50']:.1f} ms"
         )
     lines.append(
@@ -284,8 +285,11 @@ def main(
             defaults = info["defaults"]
         depth = defaults["rerank_depth"]
         log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
-        seq = replay(data, server.url, rerank=False, sequence=sequence)
+        # the sessions re-rank as the service does by default: then their costs are fused
+        seq = replay(data, server.url, rerank=bool(defaults["rerank"]), sequence=sequence)
         seq["method"] = defaults.get("sequence_resolved")
+        fused = defaults["rerank"] and defaults.get("sequence_rerank")
+        seq["costs"] = "fused" if fused and defaults.get("rerank_distance_weight") else "distance"
         report = {
             "retrieval": replay(data, server.url, rerank=False),
             "hybrid": replay(data, server.url, rerank=True),

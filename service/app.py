@@ -362,6 +362,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "rerank_distance_weight": rerank_distance_weight(s, res),
                 "sequence_length": s.sequence_length,
                 "sequence_depth": s.sequence_depth,
+                "sequence_rerank": s.sequence_rerank,
                 "sequence_method": s.sequence_method,
                 "sequence_resolved": resolve_method(s.sequence_method, res) if res else None,
                 "sequence_params": sequence_params.to_dict(),
@@ -410,19 +411,22 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 method = None
                 if opts.session is not None:
                     method = resolve_method(opts.sequence_method or s.sequence_method, res)
-                out, short_dist, short_ids = localize_with_shortlist(
+                weight = rerank_distance_weight(s, res)
+                fused = bool(method and s.sequence_rerank and opts.rerank and weight > 0)
+                out, short_cost, short_ids = localize_with_shortlist(
                     res,
                     stream,
                     opts,
                     top_k=top_k,
                     rerank_depth=depth,
-                    distance_weight=rerank_distance_weight(s, res),
+                    distance_weight=weight,
                     shortlist=s.sequence_depth if method else 0,
                     max_events_per_s=s.max_events_per_s,
+                    rerank_shortlist=fused,
                 )
                 if method is not None:
                     t_seq = time.perf_counter()
-                    obs = observation(res, out["window"]["t_end_us"], short_dist, short_ids)
+                    obs = observation(res, out["window"]["t_end_us"], short_cost, short_ids)
                     out["sequence"] = sequence_step(
                         res,
                         sessions,
@@ -433,6 +437,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                         params=sequence_params,
                         top_k=top_k,
                     )
+                    out["sequence"]["costs"] = "fused" if fused else "distance"
                     out["timings_ms"]["sequence"] = (time.perf_counter() - t_seq) * 1e3
                 out["timings_ms"] = {
                     "queue": (t_dec - t_read) * 1e3,

@@ -141,8 +141,9 @@ def localize_with_shortlist(
     distance_weight: float = 0.0,
     shortlist: int = 0,
     max_events_per_s: float = 0.0,
+    rerank_shortlist: bool = False,
 ) -> tuple[dict, np.ndarray, np.ndarray]:
-    """:func:`localize`, also returning the retrieval shortlist for sequence matching.
+    """:func:`localize`, also returning the shortlist and its costs for sequence matching.
 
     Several window lengths (``opts.windows_ms``) are a temporal-window ensemble: the descriptor
     distance of a database image is the mean of its squared distances to the windows'
@@ -153,10 +154,15 @@ def localize_with_shortlist(
         shortlist: also retrieve at least this many candidates (0: only what ranking needs).
         max_events_per_s: refuse a window denser than this (:class:`WindowTooDenseError`; 0:
             no limit).
+        rerank_shortlist: when the request re-ranks and ``distance_weight`` > 0, score the
+            whole shortlist with the classifier, and return its fused costs ``distance -
+            logit / distance_weight`` (the fused score over ``-distance_weight``, in distance
+            units) instead of the distances (``docs/sequences.md``, "Costs").
 
     Returns:
-        ``(response dict, distances float32 (S,), ids int64 (S,))``: the retrieval shortlist
-        in retrieval order, before re-ranking (S = the candidates retrieved).
+        ``(response dict, costs float64 (S,), ids int64 (S,))``: the shortlist in retrieval
+        order, before re-ranking (S = the candidates retrieved), with its squared retrieval
+        distances, or the fused costs (``rerank_shortlist``).
     """
     if opts.rerank is None:  # service.app._options resolves it (request, settings, model.json)
         raise ValueError("localize: opts.rerank must be resolved to true or false")
@@ -188,13 +194,18 @@ def localize_with_shortlist(
     timings["search"] = (t3 - t2) * 1e3
 
     scores = None
+    short_cost = short_dist.astype(np.float64)
     if opts.rerank and len(ids):
         k = min(len(ids), max(top_k, rerank_depth))
-        dist, ids = dist[:k], ids[:k]
-        cand = res.index.cls_features(ids)
-        logits = np.mean(
+        fuse = rerank_shortlist and distance_weight > 0
+        scored = len(short_ids) if fuse else k  # the shortlist starts with the k re-ranked
+        cand = res.index.cls_features(short_ids[:scored])
+        all_logits = np.mean(
             [np.asarray(res.models.rerank(c, cand), dtype=np.float64) for c in cls], axis=0
         )
+        if fuse:
+            short_cost = short_cost - all_logits[: len(short_ids)] / float(distance_weight)
+        dist, ids, logits = dist[:k], ids[:k], all_logits[:k]
         scores = _sigmoid(logits)
         order = rerank_order(logits, dist, distance_weight)
         dist, ids, scores = dist[order], ids[order], scores[order]
@@ -246,4 +257,4 @@ def localize_with_shortlist(
     if opts.return_frame:  # the frame of the first window length
         ok, png = cv2.imencode(".png", frames[0])
         out["frame_png_base64"] = base64.b64encode(png.tobytes()).decode("ascii") if ok else None
-    return out, short_dist, short_ids
+    return out, short_cost, short_ids

@@ -123,6 +123,11 @@ class SequenceOut(BaseModel):
     session: str
     new: bool = Field(..., description="this request started the session (unknown or expired)")
     method: Literal["hmm", "seqslam"]
+    costs: Literal["distance", "fused"] = Field(
+        "distance",
+        description="this query's costs: squared retrieval distances, or fused with the "
+        "re-ranker's logits over the whole shortlist (EVPR_SEQUENCE_RERANK)",
+    )
     length: int = Field(..., description="queries the estimate rests on (this one included)")
     queries: int = Field(..., description="queries the session has received")
     location: SequenceLocation

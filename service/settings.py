@@ -103,6 +103,11 @@ class Settings(BaseSettings):
     sequence_depth: int = Field(
         30, ge=1, le=1000, description="candidates per query kept for sequence matching"
     )
+    sequence_rerank: bool = Field(
+        True,
+        description="a session request that re-ranks (with a fused weight > 0) scores its whole "
+        "sequence shortlist with the classifier and matches on the fused costs",
+    )
     sequence_method: Literal["auto", "hmm", "seqslam"] = Field(
         "auto", description="when a request does not say (auto: seqslam with a route order)"
     )

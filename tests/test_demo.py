@@ -56,12 +56,12 @@ def test_chance_r1(tiny_dataset):
 
 
 def test_format_report_shows_the_sequence_block():
-    seq = {**_rep(0.75), "length": 5, "method": "seqslam"}
+    seq = {**_rep(0.75), "length": 5, "method": "seqslam", "costs": "fused"}
     rep = {"retrieval": _rep(0.5), "hybrid": _rep(0.25), "sequence": seq, "rerank_depth": 5}
     text = format_report({**rep, "chance_r1": 0.07})
     assert "| hybrid R@1 | R@5 | R@10 | sequence 5 R@1 | R@5 | R@10 | p50 ms |" in text
     assert "| night | 4 | 0.50 | 1.00 | 1.00 | 0.25 | 1.00 | 1.00 | 0.75 | 1.00 | 1.00 |" in text
-    assert "sequence 5 (one session per traverse, seqslam) 0.75, p50 10.0 ms" in text
+    assert "sequence 5 (one session per traverse, seqslam, fused costs) 0.75, p50 10.0 ms" in text
 
 
 def test_replay_in_a_session_scores_the_sequence(tiny_dataset, tiny_models, tiny_index):

@@ -75,6 +75,9 @@ class SequenceEstimate:
     lon: float
     confidence: float
     matches: list[SequenceMatch]
+    #: ``distance`` or ``fused``: what this query's candidates cost (a service older than the
+    #: field matched on distances)
+    costs: str = "distance"
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SequenceEstimate:
@@ -89,6 +92,7 @@ class SequenceEstimate:
             lon=float(loc["lon"]),
             confidence=float(loc["confidence"]),
             matches=[_known(SequenceMatch, m) for m in data["matches"]],
+            costs=str(data.get("costs", "distance")),
         )
 
 

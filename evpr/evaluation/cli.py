@@ -85,6 +85,13 @@ def register(subparsers) -> None:
         choices=("auto", "hmm", "seqslam"),
         help="sequence matching (auto: seqslam, the database being an ordered traverse)",
     )
+    p.add_argument(
+        "--sequence-costs",
+        default="auto",
+        choices=("auto", "distance", "fused"),
+        help="what sequence matching ranks by: squared distances, or fused with the re-ranker's "
+        "logits (auto: as the service does by default with this checkpoint)",
+    )
     p.add_argument("--overwrite", action="store_true", help="redo an existing --out")
     p.set_defaults(func=_run)
 
@@ -116,6 +123,7 @@ def _run(args: argparse.Namespace) -> int:
         sequence=args.sequence,
         windows_ms=args.windows,
         sequence_method=args.sequence_method,
+        sequence_costs=args.sequence_costs,
     )
     import json
 

@@ -131,7 +131,8 @@ class _Runner:
         return db, qs
 
     def embed_windows(self, model, ckpt: dict, sp: _Split, windows_ms) -> dict[str, list]:
-        """Per traverse: the query descriptors (Q, D) of each window length (ms)."""
+        """Per traverse: the query embeddings (:class:`~evpr.evaluation.methods.Embeddings`)
+        of each window length (ms)."""
         import copy
 
         q_mod, _ = M.checkpoint_modalities(ckpt)
@@ -144,7 +145,7 @@ class _Runner:
             spec["event"]["frame"] = frame
             for t, q in sp.queries.items():
                 e = M.embed_samples(model, "query", q, q_mod, spec, desc=f"{w:g} ms {t}", **kw)
-                out[t].append(e.retr)
+                out[t].append(e)
         return out
 
 
@@ -159,18 +160,35 @@ def _sequence_methods(
     lengths,
     windows_ms,
     method: str,
+    costs: str = "distance",
 ) -> tuple[dict[str, dict], dict]:
-    """The temporal-window ensemble and sequence-matching methods: ``({key: method}, info)``."""
+    """The temporal-window ensemble and sequence-matching methods: ``({key: method}, info)``.
+
+    ``costs``: ``distance`` (squared descriptor distances), ``fused`` (with the re-ranker's
+    logits over the whole shortlist and the checkpoint's fused weight, as the service's
+    sessions do when they re-rank), or ``auto`` (fused where the checkpoint's val choice
+    re-ranks with a fused weight, as the service does by default; else distance)."""
     from evpr.sequence import SequenceParams
 
     method = "seqslam" if method == "auto" else method  # the database is an ordered traverse
     params = SequenceParams()
+    served = _served(ckpt) or {}
+    weight = float(served.get("distance_weight") or 0.0)
+    if costs == "auto":
+        costs = "fused" if served.get("helps") and weight > 0 else "distance"
+    if costs == "fused" and not weight > 0:
+        raise EvprError(
+            "fused sequence costs need a checkpoint whose re-ranker stage chose a fused weight "
+            "> 0 (model metrics rerank_distance_weight); use --sequence-costs distance"
+        )
     methods: dict[str, dict] = {}
     q_retr = {t: q.retr for t, q in qs.items()}
+    q_cls = {t: [q.cls] for t, q in qs.items()}
     spread = None
     if windows_ms:
         by_window = runner.embed_windows(model, ckpt, sp, windows_ms)
-        fused = {t: S.fused_queries(v) for t, v in by_window.items()}
+        q_cls = {t: [e.cls for e in v] for t, v in by_window.items()}
+        fused = {t: S.fused_queries([e.retr for e in v]) for t, v in by_window.items()}
         q_retr = {t: f[0] for t, f in fused.items()}
         spread = {t: f[1] for t, f in fused.items()}
         depth = max(P.RECALL_NS)
@@ -180,12 +198,20 @@ def _sequence_methods(
             **_score(sp, retrieved),
         }
     short = {t: r[:, : S.SEQUENCE_DEPTH] for t, r in retrieved.items()}
+    logits = None
+    if costs == "fused":  # a window ensemble's logit is the mean of its windows' logits
+        dev = runner.device
+        logits = {
+            t: np.mean([M.rerank_scores(model, c, db.cls[r], dev) for c in q_cls[t]], axis=0)
+            for t, r in short.items()
+        }
     for length in lengths:
         ranked = S.sequence_rankings(
-            sp.queries, q_retr, short, sp.db, db.retr, int(length), method, params, spread
-        )
-        methods[S.method_key(length, windows_ms)] = {
-            "label": S.method_label(length, method, windows_ms),
+            sp.queries, q_retr, short, sp.db, db.retr, int(length), method, params, spread,
+            logits, weight,
+        )  # fmt: skip
+        methods[S.method_key(length, windows_ms, costs)] = {
+            "label": S.method_label(length, method, windows_ms, costs),
             "length": int(length),
             **_score(sp, ranked),
         }
@@ -194,6 +220,8 @@ def _sequence_methods(
         "lengths": [int(v) for v in lengths],
         "windows_ms": [float(w) for w in windows_ms] if windows_ms else None,
         "depth": S.SEQUENCE_DEPTH,
+        "costs": costs,
+        "distance_weight": weight if costs == "fused" else None,
         "params": params.to_dict(),
         "how": "each traverse's queries in time order; query n ranked over queries n-L+1..n",
     }
@@ -248,6 +276,7 @@ def main(
     sequence: list[int] | tuple[int, ...] | None = None,
     windows_ms: list[float] | tuple[float, ...] | None = None,
     sequence_method: str = "auto",
+    sequence_costs: str = "auto",
 ) -> Path:
     """Evaluate checkpoints with the paper's protocol and write the tables.
 
@@ -269,6 +298,10 @@ def main(
             "windows" row, and the sequence rows use its fused distances; None: none.
         sequence_method: ``auto`` (= ``seqslam``: the database is an ordered traverse),
             ``seqslam`` or ``hmm``.
+        sequence_costs: what the sequence rows match on: ``distance``, ``fused`` (the
+            re-ranker's logits over the whole shortlist, with the checkpoint's fused weight:
+            the service's sessions when they re-rank) or ``auto`` (what the service does by
+            default: fused where the checkpoint's val choice re-ranks with a fused weight).
 
     Returns:
         ``out``.
@@ -298,6 +331,8 @@ def main(
         or not all(isinstance(w, (int, float)) and 0 < w <= 10_000 for w in windows_ms)
     ):
         raise EvprError(f"windows_ms must be 1-8 lengths in (0, 10000] ms, got {windows_ms!r}")
+    if sequence_costs not in S.COSTS:
+        raise EvprError(f"sequence_costs must be one of {S.COSTS}, got {sequence_costs!r}")
     if sequence_method not in ("auto", "hmm", "seqslam"):
         raise EvprError(f"sequence_method must be auto, hmm or seqslam, got {sequence_method!r}")
     paths = {r: resolve_checkpoint(p) for r, p in checkpoints.items()}
@@ -408,6 +443,7 @@ def main(
                     list(sequence or []),
                     list(windows_ms or []),
                     sequence_method,
+                    sequence_costs,
                 )
                 results["methods"].update(extra)
                 results["sequence"] = info

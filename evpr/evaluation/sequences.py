@@ -27,15 +27,36 @@ SEQUENCE_DEPTH = 30
 DEFAULT_LENGTHS = (1, 2, 5, 10)
 
 
-def method_key(length: int, windows: Sequence[float] | None = None) -> str:
-    """``sequence_5`` or ``sequence_5_w10-25-50``: the results' method key."""
+#: ``--sequence-costs``: what a query's candidates cost in sequence matching.
+COSTS = ("auto", "distance", "fused")
+
+
+def method_key(length: int, windows: Sequence[float] | None = None, costs: str = "distance") -> str:
+    """``sequence_5``, ``sequence_5_w10-25-50`` or ``sequence_5_fused``: the method key."""
     w = "_w" + "-".join(f"{v:g}" for v in windows) if windows else ""
-    return f"sequence_{int(length)}{w}"
+    return f"sequence_{int(length)}{w}" + ("_fused" if costs == "fused" else "")
 
 
-def method_label(length: int, method: str, windows: Sequence[float] | None = None) -> str:
+def method_label(
+    length: int, method: str, windows: Sequence[float] | None = None, costs: str = "distance"
+) -> str:
     w = f", windows {'/'.join(f'{v:g}' for v in windows)} ms" if windows else ""
-    return f"Ours (retrieval, sequence {int(length)}, {method}{w})"
+    by = "fused" if costs == "fused" else "retrieval"
+    return f"Ours ({by}, sequence {int(length)}, {method}{w})"
+
+
+def sequence_costs(
+    sq_dist: np.ndarray, logits: np.ndarray | None = None, distance_weight: float = 0.0
+) -> np.ndarray:
+    """float64 (Q, S) costs of the shortlists: the squared descriptor distances, or with
+    ``logits`` (Q, S) the fused costs ``distance - logit / distance_weight`` (the service's
+    ``EVPR_SEQUENCE_RERANK``; the fused score ``logit - w * distance`` divided by ``-w``)."""
+    cost = np.asarray(sq_dist, dtype=np.float64)
+    if logits is None:
+        return cost
+    if not distance_weight > 0:
+        raise ValueError(f"fused sequence costs need a distance weight > 0, got {distance_weight}")
+    return cost - np.asarray(logits, dtype=np.float64) / float(distance_weight)
 
 
 def fused_queries(retr_by_window: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -59,6 +80,8 @@ def sequence_rankings(
     method: str,
     params: SequenceParams = SequenceParams(),
     spread: Mapping[str, np.ndarray] | None = None,
+    logits: Mapping[str, np.ndarray] | None = None,
+    distance_weight: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Per traverse: int64 (Q, S) database indices ranked by sequence matching, in the order of
     ``queries[t]`` (S = the shortlist, ``retrieved[t]``'s width).
@@ -69,6 +92,8 @@ def sequence_rankings(
         retrieved: their retrieval shortlists, int (Q, S) database indices, nearest first.
         db: the database samples; db_retr: their descriptors (M, D).
         spread: optional per-traverse (Q,) spread of a window ensemble, added to the costs.
+        logits: optional per-traverse (Q, S) re-ranker logits of the shortlists: the costs are
+            then fused with ``distance_weight`` (:func:`sequence_costs`).
     """
     routes: dict[str, int] = {}
     db_route = np.array([routes.setdefault(s.traverse, len(routes)) for s in db], np.int64)
@@ -80,6 +105,8 @@ def sequence_rankings(
         cost = candidate_sq_distances(query_retr[t], db_retr, short).astype(np.float64)
         if spread is not None:
             cost = cost + spread[t][:, None]
+        if logits is not None:
+            cost = sequence_costs(cost, logits[t], distance_weight)
         order = np.argsort([s.t_us for s in samples], kind="stable")
         obs: list[Observation] = []
         ranked = np.empty_like(short)

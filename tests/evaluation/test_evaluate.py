@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -156,7 +157,7 @@ def test_sequence_and_window_rows(tiny_dataset, tiny_checkpoint, tmp_path, capsy
     from evpr.cli import main as cli
 
     argv = ["evaluate", "--dataset", str(tiny_dataset), "--cross-modal", str(tiny_checkpoint)]
-    argv += ["--rerank-k", "5", "--device", "cpu"]
+    argv += ["--rerank-k", "5", "--device", "cpu", "--sequence-costs", "distance"]
     out = tmp_path / "seq"
     assert cli([*argv, "--out", str(out), "--sequence", "1,3"]) == 0
     res = json.loads((out / "results.json").read_text())
@@ -181,3 +182,68 @@ def test_sequence_and_window_rows(tiny_dataset, tiny_checkpoint, tmp_path, capsy
             cli([*argv, "--out", str(tmp_path / "bad"), *bad])
     with pytest.raises(EvprError, match="sequence_method"):
         main(tiny_dataset, tiny_checkpoint, tmp_path / "m", sequence=[2], sequence_method="x")
+    with pytest.raises(EvprError, match="sequence_costs"):
+        main(tiny_dataset, tiny_checkpoint, tmp_path / "c", sequence=[2], sequence_costs="x")
+
+
+def _with_fusion(ckpt: Path, out: Path, weight: float, helps: bool) -> Path:
+    """A copy of ``ckpt`` whose re-ranker stage chose depth 5 and the fused ``weight``."""
+    d = torch.load(ckpt, map_location="cpu", weights_only=False)
+    d["metrics"] = {
+        **(d.get("metrics") or {}),
+        "best_rerank_k": 5,
+        "rerank_distance_weight": weight,
+        "rerank_helps": helps,
+    }
+    torch.save(d, out)
+    return out
+
+
+def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path):
+    """--sequence-costs fused: the rows match on ``distance - logit / w`` over the whole
+    shortlist (sequence 1 is that order itself); auto follows the checkpoint's val choice;
+    fused without a weight is an error."""
+    from evpr.evaluation import evaluate as E
+    from evpr.evaluation import methods as M
+    from evpr.evaluation import sequences as S
+    from evpr.model import load_checkpoint
+
+    ck = _with_fusion(tiny_checkpoint, tmp_path / "fused.pt", 2.0, helps=True)
+    kw = dict(rerank_k=5, device="cpu", sequence=[1, 3])
+    res = json.loads((main(tiny_dataset, ck, tmp_path / "f", **kw) / "results.json").read_text())
+    assert res["sequence"]["costs"] == "fused" and res["sequence"]["distance_weight"] == 2.0
+    assert {"sequence_1_fused", "sequence_3_fused"} <= set(res["methods"])
+    assert res["methods"]["sequence_3_fused"]["label"] == "Ours (fused, sequence 3, seqslam)"
+    # in-process: the top 30 by retrieval, ordered by the fused cost
+    ds, dev = Dataset.open(tiny_dataset), torch.device("cpu")
+    model, ckpt = load_checkpoint(ck, dev)
+    model.eval()
+    sp = E._Split(ds, "test")
+    db, qs = E._Runner(ds, dev, 32).embed(model, ckpt, sp, "t")
+    ranked = {}
+    for t, q in qs.items():
+        short = M.retrieve(q.retr, db.retr, S.SEQUENCE_DEPTH)
+        logits = M.rerank_scores(model, q.cls, db.cls[short], dev)
+        cost = S.sequence_costs(M.squared_distances(q, db, short), logits, 2.0)
+        ranked[t] = np.take_along_axis(short, np.argsort(cost, axis=1, kind="stable"), 1)
+    want = E._score(sp, ranked)["scenarios"]
+    for sc, block in res["methods"]["sequence_1_fused"]["scenarios"].items():
+        assert block["recall"]["1"] == pytest.approx(want[sc]["recall"]["1"])
+    # auto: the service's default; a checkpoint whose val said no re-ranking: distances
+    ck0 = _with_fusion(tiny_checkpoint, tmp_path / "off.pt", 2.0, helps=False)
+    res0 = json.loads((main(tiny_dataset, ck0, tmp_path / "o", **kw) / "results.json").read_text())
+    assert res0["sequence"]["costs"] == "distance" and "sequence_3" in res0["methods"]
+    ckw = _with_fusion(tiny_checkpoint, tmp_path / "w0.pt", 0.0, helps=True)
+    with pytest.raises(EvprError, match="fused weight"):
+        main(tiny_dataset, ckw, tmp_path / "w", sequence_costs="fused", **kw)
+
+
+def test_sequence_costs_fuse_logits_in_distance_units():
+    from evpr.evaluation.sequences import sequence_costs
+
+    d = np.array([[0.5, 0.7, 0.9]])
+    assert (sequence_costs(d) == d).all()
+    got = sequence_costs(d, np.array([[0.0, 4.0, -2.0]]), 8.0)
+    assert got == pytest.approx(np.array([[0.5, 0.2, 1.15]]))
+    with pytest.raises(ValueError, match="distance weight"):
+        sequence_costs(d, np.zeros((1, 3)), 0.0)

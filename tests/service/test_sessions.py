@@ -104,6 +104,48 @@ def test_hmm_on_request_and_json_bodies(make_app, windows):
         assert r.json()["sequence"]["method"] == "hmm" and r.json()["sequence"]["length"] == 3
 
 
+def _shortlist_orders(res, stream, t_end_us: int, depth: int, weight: float):
+    """In-process: the shortlist's ids in retrieval order, and ordered by the fused cost
+    ``distance - logit / weight``."""
+    import numpy as np
+    from svc_helpers import reference_frame
+
+    retr, cls = res.models.embed_event_frames(reference_frame(res, stream, t_end_us)[None])
+    dist, ids = res.index.search(retr, min(depth, len(res.index)))
+    dist, ids = dist[0].astype(np.float64), ids[0]
+    logits = res.models.rerank(cls[0], res.index.cls_features(ids)).astype(np.float64)
+    fused = ids[np.argsort(dist - logits / weight, kind="stable")]
+    return [[str(m["id"]) for m in res.index.metadata(v)] for v in (ids, fused)]
+
+
+@pytest.mark.parametrize("sequence_rerank", [True, False])
+def test_session_costs_fuse_the_reranker(make_app, windows, resources, sequence_rerank):
+    """A re-ranked session request matches on ``distance - logit / w`` over its whole
+    shortlist (EVPR_SEQUENCE_RERANK); without it, or without re-ranking, on the distances.
+    The single-burst matches are the same either way."""
+    weight = 1.0  # small: the logits weigh a lot, so the two orders differ somewhere
+    app = make_app(
+        rerank_distance_weight=weight, sequence_rerank=sequence_rerank, sequence_depth=12
+    )
+    moved = 0
+    with TestClient(app) as c:
+        for n, (s, w) in enumerate(windows[:4]):
+            q = dict(t_end_us=s.t_us, top_k=3)
+            a = c.post("/localize", **octet(w, session=f"f{n}", **q)).json()
+            plain = c.post("/localize", **octet(w, **q)).json()
+            off = c.post("/localize", **octet(w, session=f"g{n}", rerank="false", **q)).json()
+            seq = a["sequence"]
+            assert seq["costs"] == ("fused" if sequence_rerank else "distance")
+            assert off["sequence"]["costs"] == "distance"  # not re-ranked: the distances
+            assert [m["id"] for m in a["matches"]] == [m["id"] for m in plain["matches"]]
+            retrieval, fused = _shortlist_orders(resources, w, s.t_us, 12, weight)
+            # one query in the session: its order is its own costs' order
+            assert seq["matches"][0]["id"] == (fused if sequence_rerank else retrieval)[0]
+            assert off["sequence"]["matches"][0]["id"] == retrieval[0]
+            moved += retrieval[0] != fused[0]
+    assert moved, "the logits never moved the top candidate: the two costs look alike here"
+
+
 @pytest.mark.parametrize(
     ("params", "status", "needle"),
     [
