@@ -1,8 +1,11 @@
 """torch -> ONNX for the three graphs, with the torch.onnx dynamo exporter.
 
-The dynamo exporter (``torch.onnx.export(..., dynamo=True)``) translates ``torch.fft.rfft`` /
-``irfft`` of the compact bilinear pooling to ONNX ``DFT`` (the TorchScript exporter has no FFT);
-ONNX Runtime >= 1.25 runs the inverse real DFT. Batch axes (and the reranker's K) are dynamic.
+The branches go through the dynamo exporter (``torch.onnx.export(..., dynamo=True)``). The
+reranker is exported as :class:`evpr.model.cbp.DenseReranker`: the compact bilinear pooling's
+``rfft`` / ``irfft`` folded into the Count Sketch and the MLP's first layer, so its graph has no
+``DFT`` node (ONNX Runtime's DFT kernel made the reranker ~5x slower; the same function up to
+float32 rounding, which the export's parity check verifies against the FFT module). Batch axes
+(and the reranker's K) are dynamic.
 """
 
 from __future__ import annotations
@@ -35,11 +38,14 @@ class _BranchGraph(nn.Module):
 
 
 class _RerankerGraph(nn.Module):
-    """``query (B,F), candidates (B,K,F) -> scores (B,K)`` (logits)."""
+    """``query (B,F), candidates (B,K,F) -> scores (B,K)`` (logits), FFT-free
+    (:class:`evpr.model.cbp.DenseReranker`)."""
 
     def __init__(self, reranker: nn.Module):
         super().__init__()
-        self.reranker = reranker
+        from evpr.model.cbp import DenseReranker, Reranker
+
+        self.reranker = DenseReranker(reranker) if isinstance(reranker, Reranker) else reranker
 
     def forward(self, query: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
         return self.reranker(query, candidates).float()

@@ -22,6 +22,7 @@ _EXPORTS = {
     "ClassificationHead": "evpr.model.heads",
     "CompactBilinearPooling": "evpr.model.cbp",
     "Reranker": "evpr.model.cbp",
+    "DenseReranker": "evpr.model.cbp",
     "Branch": "evpr.model.network",
     "CrossModalNet": "evpr.model.network",
     "save_checkpoint": "evpr.model.checkpoint",

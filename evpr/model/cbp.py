@@ -12,6 +12,7 @@ exports to ONNX as a plain MatMul. The FFTs use ``torch.fft.rfft/irfft`` (real i
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -143,3 +144,59 @@ class Reranker(nn.Module):
     def forward(self, q: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         qe = q.unsqueeze(1).expand(-1, c.shape[1], -1)
         return self.pair(qe, c)
+
+
+class DenseReranker(nn.Module):
+    """The :class:`Reranker`'s function with its FFTs folded into matrix products (for export).
+
+    Every step from the two features to the MLP's first hidden layer is linear in each input:
+    the Count Sketch, the real DFT, the inverse real DFT and the first ``Linear``. So
+
+        rfft(Psi_a(q)) = q A,   rfft(Psi_b(c)) = c B      (A, B: (F, m//2+1) complex)
+        h1 = Re(irfft(qA * cB)) * sqrt(m) W1^T + b1 = Re(P) G_re + Im(P) G_im + b1
+
+    with ``P = qA * cB`` (element-wise, complex) and ``G`` the inverse DFT times ``W1``, scaled.
+    The matrices are computed once here in float64. The ONNX graph is then MatMul and Mul
+    nodes only: no ``DFT``, whose ONNX Runtime kernel took ~80 % of the reranker's time (~0.04
+    ms a candidate with ``lite``; docs/service.md). The function is the same up to float32
+    rounding; ``forward(q (B, F), c (B, K, F)) -> logits (B, K)``.
+    """
+
+    def __init__(self, reranker: Reranker):
+        super().__init__()
+        cbp, mlp = reranker.cbp, reranker.mlp
+        m = int(cbp.out_dim)
+        h = m // 2 + 1
+        n = torch.arange(m, dtype=torch.float64)
+        k = torch.arange(h, dtype=torch.float64)
+        ang = 2 * math.pi * torch.outer(n, k) / m  # (m, h)
+        cos, sin = torch.cos(ang), torch.sin(ang)
+        sa, sb = cbp.sketch_a.double().cpu(), cbp.sketch_b.double().cpu()
+        # rfft: X_k = sum_n x_n exp(-2 pi i k n / m)
+        self.register_buffer("a_re", (sa @ cos).float())
+        self.register_buffer("a_im", (-(sa @ sin)).float())
+        self.register_buffer("b_re", (sb @ cos).float())
+        self.register_buffer("b_im", (-(sb @ sin)).float())
+        # irfft (n = m): x_n = (1/m) sum_k c_k (Re P_k cos - Im P_k sin), c_0 = c_{m/2} = 1
+        c = torch.full((h,), 2.0, dtype=torch.float64)
+        c[0] = 1.0
+        if m % 2 == 0:
+            c[-1] = 1.0
+        inv_re = (c[:, None] * cos.T) / m  # (h, m)
+        inv_im = -(c[:, None] * sin.T) / m
+        first = mlp[0]
+        w1 = first.weight.detach().double().cpu().T * reranker.scale  # (m, h1)
+        self.register_buffer("g_re", (inv_re @ w1).float())
+        self.register_buffer("g_im", (inv_im @ w1).float())
+        self.register_buffer("b1", first.bias.detach().float().cpu().clone())
+        self.rest = copy.deepcopy(mlp[1:]).float().cpu()
+        self.to(first.weight.device)
+
+    def forward(self, q: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        q, c = q.float(), c.float()
+        qr, qi = (q @ self.a_re).unsqueeze(1), (q @ self.a_im).unsqueeze(1)  # (B, 1, h)
+        cr, ci = c @ self.b_re, c @ self.b_im  # (B, K, h)
+        p_re = qr * cr - qi * ci
+        p_im = qr * ci + qi * cr
+        h1 = p_re @ self.g_re + p_im @ self.g_im + self.b1
+        return self.rest(h1).squeeze(-1)

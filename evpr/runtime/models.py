@@ -8,7 +8,8 @@ before it opens a session, and applies the preprocessing recorded there (via
 Runtime: the branches run on the backend and precision :func:`evpr.runtime.selection.resolve`
 picks (``auto``: the fastest that passes the Recall@1 and parity gate, recorded in ``model.json``
 by the export and re-measured on another CPU); the reranker always runs on ONNX Runtime in fp32
-(it is tiny, and its rfft/irfft pair is ONNX Runtime's).
+(it is tiny: matrix products, the export folds its FFTs into them; earlier exports
+hold ONNX ``DFT`` nodes).
 """
 
 from __future__ import annotations

@@ -264,3 +264,23 @@ def test_classification_input(tiny, cls_input):
     torch.testing.assert_close(cls, branch.classification(expected_in))
     with pytest.raises(ModelError, match="cls_input"):
         get_preset("tiny", cls_input="pixels")
+
+
+@pytest.mark.parametrize(("in_dim", "sketch", "hidden"), [(64, 512, [128, 32]), (32, 33, [16, 8])])
+@pytest.mark.parametrize("init", ["trace", "random"])
+def test_dense_reranker_is_the_fft_reranker(in_dim, sketch, hidden, init):
+    """The export form (FFTs folded into matrices) computes the FFT module's logits, for an
+    even and an odd sketch size, and follows the module's trained weights."""
+    from evpr.model.cbp import DenseReranker, Reranker
+
+    torch.manual_seed(0)
+    r = Reranker(in_dim, sketch, hidden, seed=3, init=init).eval()
+    with torch.no_grad():
+        for p in r.mlp.parameters():  # as after training: no weight left at its start
+            p.add_(0.05 * torch.randn_like(p))
+    q = torch.nn.functional.normalize(torch.randn(4, in_dim), dim=-1)
+    c = torch.nn.functional.normalize(torch.randn(4, 7, in_dim), dim=-1)
+    with torch.no_grad():
+        want, got = r(q, c), DenseReranker(r)(q, c)
+    assert got.shape == (4, 7)
+    assert torch.allclose(got, want, rtol=1e-4, atol=1e-4 * float(want.abs().max()))

@@ -76,7 +76,9 @@ def test_graphs_have_metadata_and_dynamic_axes(tiny_models: Path) -> None:
             assert i.type.tensor_type.shape.dim[0].dim_param, f"{name}:{i.name} batch is fixed"
     rer = onnx.load(str(tiny_models / "reranker.onnx"))
     assert rer.graph.input[1].type.tensor_type.shape.dim[1].dim_param, "K is fixed"
-    assert any(n.op_type == "DFT" for n in rer.graph.node), "FFT fusion not in the graph"
+    # the CBP's FFTs are folded into matrix products (DenseReranker): no slow DFT node
+    assert not any(n.op_type == "DFT" for n in rer.graph.node), "the reranker graph has a DFT"
+    assert any(n.op_type == "MatMul" for n in rer.graph.node)
 
 
 def _real_inputs(dataset: Path, spec: dict, n: int = 5):
