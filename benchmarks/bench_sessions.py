@@ -4,7 +4,10 @@ In one process, on the same windows, models and index, ``POST /localize`` reques
 body, through the real app with FastAPI's ``TestClient``, no socket) are sent alternately as a
 single burst and in a session, so that the machine's drift hits every row alike. Each row: the
 median request time and the median added time against the single-burst requests measured
-beside it (pair by pair). Then the memory of a session's history, in bytes per entry
+beside it (pair by pair). The ``re-ranked:`` rows re-rank both requests of a pair at the
+served depth; the session's also scores its whole shortlist for the fused costs when the models
+have a fused weight (the ``costs`` column says which the session used). Then the memory of a
+session's history, in bytes per entry
 (``tracemalloc`` over 1,000 entries of ``EVPR_SEQUENCE_DEPTH`` candidates, as the service keeps
 them).
 
