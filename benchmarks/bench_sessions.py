@@ -78,7 +78,7 @@ def defaults_of(res) -> tuple[int, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_artifact_args(ap)
-    ap.add_argument("--requests", type=int, default=200, help="requests per row")
+    ap.add_argument("--requests", type=int, default=200, help="requests per row (>= 1)")
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--ort-threads", type=int, default=None)
     ap.add_argument(
@@ -87,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         help="sessions in the SQLite store that evpr serve --processes N shares",
     )
     args = ap.parse_args(argv)
+    if args.requests < 1:
+        ap.error("--requests must be at least 1")
 
     from fastapi.testclient import TestClient
 

@@ -23,7 +23,7 @@ from evpr.errors import EvprError
 from evpr.events.types import EventStream
 
 
-class Localizer(Protocol):
+class LocalizerLike(Protocol):
     """What a track needs of a client: :meth:`evpr.client.Localizer.localize` (this module
     does not import the client class, which imports it for ``Localizer.track``)."""
 
@@ -70,7 +70,7 @@ def window_ends(stream: EventStream, every_ms: float, longest_ms: float) -> np.n
 
 
 def track(
-    loc: Localizer,
+    loc: LocalizerLike,
     stream: EventStream,
     *,
     every_ms: float = 100.0,
@@ -97,7 +97,7 @@ def track(
 
 
 def track_file(
-    loc: Localizer,
+    loc: LocalizerLike,
     path: str | os.PathLike,
     *,
     every_ms: float = 100.0,
@@ -120,7 +120,7 @@ def track_file(
 
 
 def track_windows(
-    loc: Localizer,
+    loc: LocalizerLike,
     windows: Iterable[tuple[int, EventStream]],
     *,
     sequence: int = 10,

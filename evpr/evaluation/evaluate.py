@@ -174,7 +174,9 @@ def _sequence_methods(
     params = SequenceParams()
     served = _served(ckpt) or {}
     weight = float(served.get("distance_weight") or 0.0)
-    if costs == "auto":
+    if not lengths:  # a window ensemble alone: no sequence rows, nothing to cost
+        costs = "distance"
+    elif costs == "auto":
         costs = "fused" if served.get("helps") and weight > 0 else "distance"
     if costs == "fused" and not weight > 0:
         raise EvprError(

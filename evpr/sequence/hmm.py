@@ -5,7 +5,7 @@ States at query ``n``: its shortlisted database images. The belief over them is
     b_n(j) ∝ e_n(j) · Σ_i b_{n-1}(i) · k(i, j)
 
 - emission ``e_n(j) = exp(-(c_j - min c) / T)`` of the candidate's cost (squared descriptor
-  distance, or ``-logit`` of the re-ranker);
+  distance, or the fused cost ``distance - logit / w`` of a re-ranked request);
 - transition ``k(i, j) = exp(-½ (max(0, g_ij - v·dt) / σ)²) + ε``: ``g_ij`` the GPS distance
   between the two candidates, ``v`` the maximum speed, ``dt`` the time between the queries,
   ``σ`` the position slack and ``ε`` the jump probability (:class:`SequenceParams`).

@@ -28,7 +28,8 @@ class Observation:
         ids: int64 (K,) database rows of the candidates (K >= 1).
         latlon: float64 (K, 2) their positions, degrees.
         cost: float64 (K,) lower is better: squared descriptor distances (what FAISS returns),
-            or ``-logit`` of the re-ranker.
+            or the fused costs ``distance - logit / w`` of a re-ranked request (distance units,
+            possibly negative; only differences within a query matter).
         positions: optional (K,) route positions of the candidates (SeqSLAM), float64; NaN
             where a candidate has none.
         routes: optional (K,) route (sequence) ids of the candidates, int64; -1 where none.

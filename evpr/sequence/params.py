@@ -23,7 +23,8 @@ class SequenceParams:
             the database and the spacing of its images (default 10 m, the demo route's
             spacing; Brisbane-Event-VPR's images are ~1-10 m apart).
         temperature: emission ``exp(-(c - c_min) / temperature)`` over a query's candidate
-            costs ``c`` (squared descriptor distances, 0..4 for unit descriptors). Lower trusts
+            costs ``c`` (squared descriptor distances, 0..4 for unit descriptors, or the fused
+            costs ``distance - logit / w``, in the same units). Lower trusts
             single queries more. Default 0.05, chosen on the demo route's val split
             (``docs/sequences.md``).
         jump_probability: the prediction any candidate gets whatever came before it, relative

@@ -220,12 +220,14 @@ def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path):
     model.eval()
     sp = E._Split(ds, "test")
     db, qs = E._Runner(ds, dev, 32).embed(model, ckpt, sp, "t")
-    ranked = {}
+    ranked, moved = {}, 0
     for t, q in qs.items():
         short = M.retrieve(q.retr, db.retr, S.SEQUENCE_DEPTH)
         logits = M.rerank_scores(model, q.cls, db.cls[short], dev)
         cost = S.sequence_costs(M.squared_distances(q, db, short), logits, 2.0)
         ranked[t] = np.take_along_axis(short, np.argsort(cost, axis=1, kind="stable"), 1)
+        moved += int((ranked[t][:, 0] != short[:, 0]).sum())
+    assert moved, "the logits never moved a top candidate: fused and distance rows look alike"
     want = E._score(sp, ranked)["scenarios"]
     for sc, block in res["methods"]["sequence_1_fused"]["scenarios"].items():
         assert block["recall"]["1"] == pytest.approx(want[sc]["recall"]["1"])

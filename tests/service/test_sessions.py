@@ -124,8 +124,11 @@ def test_session_costs_fuse_the_reranker(make_app, windows, resources, sequence_
     shortlist (EVPR_SEQUENCE_RERANK); without it, or without re-ranking, on the distances.
     The single-burst matches are the same either way."""
     weight = 1.0  # small: the logits weigh a lot, so the two orders differ somewhere
-    app = make_app(
-        rerank_distance_weight=weight, sequence_rerank=sequence_rerank, sequence_depth=12
+    app = make_app(  # depth 5 < the 12 of the shortlist: the fused costs score all 12
+        rerank_distance_weight=weight,
+        sequence_rerank=sequence_rerank,
+        sequence_depth=12,
+        default_rerank_depth=5,
     )
     moved = 0
     with TestClient(app) as c:
