@@ -82,6 +82,7 @@ def replay(
     ds = Dataset.open(dataset)
     report: dict = {"traverses": {}, "radius_m": RADIUS_M}
     all_latency: list[float] = []
+    costs: set[str] = set()  # what the sessions' answers say they matched on
     with Localizer(url) as client:
         for trav in ds.traverses:
             samples = ds.samples(trav, split="test")
@@ -105,6 +106,8 @@ def replay(
                     continue
                 latency.append((time.perf_counter() - t0) * 1e3)
                 server_ms.append(res.timings_ms.get("total", float("nan")))
+                if sequence:
+                    costs.add(res.sequence.costs)
                 ranked = res.sequence.matches if sequence else res.matches
                 d = np.array([distance_m(s.lat, s.lon, m.lat, m.lon) for m in ranked])
                 for i, n in enumerate(RECALL_N):
@@ -125,6 +128,7 @@ def replay(
     if sequence:
         report["length"] = int(sequence)
         report["session"] = "one per traverse, queries in time order"
+        report["costs"] = "/".join(sorted(costs)) or None
     report["latency_ms_p50"] = float(np.percentile(all_latency, 50)) if all_latency else None
     report["latency_ms_p95"] = float(np.percentile(all_latency, 95)) if all_latency else None
     return report
@@ -288,8 +292,6 @@ def main(
         # the sessions re-rank as the service does by default: then their costs are fused
         seq = replay(data, server.url, rerank=bool(defaults["rerank"]), sequence=sequence)
         seq["method"] = defaults.get("sequence_resolved")
-        fused = defaults["rerank"] and defaults.get("sequence_rerank")
-        seq["costs"] = "fused" if fused and defaults.get("rerank_distance_weight") else "distance"
         report = {
             "retrieval": replay(data, server.url, rerank=False),
             "hybrid": replay(data, server.url, rerank=True),

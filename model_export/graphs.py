@@ -3,9 +3,9 @@
 The branches go through the dynamo exporter (``torch.onnx.export(..., dynamo=True)``). The
 reranker is exported as :class:`evpr.model.cbp.DenseReranker`: the compact bilinear pooling's
 ``rfft`` / ``irfft`` folded into the Count Sketch and the MLP's first layer, so its graph has no
-``DFT`` node (ONNX Runtime's DFT kernel made the `lite` reranker 5-10x slower at 5-60 candidates; the same function up to
-float32 rounding, which the export's parity check verifies against the FFT module). Batch axes
-(and the reranker's K) are dynamic.
+``DFT`` node (ONNX Runtime's DFT kernel made the ``lite`` reranker 5-10x slower at 5-60
+candidates). It is the same function up to float32 rounding, which the export's parity check
+verifies against the FFT module. Batch axes (and the reranker's K) are dynamic.
 """
 
 from __future__ import annotations

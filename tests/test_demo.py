@@ -76,6 +76,8 @@ def test_replay_in_a_session_scores_the_sequence(tiny_dataset, tiny_models, tiny
         one = replay(data, server.url, rerank=False, sequence=1)
         three = replay(data, server.url, rerank=False, sequence=3)
     assert one["length"] == 1 and three["length"] == 3
+    assert three["costs"] == "distance"  # not re-ranked: the answers matched on distances
+    assert "costs" not in single
     for trav, block in single["traverses"].items():
         for n in (1, 5, 10):
             assert one["traverses"][trav][f"recall@{n}"] == block[f"recall@{n}"]
