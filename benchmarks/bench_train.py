@@ -12,9 +12,10 @@ overridden.
         [--device auto] [--precisions fp32 bf16]
 
 ``--precisions fp32 bf16`` times each step also under ``torch.autocast(dtype=torch.bfloat16)``
-(CPU or CUDA), side by side in the same run, with the speed-up against fp32. Training keeps
-fp32 on CPU unless bf16 wins here: on CPUs without AMX or AVX512_BF16 (the flags are printed)
-bf16 matmuls are emulated and slower.
+(CPU or CUDA), side by side in the same run, with the speed-up against fp32. Training's default
+``amp="auto"`` autocasts on a CPU with native bf16 (AVX512_BF16 or AMX; the flags are printed),
+where it won (``lite``: 1.69x on a 2-core AVX512_BF16 EPYC), and keeps fp32 elsewhere: on CPUs
+without them bf16 matmuls are emulated and slower (0.14x on an AVX2-only EPYC).
 """
 
 from __future__ import annotations

@@ -37,6 +37,47 @@ def select_device(name: str = "auto") -> torch.device:
     return dev
 
 
-def amp_enabled(device: torch.device, requested: bool) -> bool:
-    """Mixed precision is used only on CUDA, and only when ``requested``."""
-    return bool(requested) and device.type == "cuda"
+#: ``amp`` settings: ``"auto"`` (bf16 autocast where it was measured to pay: a CPU with native
+#: bf16), ``True`` (also on CUDA), ``False`` (never)
+AMP_CHOICES = (True, False, "auto")
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512_BF16 or AMX tiles), as torch reports.
+
+    Without them oneDNN emulates bf16 and autocast is several times slower than float32 (0.14x
+    on an AVX2-only EPYC; 1.69x faster on an AVX512_BF16 EPYC, ``benchmarks/bench_train.py``).
+    """
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    for name in checks:
+        fn = getattr(torch.cpu, name, None)
+        try:
+            if fn is not None and fn():
+                return True
+        except Exception:  # noqa: BLE001 - a private torch probe: absent or failing means no
+            continue
+    return False
+
+
+def amp_enabled(device: torch.device, requested: bool | str) -> bool:
+    """Whether training autocasts to bfloat16 on ``device``.
+
+    ``requested``: ``False`` never; ``True`` on CUDA, and on a CPU with native bf16
+    (:func:`cpu_has_native_bf16`; elsewhere it is emulated, slower, and ignored); ``"auto"`` only
+    on a CPU with native bf16 (measured there: 1.69x the float32 steps per second for ``lite``,
+    docs/training.md), never on CUDA unless asked for with ``True``.
+
+    Raises:
+        EvprError: ``requested`` is none of :data:`AMP_CHOICES`.
+    """
+    if requested not in AMP_CHOICES or not isinstance(requested, (bool, str)):
+        raise EvprError(f"amp={requested!r}: expected true, false or 'auto'")
+    if requested is False:
+        return False
+    if device.type == "cuda":
+        return requested is True
+    if device.type == "cpu" and cpu_has_native_bf16():
+        return True
+    if requested is True:
+        log.info("amp: this CPU has no native bf16 (AVX512_BF16, AMX); training in float32")
+    return False

@@ -56,7 +56,9 @@ class TrainConfig:
         calib_images: train inputs per branch over which BatchNorm running statistics and
             the NetVLAD running mean are recomputed before every validation and mining
             refresh ("precise BN"; 0 keeps the momentum averages).
-        amp: bfloat16 autocast on CUDA (ignored on CPU).
+        amp: bfloat16 autocast: ``"auto"`` on a CPU with native bf16 (AVX512_BF16 or AMX,
+            where ``lite`` ran 1.69x the float32 steps per second; docs/training.md), ``True``
+            on CUDA as well, ``False`` never (:func:`evpr.model.device.amp_enabled`).
         channels_last: train in the NHWC memory format (a forward + backward of the ``lite``
             image branch took 0.45 s instead of 0.72 s for 24 images on one CPU core).
         eval_batch_size: batch size of embedding for validation and the mining cache.
@@ -92,11 +94,13 @@ class TrainConfig:
     select_from: float = 0.5
     netvlad_init_images: int = 64
     calib_images: int = 256
-    amp: bool = False
+    amp: bool | str = "auto"
     channels_last: bool = True
     eval_batch_size: int = 64
 
     def __post_init__(self) -> None:
+        if self.amp not in (True, False, "auto") or not isinstance(self.amp, (bool, str)):
+            raise EvprError(f"amp={self.amp!r}: expected true, false or 'auto'")
         if self.positives not in ("database", "same"):
             raise EvprError(f"positives={self.positives!r}: expected 'database' or 'same'")
         if self.optimizer not in ("adam", "sgd"):

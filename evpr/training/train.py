@@ -336,12 +336,13 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
         + "\n"
     )
     log.info(
-        "training %s (%s -> %s) on %s, device %s",
+        "training %s (%s -> %s) on %s, device %s%s",
         cfg.name,
         cfg.query_modality,
         cfg.database_modality,
         ds.root,
         dev,
+        ", bf16 autocast" if amp else "",
     )
 
     store = InputStore(ds, spec, frame_cfg, tcfg.cache_scale, a["cache_dir"])

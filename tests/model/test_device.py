@@ -26,7 +26,33 @@ def test_cuda_requested_without_cuda(monkeypatch):
         select_device("tpu")
 
 
-def test_amp_only_on_cuda():
-    assert not amp_enabled(torch.device("cpu"), True)
-    assert amp_enabled(torch.device("cuda"), True)
-    assert not amp_enabled(torch.device("cuda"), False)
+@pytest.mark.parametrize(
+    "device, native, requested, expected",
+    [
+        ("cpu", False, True, False),  # emulated bf16 is slower: ignored
+        ("cpu", False, "auto", False),
+        ("cpu", True, True, True),
+        ("cpu", True, "auto", True),  # AVX512_BF16 / AMX: on by default
+        ("cpu", True, False, False),
+        ("cuda", False, True, True),
+        ("cuda", True, "auto", False),  # CUDA only when asked for
+        ("cuda", False, False, False),
+    ],
+)
+def test_amp(monkeypatch, device, native, requested, expected):
+    import evpr.model.device as D
+
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: native)
+    assert amp_enabled(torch.device(device), requested) is expected
+
+
+@pytest.mark.parametrize("bad", ["on", 1, None, "true"])
+def test_amp_bad_setting(bad):
+    with pytest.raises(EvprError, match="amp="):
+        amp_enabled(torch.device("cpu"), bad)
+
+
+def test_native_bf16_probe_is_a_bool():
+    from evpr.model.device import cpu_has_native_bf16
+
+    assert isinstance(cpu_has_native_bf16(), bool)

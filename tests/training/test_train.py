@@ -101,6 +101,33 @@ def test_statistics_are_recalibrated_once_per_step(tiny_dataset, tmp_path, monke
     assert len(calls) == 4
 
 
+@pytest.mark.parametrize(
+    "native, amp, expected", [(True, "auto", True), (False, "auto", False), (True, False, False)]
+)
+def test_bf16_autocast_on_cpu(tiny_dataset, tmp_path, monkeypatch, native, amp, expected):
+    """``amp="auto"`` trains the branches under bf16 autocast on a CPU with native bf16 (here
+    pretended, so the path runs on any CPU); the checkpoint stays float32 and says what ran."""
+    import evpr.model.device as D
+    from evpr.model.network import Branch
+
+    monkeypatch.setattr(D, "cpu_has_native_bf16", lambda: native)
+    seen: list[bool] = []
+    real = Branch.forward
+    monkeypatch.setattr(
+        Branch,
+        "forward",
+        lambda self, x: seen.append(torch.is_autocast_enabled("cpu")) or real(self, x),
+    )
+    run = tmp_path / "run"
+    train_main(dataset=tiny_dataset, out=run, preset="tiny", max_steps=3, device="cpu", amp=amp)
+    assert seen and any(seen) is expected
+    model, _ = load_checkpoint(run / "last.pt")
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    assert json.loads((run / "config.json").read_text())["train"]["amp"] == amp
+    losses = [m.get("train_loss") for m in _metrics(run)]
+    assert all(x is None or x == x for x in losses)  # no NaN
+
+
 def test_resume(tiny_checkpoint, tiny_dataset, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(tiny_checkpoint.parent, run)

@@ -330,7 +330,7 @@ def main(
     mcfg = ModelConfig.from_dict({**ckpt["config"], **cfg.heads})
     tcfg = (ckpt.get("train") or {}).get("config") or {}
     db_trav = tcfg.get("database_traverse", "daytime")
-    amp = amp_enabled(dev, bool(tcfg.get("amp", False)))
+    amp = amp_enabled(dev, tcfg.get("amp", False))
     torch.manual_seed(seed)
     ds = Dataset.open(dataset)
     if db_trav not in ds.traverses:
