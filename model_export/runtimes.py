@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from evpr.runtime.backends import CHECK_INPUTS
+from evpr.runtime.hashing import sha256_file
 from evpr.runtime.selection import (
     MAX_RECALL_DROP,
     MAX_UNMEASURED_REL,
@@ -33,6 +35,21 @@ log = logging.getLogger(__name__)
 
 TIMING_INPUTS = 8  # inputs per branch in the latency and agreement measurement
 EXPORT_BUDGET_S = 4.0  # seconds of event-branch runs shared by the runtimes (a load: 0.5)
+
+
+def save_check_inputs(
+    model_dir: Path, meta: dict[str, Any], event: np.ndarray, image: np.ndarray
+) -> None:
+    """Write the real timing inputs to ``model_dir/check_inputs.npz`` (compressed float32,
+    event (N,1,H,W) and image (N,3,H,W)) and list it in ``meta["files"]`` with its sha256: a
+    load on another CPU re-checks the runtimes' descriptors on them
+    (:func:`evpr.runtime.selection.check_inputs`). About 2 MB for ``lite``, 8 MB for ``paper``."""
+    path = Path(model_dir) / CHECK_INPUTS
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, event=event.astype(np.float32), image=image.astype(np.float32))
+    tmp.replace(path)
+    meta.setdefault("files", {})[CHECK_INPUTS] = sha256_file(path)
 
 
 def record_runtimes(
@@ -58,6 +75,8 @@ def record_runtimes(
     ev = np.ascontiguousarray(q.array()[:TIMING_INPUTS])
     im = np.ascontiguousarray(d.array()[:TIMING_INPUTS])
     kind = "synthetic" if recall is None else "dataset"
+    if recall is not None:
+        save_check_inputs(model_dir, meta, ev, im)
     rows = measure(model_dir, meta, runtimes, ev, im, threads, EXPORT_BUDGET_S, inputs=kind)
     figures: dict[str, dict[str, Any]] = {}
     measured_on: dict[str, Any] | None = None

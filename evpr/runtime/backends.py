@@ -45,6 +45,10 @@ FP32_FILES = {
     "reranker": "reranker.onnx",
 }
 INT8_FILES = {"event": "event_branch.int8.onnx", "image": "image_branch.int8.onnx"}
+#: Real preprocessed inputs of both branches saved by ``evpr export --dataset`` (the parity
+#: inputs its runtime table was measured on), so that a load on another CPU checks every
+#: runtime's descriptors on real inputs too: int8 kernels differ from CPU to CPU.
+CHECK_INPUTS = "check_inputs.npz"
 META_PREPROCESS = "evpr.preprocess"  # ONNX metadata_props key holding the preprocessing spec
 _CPU_FLAGS = ("avx2", "avx512f", "avx512_vnni", "avx512_bf16", "avx_vnni", "amx_bf16", "amx_int8")
 

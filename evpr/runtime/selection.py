@@ -8,8 +8,11 @@ pass the gate:
   :data:`MAX_RECALL_DROP` below the reference's (``model.json`` ``runtime.candidates[*]``,
   measured by ``evpr export --dataset``), and, on the dataset's inputs, every descriptor has a
   cosine of at least :data:`MIN_COSINE` with the reference's (a small recall set can miss a
-  broken runtime). The random inputs of a load-time check are not held to the cosine: int8
-  scales fit real inputs, and random ones say little about them.
+  broken runtime). A load on another CPU measures on the export's real inputs
+  (``check_inputs.npz``), held to the same cosine: int8 kernels differ between CPUs (OpenVINO's
+  int8 broke the descriptors on an AVX2-only CPU and agreed on a VNNI one, docs/runtime.md).
+  Random inputs, the fallback of a model directory without them, are not held to the cosine:
+  int8 scales fit real inputs, and random ones say little about them.
 - A runtime whose Recall@1 was never measured (the export machine lacked OpenVINO or bf16)
   passes only if it reads the fp32 graphs and its descriptors stay within
   :data:`MAX_UNMEASURED_REL` (max relative error) of the reference; int8 never passes unmeasured.
@@ -17,7 +20,8 @@ pass the gate:
 ``evpr export`` records the table and the choice in ``model.json`` with the CPU it ran on
 (:func:`evpr.runtime.backends.cpu_fingerprint`). A load on the same CPU and thread count takes
 the recorded figures; any other CPU re-measures latency and parity at load (a few seconds for
-the ``paper`` preset) and re-applies the gate with the recorded Recall@1 changes.
+the ``paper`` preset, on the export's real inputs where it saved them) and re-applies the gate
+with the recorded Recall@1 changes.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import numpy as np
 from evpr.errors import ModelError
 from evpr.runtime.backends import (
     BACKENDS,
+    CHECK_INPUTS,
     FP32_FILES,
     INT8_FILES,
     PRECISIONS,
@@ -283,6 +288,37 @@ def synthetic_inputs(
     return preprocess_event_frames(frames, ev), preprocess_images(images, im)
 
 
+def check_inputs(model_dir: Path, meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, str]:
+    """The inputs of a load-time measurement: ``(event (N,1,H,W), image (M,3,H,W), kind)``.
+
+    The export's real inputs (``check_inputs.npz``, kind ``"dataset"``: the gate holds every
+    runtime's descriptors to :data:`MIN_COSINE` on them) when the model directory lists them
+    and they match the preprocessing's input sizes; else :func:`synthetic_inputs` (kind
+    ``"synthetic"``), with a warning when the file is listed but unusable.
+    """
+    spec = meta["preprocess"]
+    if CHECK_INPUTS in (meta.get("files") or {}):
+        path = Path(model_dir) / CHECK_INPUTS
+        ev_shape = (1, int(spec["event"]["height"]), int(spec["event"]["width"]))
+        im_shape = (3, int(spec["image"]["height"]), int(spec["image"]["width"]))
+        try:
+            with np.load(path) as z:
+                ev, im = z["event"], z["image"]
+            if ev.shape[1:] != ev_shape or im.shape[1:] != im_shape or not len(ev) or not len(im):
+                raise ValueError(
+                    f"shapes {ev.shape}, {im.shape}; the model takes {ev_shape}, {im_shape}"
+                )
+            return (
+                np.ascontiguousarray(ev, dtype=np.float32),
+                np.ascontiguousarray(im, dtype=np.float32),
+                "dataset",
+            )
+        except (OSError, KeyError, ValueError) as exc:
+            log.warning("%s unusable (%s): checking runtimes on random inputs", path, exc)
+    ev, im = synthetic_inputs(spec)
+    return ev, im, "synthetic"
+
+
 #: measurements made at load in this process, by (model files, candidates, machine): a reload
 #: (``POST /admin/reload``, an index update picked up by the watch) of the same models reuses
 #: them instead of measuring again
@@ -351,8 +387,8 @@ def resolve(
             "machine": here,
         }
     log.info("measuring %d runtimes on this CPU (%s)", len(cands), here["cpu"]["cpu"])
-    ev, im = synthetic_inputs(meta["preprocess"])
-    rows = measure(model_dir, meta, cands, ev, im, threads)
+    ev, im, kind = check_inputs(model_dir, meta)
+    rows = measure(model_dir, meta, cands, ev, im, threads, inputs=kind)
     gate(rows, recorded_recall(meta))
     with _MEASURED_LOCK:
         _MEASURED[memo_key] = rows

@@ -16,6 +16,7 @@ import torch
 from evpr.errors import ModelError
 from evpr.model.checkpoint import load_checkpoint
 from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.runtime.backends import CHECK_INPUTS
 from evpr.runtime.hashing import sha256_file
 from evpr.runtime.models import FP32_FILES, ModelBundle
 from model_export import checks
@@ -40,7 +41,8 @@ def test_model_json_records_everything(tiny_models: Path, tiny_checkpoint: Path)
     assert meta["rerank_depth"] == ckpt["metrics"]["best_rerank_k"]
     assert meta["rerank"] is ckpt["metrics"]["rerank_helps"] and isinstance(meta["rerank"], bool)
     assert isinstance(meta["opset"], int) and meta["opset"] >= 18
-    assert set(meta["files"]) == set(FP32_FILES.values())
+    # with a dataset, the real parity inputs a load on another CPU re-checks runtimes on
+    assert set(meta["files"]) == {*FP32_FILES.values(), CHECK_INPUTS}
     for name, sha in meta["files"].items():
         assert sha256_file(tiny_models / name) == sha
     assert meta["checkpoint"]["sha256"] == sha256_file(tiny_checkpoint)

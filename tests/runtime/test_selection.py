@@ -168,3 +168,73 @@ def test_a_reload_reuses_the_measurement(tiny_models, tmp_path, monkeypatch) -> 
     assert again.selection["how"] == "measured at load (earlier in this process)" and not calls
     assert again.selection["candidates"] == first.selection["candidates"]
     assert again.runtime == first.runtime
+
+
+def test_export_saves_its_real_check_inputs(tiny_models) -> None:
+    meta = json.loads((tiny_models / "model.json").read_text())
+    assert backends.CHECK_INPUTS in meta["files"]
+    ev, im, kind = selection.check_inputs(tiny_models, meta)
+    spec = meta["preprocess"]
+    assert kind == "dataset" and ev.dtype == im.dtype == np.float32
+    assert ev.shape[1:] == (1, spec["event"]["height"], spec["event"]["width"])
+    assert im.shape[1:] == (3, spec["image"]["height"], spec["image"]["width"])
+    assert 1 <= len(ev) <= 8 and 1 <= len(im) <= 8
+    assert np.abs(ev).max() > 0  # real frames, not zeros
+
+
+def _elsewhere(models: Path) -> dict:
+    meta = json.loads((models / "model.json").read_text())
+    meta["runtime"]["machine"]["cpu"] = {**meta["runtime"]["machine"]["cpu"], "cpu": "elsewhere"}
+    (models / "model.json").write_text(json.dumps(meta))
+    return meta
+
+
+@pytest.mark.skipif(not HAS_OPENVINO, reason="one runtime only: nothing is measured")
+def test_another_cpu_gates_a_runtime_broken_there_on_real_inputs(
+    tiny_models, tmp_path, monkeypatch
+) -> None:
+    """A runtime whose Recall@1 passed on the export's CPU but whose kernels break the
+    descriptors on this one (as OpenVINO int8 did without VNNI) is gated out at load: the
+    load measures on the export's real inputs and holds them to the cosine."""
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    meta = _elsewhere(models)
+    assert any(r["backend"] == "openvino" and r.get("recall_drop") is not None
+               for r in meta["runtime"]["candidates"])  # fmt: skip
+    real_open = selection.open_runner
+
+    class Broken:
+        def __init__(self, runner):
+            self.runner, self.input_names = runner, runner.input_names
+
+        def run(self, outputs, feeds):
+            return [x[:, ::-1].copy() for x in self.runner.run(outputs, feeds)]
+
+    def open_runner(path, backend, precision, threads, providers):
+        runner = real_open(path, backend, precision, threads, providers)
+        return Broken(runner) if backend == "openvino" else runner
+
+    monkeypatch.setattr(selection, "open_runner", open_runner)
+    selection._MEASURED.clear()
+    b = ModelBundle.load(models)
+    rows = {f"{r['backend']}/{r['precision']}": r for r in b.selection["candidates"]}
+    assert all(r["inputs"] == "dataset" for r in rows.values())
+    for key, r in rows.items():
+        if key.startswith("openvino/"):
+            assert not r["admitted"] and "cosine" in r["reason"], r
+    assert b.runtime.backend == "onnxruntime"
+
+
+def test_unusable_check_inputs_fall_back_to_random_ones(tiny_models, tmp_path, caplog) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    meta = json.loads((models / "model.json").read_text())
+    np.savez_compressed(models / backends.CHECK_INPUTS, event=np.zeros((2, 1, 4, 4), np.float32))
+    ev, _, kind = selection.check_inputs(models, meta)
+    assert kind == "synthetic" and "unusable" in caplog.text
+    assert ev.shape[2:] == (
+        meta["preprocess"]["event"]["height"],
+        meta["preprocess"]["event"]["width"],
+    )
+    del meta["files"][backends.CHECK_INPUTS]  # an export from before they were saved
+    assert selection.check_inputs(models, meta)[2] == "synthetic"
