@@ -43,7 +43,7 @@ def save_check_inputs(
     """Write the real timing inputs to ``model_dir/check_inputs.npz`` (compressed float32,
     event (N,1,H,W) and image (N,3,H,W)) and list it in ``meta["files"]`` with its sha256: a
     load on another CPU re-checks the runtimes' descriptors on them
-    (:func:`evpr.runtime.selection.check_inputs`). About 2 MB for ``lite``, 8 MB for ``paper``."""
+    (:func:`evpr.runtime.selection.check_inputs`). About 0.5 MB for ``lite``, 2 MB for ``paper``."""
     path = Path(model_dir) / CHECK_INPUTS
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:

@@ -48,6 +48,7 @@ from evpr.runtime.backends import (
     graphs_of,
     open_runner,
 )
+from evpr.runtime.hashing import check_files
 
 log = logging.getLogger(__name__)
 
@@ -293,15 +294,19 @@ def check_inputs(model_dir: Path, meta: dict[str, Any]) -> tuple[np.ndarray, np.
 
     The export's real inputs (``check_inputs.npz``, kind ``"dataset"``: the gate holds every
     runtime's descriptors to :data:`MIN_COSINE` on them) when the model directory lists them
-    and they match the preprocessing's input sizes; else :func:`synthetic_inputs` (kind
+    and they match their sha256 and the preprocessing's input sizes; else :func:`synthetic_inputs` (kind
     ``"synthetic"``), with a warning when the file is listed but unusable.
     """
     spec = meta["preprocess"]
-    if CHECK_INPUTS in (meta.get("files") or {}):
+    files = meta.get("files") or {}
+    if CHECK_INPUTS in files:
         path = Path(model_dir) / CHECK_INPUTS
         ev_shape = (1, int(spec["event"]["height"]), int(spec["event"]["width"]))
         im_shape = (3, int(spec["image"]["height"]), int(spec["image"]["width"]))
         try:
+            problem = check_files(Path(model_dir), {CHECK_INPUTS: files[CHECK_INPUTS]})
+            if problem:
+                raise ValueError(problem[CHECK_INPUTS])
             with np.load(path) as z:
                 ev, im = z["event"], z["image"]
             if ev.shape[1:] != ev_shape or im.shape[1:] != im_shape or not len(ev) or not len(im):
@@ -313,7 +318,7 @@ def check_inputs(model_dir: Path, meta: dict[str, Any]) -> tuple[np.ndarray, np.
                 np.ascontiguousarray(im, dtype=np.float32),
                 "dataset",
             )
-        except (OSError, KeyError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any unreadable file: fall back, and say so
             log.warning("%s unusable (%s): checking runtimes on random inputs", path, exc)
     ev, im = synthetic_inputs(spec)
     return ev, im, "synthetic"

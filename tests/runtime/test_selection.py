@@ -226,15 +226,20 @@ def test_another_cpu_gates_a_runtime_broken_there_on_real_inputs(
 
 
 def test_unusable_check_inputs_fall_back_to_random_ones(tiny_models, tmp_path, caplog) -> None:
+    from evpr.runtime.hashing import sha256_file
+
     models = tmp_path / "models"
     shutil.copytree(tiny_models, models)
     meta = json.loads((models / "model.json").read_text())
-    np.savez_compressed(models / backends.CHECK_INPUTS, event=np.zeros((2, 1, 4, 4), np.float32))
+    path = models / backends.CHECK_INPUTS
+    spec = meta["preprocess"]["event"]
+    path.write_bytes(path.read_bytes()[:100])  # truncated: its sha256 no longer matches
     ev, _, kind = selection.check_inputs(models, meta)
-    assert kind == "synthetic" and "unusable" in caplog.text
-    assert ev.shape[2:] == (
-        meta["preprocess"]["event"]["height"],
-        meta["preprocess"]["event"]["width"],
-    )
+    assert kind == "synthetic" and "unusable" in caplog.text and "sha256" in caplog.text
+    assert ev.shape[2:] == (spec["height"], spec["width"])
+    np.savez_compressed(path, event=np.zeros((2, 1, 4, 4), np.float32))  # listed, wrong shapes
+    meta["files"][backends.CHECK_INPUTS] = sha256_file(path)
+    caplog.clear()
+    assert selection.check_inputs(models, meta)[2] == "synthetic" and "unusable" in caplog.text
     del meta["files"][backends.CHECK_INPUTS]  # an export from before they were saved
     assert selection.check_inputs(models, meta)[2] == "synthetic"
