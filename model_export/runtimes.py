@@ -44,11 +44,8 @@ def save_check_inputs(
     event (N,1,H,W) and image (N,3,H,W)) and list it in ``meta["files"]`` with its sha256: a
     load on another CPU re-checks the runtimes' descriptors on them
     (:func:`evpr.runtime.selection.check_inputs`). About 0.5 MB for ``lite``, 2 MB for ``paper``."""
-    path = Path(model_dir) / CHECK_INPUTS
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, event=event.astype(np.float32), image=image.astype(np.float32))
-    tmp.replace(path)
+    path = Path(model_dir) / CHECK_INPUTS  # model_dir: the export's own temporary directory
+    np.savez_compressed(path, event=event.astype(np.float32), image=image.astype(np.float32))
     meta.setdefault("files", {})[CHECK_INPUTS] = sha256_file(path)
 
 

@@ -59,6 +59,12 @@ def cpu_has_native_bf16() -> bool:
     return False
 
 
+def check_amp(requested: object) -> None:
+    """EvprError unless ``requested`` is one of :data:`AMP_CHOICES` (``1`` is not ``True``)."""
+    if requested not in AMP_CHOICES or not isinstance(requested, (bool, str)):
+        raise EvprError(f"amp={requested!r}: expected true, false or 'auto'")
+
+
 def amp_enabled(device: torch.device, requested: bool | str) -> bool:
     """Whether training autocasts to bfloat16 on ``device``.
 
@@ -70,8 +76,7 @@ def amp_enabled(device: torch.device, requested: bool | str) -> bool:
     Raises:
         EvprError: ``requested`` is none of :data:`AMP_CHOICES`.
     """
-    if requested not in AMP_CHOICES or not isinstance(requested, (bool, str)):
-        raise EvprError(f"amp={requested!r}: expected true, false or 'auto'")
+    check_amp(requested)
     if requested is False:
         return False
     if device.type == "cuda":

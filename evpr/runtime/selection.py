@@ -26,6 +26,7 @@ with the recorded Recall@1 changes.
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import threading
@@ -48,7 +49,7 @@ from evpr.runtime.backends import (
     graphs_of,
     open_runner,
 )
-from evpr.runtime.hashing import check_files
+from evpr.runtime.hashing import sha256_bytes
 
 log = logging.getLogger(__name__)
 
@@ -294,20 +295,21 @@ def check_inputs(model_dir: Path, meta: dict[str, Any]) -> tuple[np.ndarray, np.
 
     The export's real inputs (``check_inputs.npz``, kind ``"dataset"``: the gate holds every
     runtime's descriptors to :data:`MIN_COSINE` on them) when the model directory lists them
-    and they match their sha256 and the preprocessing's input sizes; else :func:`synthetic_inputs` (kind
-    ``"synthetic"``), with a warning when the file is listed but unusable.
+    and they match their sha256 and the preprocessing's input sizes; else
+    :func:`synthetic_inputs` (kind ``"synthetic"``), with a warning when the file is listed but
+    unusable.
     """
     spec = meta["preprocess"]
-    files = meta.get("files") or {}
-    if CHECK_INPUTS in files:
+    want = (meta.get("files") or {}).get(CHECK_INPUTS)
+    if want is not None:
         path = Path(model_dir) / CHECK_INPUTS
         ev_shape = (1, int(spec["event"]["height"]), int(spec["event"]["width"]))
         im_shape = (3, int(spec["image"]["height"]), int(spec["image"]["width"]))
         try:
-            problem = check_files(Path(model_dir), {CHECK_INPUTS: files[CHECK_INPUTS]})
-            if problem:
-                raise ValueError(problem[CHECK_INPUTS])
-            with np.load(path) as z:
+            data = path.read_bytes()  # read once: hashed, then parsed
+            if (got := sha256_bytes(data)) != want:
+                raise ValueError(f"sha256 {got} != {want}")
+            with np.load(io.BytesIO(data)) as z:
                 ev, im = z["event"], z["image"]
             if ev.shape[1:] != ev_shape or im.shape[1:] != im_shape or not len(ev) or not len(im):
                 raise ValueError(

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from evpr.errors import EvprError
+from evpr.model.device import check_amp
 
 
 @dataclass
@@ -99,8 +100,7 @@ class TrainConfig:
     eval_batch_size: int = 64
 
     def __post_init__(self) -> None:
-        if self.amp not in (True, False, "auto") or not isinstance(self.amp, (bool, str)):
-            raise EvprError(f"amp={self.amp!r}: expected true, false or 'auto'")
+        check_amp(self.amp)
         if self.positives not in ("database", "same"):
             raise EvprError(f"positives={self.positives!r}: expected 'database' or 'same'")
         if self.optimizer not in ("adam", "sgd"):

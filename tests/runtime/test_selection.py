@@ -199,8 +199,8 @@ def test_another_cpu_gates_a_runtime_broken_there_on_real_inputs(
     models = tmp_path / "models"
     shutil.copytree(tiny_models, models)
     meta = _elsewhere(models)
-    assert any(r["backend"] == "openvino" and r.get("recall_drop") is not None
-               for r in meta["runtime"]["candidates"])  # fmt: skip
+    recorded = [r for r in meta["runtime"]["candidates"] if r["backend"] == "openvino"]
+    assert any(r.get("recall_drop") is not None for r in recorded)
     real_open = selection.open_runner
 
     class Broken:
