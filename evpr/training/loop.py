@@ -143,6 +143,16 @@ class Trainer:
             branch.recalibrate(self._inputs(samples, mod, self.cfg.calib_images, 1000 + k))
         self._calibrated_at = self.step
 
+    def _embed(
+        self, branch: torch.nn.Module, x: torch.Tensor, joint: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(retrieval descriptors (B, Dr), classification features (B, F) or None without
+        ``joint``: the classification head is then not run at all, nor trained)."""
+        x = self._input(x)
+        if joint:
+            return branch(x)
+        return branch.heads_from_backbone(branch.backbone(x))[0], None
+
     def _input(self, x: torch.Tensor) -> torch.Tensor:
         """A batch on the device, in the model's memory format."""
         x = x.to(self.device)
@@ -160,8 +170,9 @@ class Trainer:
         self.model.train()
         anchors = [tr.anchors[i] for i in ids]
         xa = torch.from_numpy(self.store.batch(anchors, self.qmod, self.rng, cfg.min_crop))
+        joint = cfg.cls_weight > 0  # L_cls trains the classifier; 0: the descriptor alone
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.amp):
-            a_retr, a_cls = self.model.event_branch(self._input(xa))
+            a_retr, a_cls = self._embed(self.model.event_branch, xa, joint)
         negs = self.cache.mine(
             ids, a_retr.detach().float().cpu().numpy(), cfg.n_neg, cfg.n_candidates, self.rng
         )
@@ -174,7 +185,7 @@ class Trainer:
         samples = [tr.pools[p][j] for p, j in cands]
         xd = torch.from_numpy(self.store.batch(samples, self.dmod, self.rng, cfg.min_crop))
         with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=self.amp):
-            d_retr, d_cls = self.model.image_branch(self._input(xd))
+            d_retr, d_cls = self._embed(self.model.image_branch, xd, joint)
         b = len(ids)
         mask = np.zeros((b, len(cands)), dtype=bool)
         for r, a in enumerate(ids):
@@ -188,12 +199,15 @@ class Trainer:
             torch.from_numpy(mask).to(dev),
             cfg.margin,
         )
-        k = min(len(c) for c in neg_cols)
-        neg_idx = torch.tensor([c[:k] for c in neg_cols], device=dev)
-        s_ap = self.model.reranker.pair(a_cls.float(), d_cls[:b].float())
-        s_an = self.model.reranker(a_cls.float(), d_cls.float()[neg_idx])
-        l_cls = classification_loss(s_ap, s_an)
-        loss = l_trip + cfg.cls_weight * l_cls
+        if joint:
+            k = min(len(c) for c in neg_cols)
+            neg_idx = torch.tensor([c[:k] for c in neg_cols], device=dev)
+            s_ap = self.model.reranker.pair(a_cls.float(), d_cls[:b].float())
+            s_an = self.model.reranker(a_cls.float(), d_cls.float()[neg_idx])
+            l_cls = classification_loss(s_ap, s_an)
+            loss = l_trip + cfg.cls_weight * l_cls
+        else:
+            l_cls, loss = torch.full((), float("nan")), l_trip
         lr = scheduled_lr(cfg, self.step, self.progress())
         for g in self.opt.param_groups:
             g["lr"] = lr * g.get("lr_mult", 1.0)

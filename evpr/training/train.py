@@ -204,10 +204,12 @@ def main(
         raise EvprError(f"stage={stage!r}: expected one of {', '.join(STAGES)}")
     if (stage == "rerank") != (from_checkpoint is not None):
         raise EvprError("--from CKPT goes with --stage rerank, and --stage rerank needs it")
-    r_over = _split_overrides(overrides)[2]
+    _, t_over, r_over = _split_overrides(overrides)
     if stage == "rerank":  # the stage's defaults are those of the checkpoint's preset
         preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
-    rcfg = rerank_config(preset, **r_over)  # bad options fail before anything is written
+    else:  # bad options fail before anything is written
+        train_config(preset, positives=positives, optimizer=optimizer, lr=lr, **t_over)
+    rcfg = rerank_config(preset, **r_over)
     best = RETRIEVAL_BEST if stage == "all" else "best.pt"
     # with both stages, --resume of a run whose retrieval stage finished resumes the re-ranker
     done = stage == "all" and (out / "done.json").is_file() and (out / best).is_file()
@@ -400,6 +402,7 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
             tcfg.rerank_k,
             tcfg.eval_batch_size,
             amp,
+            classifier_trained=tcfg.cls_weight > 0,
         )
         metrics.update(
             {
@@ -410,7 +413,7 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
                 "train_loss": trainer.epoch_loss(),
             }
         )
-        score = metrics["mean_r1"] if tcfg.select == "retrieval" else metrics["mean_hybrid_r1"]
+        score = metrics["mean_hybrid_r1"] if tcfg.select == "hybrid" else metrics["mean_r1"]
         score = float(np.nan_to_num(score, nan=-1.0))
         metrics["score"] = score
         # checkpoints from the first select_from of the run only compete among themselves
@@ -429,7 +432,9 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
             metrics["top1_distinct"],
             time.monotonic() - tv,
         )
-        key = [metrics["eligible"], score]
+        # select="last": every validation's checkpoint replaces the one before
+        newest = [True, trainer.step, len(history)]
+        key = newest if tcfg.select == "last" else [metrics["eligible"], score]
         if trainer.best_key is None or key > trainer.best_key:
             trainer.best_score, trainer.best_key = score, key
             save_checkpoint(
@@ -440,7 +445,10 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
                 preprocess=spec,
                 extra={"train": {"config": tcfg.to_dict(), "step": trainer.step}},
             )
-            log.info("new best (%s %.3f) -> %s", tcfg.select, score, best_path)
+            if tcfg.select == "last":
+                log.info("latest checkpoint (select=last; val %.3f) -> %s", score, best_path)
+            else:
+                log.info("new best (%s %.3f) -> %s", tcfg.select, score, best_path)
         save_checkpoint(
             out / "last.pt",
             model,

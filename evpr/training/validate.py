@@ -47,6 +47,7 @@ def validate(
     batch_size: int = 64,
     amp: bool = False,
     ns: tuple[int, ...] = DEFAULT_NS,
+    classifier_trained: bool = True,
 ) -> dict[str, Any]:
     """Recall@N per query traverse, and their means.
 
@@ -57,6 +58,11 @@ def validate(
         recorded in model.json by the export as the service's default depth), "rerank_gain"
         (hybrid Recall@1 at that depth minus retrieval Recall@1) and "rerank_helps" (gain > 0:
         whether the service re-ranks by default)}``; recall keys are strings (JSON).
+
+    ``classifier_trained=False`` (a retrieval stage with ``cls_weight=0``, whose classifier is
+    still at its initialisation): the hybrid is scored all the same, but ``rerank_helps`` is
+    False whatever its val gain, so that an export of the checkpoint does not re-rank by
+    default on the strength of an untrained classifier's noise.
     """
     db_retr, db_cls = embed(
         model.image_branch, store, split.database, database_modality, device, batch_size, amp
@@ -102,5 +108,6 @@ def validate(
     # under-trained classifier lowers Recall@1; the service then returns the FAISS order)
     gain = by_k[str(res["best_rerank_k"])] - res["mean_r1"] if by_k else float("nan")
     res["rerank_gain"] = float(gain)
-    res["rerank_helps"] = bool(gain > 0) if by_k else None
+    res["rerank_helps"] = bool(gain > 0 and classifier_trained) if by_k else None
+    res["classifier_trained"] = bool(classifier_trained)
     return res

@@ -174,6 +174,8 @@ def test_bad_arguments(tiny_dataset, tmp_path):
         ({"max_minutes": -1.0}, "max_minutes"),
         ({"max_minutes": 0}, "max_minutes"),
         ({"threads": 0}, "threads"),
+        ({"cls_weight": -1.0}, "cls_weight"),
+        ({"cls_weight": 0.0, "select": "hybrid"}, "classifier untrained"),
     ):
         with pytest.raises(EvprError, match=words):
             train_main(dataset=tiny_dataset, out=tmp_path / "d", preset="tiny", **kw)
@@ -296,3 +298,61 @@ def test_reranker_lr_mult_gives_the_reranker_its_own_group(optimizer):
     assert {id(p) for p in head["params"]} == {id(p) for p in net.reranker.parameters()}
     n_all = sum(1 for p in net.parameters() if p.requires_grad)
     assert len(rest["params"]) + len(head["params"]) == n_all
+
+
+@pytest.mark.parametrize("cls_weight", [1.0, 0.0])
+def test_cls_weight_zero_trains_the_descriptor_alone(tiny_dataset, tmp_path, cls_weight):
+    """``cls_weight=0``: the classification heads and the re-ranker are neither run nor
+    trained in the retrieval stage (the re-ranker stage trains them on the frozen retriever),
+    and the loss is the triplet loss alone; otherwise every parameter is trained."""
+    from evpr.model.checkpoint import read_checkpoint
+
+    run = tmp_path / "run"
+    train_main(
+        dataset=tiny_dataset,
+        out=run,
+        preset="tiny",
+        max_steps=3,
+        device="cpu",
+        stage="retrieval",
+        cls_weight=cls_weight,
+    )
+    model, _ = load_checkpoint(run / "last.pt")
+    names = [n for n, p in model.named_parameters() if p.requires_grad]
+    trained = read_checkpoint(run / "last.pt")["train"]["optimizer"]["state"]
+    cls_names = {n for n in names if ".classification." in n or n.startswith("reranker.")}
+    assert cls_names and len(cls_names) < len(names)
+    # Adam keeps state for exactly the parameters that received gradients
+    expected = len(names) - (len(cls_names) if cls_weight == 0 else 0)
+    assert len(trained) == expected
+    losses = [m["train_loss"] for m in _metrics(run) if m["train_loss"] is not None]
+    assert losses and all(x == x for x in losses)  # the total loss is never NaN
+    # an untrained classifier never makes an export re-rank by default
+    vals = _metrics(run)
+    assert all(m["classifier_trained"] is (cls_weight > 0) for m in vals)
+    if cls_weight == 0:
+        assert not any(m["rerank_helps"] for m in vals)
+
+
+def test_select_last_keeps_the_last_validation(tiny_dataset, tmp_path):
+    """``select="last"``: ``best.pt`` is the checkpoint of the run's last validation, whatever
+    the val scores of the earlier ones."""
+    from evpr.model.checkpoint import read_checkpoint
+
+    run = tmp_path / "run"
+    train_main(
+        dataset=tiny_dataset,
+        out=run,
+        preset="tiny",
+        max_steps=4,
+        device="cpu",
+        stage="retrieval",
+        select="last",
+        val_every=1,
+    )
+    vals = _metrics(run)
+    assert [m["step"] for m in vals] == [0, 1, 2, 3, 4, 4]  # init, every step, the epoch end
+    best = read_checkpoint(run / "best.pt")
+    assert best["metrics"]["step"] == 4 and best["metrics"]["tag"] == vals[-1]["tag"]
+    with pytest.raises(EvprError, match="'last'"):
+        train_main(dataset=tiny_dataset, out=tmp_path / "x", preset="tiny", select="first")
