@@ -30,9 +30,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train the network (triplets + hard negatives, L = L_triplet + L_cls)",
         description=(
-            "Train the two-branch network of Ji et al. on a dataset. Writes best.pt (best val "
-            "Recall@1), last.pt (for --resume), metrics.jsonl, config.json, args.json and "
-            "train.log into --out."
+            "Train the two-branch network of Ji et al. on a dataset. Writes best.pt (the "
+            "final network: the retrieval stage's last checkpoint for lite, its best val "
+            "Recall@1 for the other presets, --set select=...; then the re-ranker stage), "
+            "last.pt (for --resume), metrics.jsonl, config.json, args.json and train.log into "
+            "--out."
         ),
     )
     p.add_argument("--dataset", type=Path, required=True, help="dataset directory")
