@@ -22,6 +22,13 @@ def _metrics(run):
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+def _retrieval_run(dataset, tmp_path, **kw):
+    """A tiny retrieval-stage run in ``tmp_path/run`` (``kw``: limits and options)."""
+    run = tmp_path / "run"
+    train_main(dataset=dataset, out=run, preset="tiny", device="cpu", stage="retrieval", **kw)
+    return run
+
+
 def test_run_directory(tiny_checkpoint, tiny_dataset):
     run = tiny_checkpoint.parent
     assert tiny_checkpoint.name == "best.pt"
@@ -307,16 +314,7 @@ def test_cls_weight_zero_trains_the_descriptor_alone(tiny_dataset, tmp_path, cls
     and the loss is the triplet loss alone; otherwise every parameter is trained."""
     from evpr.model.checkpoint import read_checkpoint
 
-    run = tmp_path / "run"
-    train_main(
-        dataset=tiny_dataset,
-        out=run,
-        preset="tiny",
-        max_steps=3,
-        device="cpu",
-        stage="retrieval",
-        cls_weight=cls_weight,
-    )
+    run = _retrieval_run(tiny_dataset, tmp_path, max_steps=3, cls_weight=cls_weight)
     model, _ = load_checkpoint(run / "last.pt")
     names = [n for n, p in model.named_parameters() if p.requires_grad]
     trained = read_checkpoint(run / "last.pt")["train"]["optimizer"]["state"]
@@ -339,17 +337,7 @@ def test_select_last_keeps_the_last_validation(tiny_dataset, tmp_path):
     the val scores of the earlier ones."""
     from evpr.model.checkpoint import read_checkpoint
 
-    run = tmp_path / "run"
-    train_main(
-        dataset=tiny_dataset,
-        out=run,
-        preset="tiny",
-        max_steps=4,
-        device="cpu",
-        stage="retrieval",
-        select="last",
-        val_every=1,
-    )
+    run = _retrieval_run(tiny_dataset, tmp_path, max_steps=4, select="last", val_every=1)
     vals = _metrics(run)
     assert [m["step"] for m in vals] == [0, 1, 2, 3, 4, 4]  # init, every step, the epoch end
     best = read_checkpoint(run / "best.pt")
