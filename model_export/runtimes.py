@@ -10,6 +10,7 @@ reference.
 
 from __future__ import annotations
 
+import io
 import logging
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from evpr.runtime.backends import CHECK_INPUTS
-from evpr.runtime.hashing import sha256_file
+from evpr.runtime.hashing import sha256_bytes
 from evpr.runtime.selection import (
     MAX_RECALL_DROP,
     MAX_UNMEASURED_REL,
@@ -44,9 +45,12 @@ def save_check_inputs(
     event (N,1,H,W) and image (N,3,H,W)) and list it in ``meta["files"]`` with its sha256: a
     load on another CPU re-checks the runtimes' descriptors on them
     (:func:`evpr.runtime.selection.check_inputs`). About 0.5 MB for ``lite``, 2 MB for ``paper``."""
-    path = Path(model_dir) / CHECK_INPUTS  # model_dir: the export's own temporary directory
-    np.savez_compressed(path, event=event.astype(np.float32), image=image.astype(np.float32))
-    meta.setdefault("files", {})[CHECK_INPUTS] = sha256_file(path)
+    buf = io.BytesIO()  # written and hashed from the same bytes, not read back
+    np.savez_compressed(buf, event=event.astype(np.float32), image=image.astype(np.float32))
+    data = buf.getvalue()
+    # model_dir: the export's own temporary directory, swapped in whole
+    (Path(model_dir) / CHECK_INPUTS).write_bytes(data)
+    meta.setdefault("files", {})[CHECK_INPUTS] = sha256_bytes(data)
 
 
 def record_runtimes(

@@ -82,6 +82,19 @@ def _split_overrides(
     return m, t, r
 
 
+def _new_train_config(preset: str, a: dict[str, Any], t_over: dict[str, Any]) -> TrainConfig:
+    """The training config of a new run: the preset's defaults, :func:`main`'s own options
+    (``a``: its arguments) and the training overrides (``--set``)."""
+    return train_config(
+        preset,
+        positives=a["positives"],
+        optimizer=a["optimizer"],
+        lr=a["lr"],
+        epochs=a["epochs"],
+        **t_over,
+    )
+
+
 def _attach_log(out: Path) -> tuple[logging.Handler, int]:
     root = logging.getLogger("evpr")
     h = logging.FileHandler(out / "train.log")
@@ -208,7 +221,7 @@ def main(
     if stage == "rerank":  # the stage's defaults are those of the checkpoint's preset
         preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
     else:  # bad options fail before anything is written
-        train_config(preset, positives=positives, optimizer=optimizer, lr=lr, **t_over)
+        _new_train_config(preset, args, t_over)
     rcfg = rerank_config(preset, **r_over)
     best = RETRIEVAL_BEST if stage == "all" else "best.pt"
     # with both stages, --resume of a run whose retrieval stage finished resumes the re-ranker
@@ -296,14 +309,7 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
             database_modality=a["database_modality"],
             **m_over,
         )
-        tcfg = train_config(
-            preset,
-            positives=a["positives"],
-            optimizer=a["optimizer"],
-            lr=a["lr"],
-            epochs=epochs,
-            **t_over,
-        )
+        tcfg = _new_train_config(preset, a, t_over)
     if epochs is not None:
         tcfg.epochs = int(epochs)
     amp = amp_enabled(dev, tcfg.amp)

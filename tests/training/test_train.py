@@ -323,10 +323,10 @@ def test_cls_weight_zero_trains_the_descriptor_alone(tiny_dataset, tmp_path, cls
     # Adam keeps state for exactly the parameters that received gradients
     expected = len(names) - (len(cls_names) if cls_weight == 0 else 0)
     assert len(trained) == expected
-    losses = [m["train_loss"] for m in _metrics(run) if m["train_loss"] is not None]
+    vals = _metrics(run)
+    losses = [m["train_loss"] for m in vals if m["train_loss"] is not None]
     assert losses and all(x == x for x in losses)  # the total loss is never NaN
     # an untrained classifier never makes an export re-rank by default
-    vals = _metrics(run)
     assert all(m["classifier_trained"] is (cls_weight > 0) for m in vals)
     if cls_weight == 0:
         assert not any(m["rerank_helps"] for m in vals)
