@@ -12,15 +12,15 @@ from service.resources import ResourceHolder, Resources
 from service.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_holder(request: Request) -> ResourceHolder:
+async def get_holder(request: Request) -> ResourceHolder:
     return request.app.state.holder
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
@@ -32,7 +32,7 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 _CHALLENGE = {"WWW-Authenticate": "Bearer"}
 
 
-def require_key(request: Request, settings: SettingsDep) -> None:
+async def require_key(request: Request, settings: SettingsDep) -> None:
     """401 unless the request carries ``Authorization: Bearer <EVPR_API_KEY>`` (when one is set)."""
     if not settings.api_key:
         return
@@ -46,7 +46,7 @@ def require_key(request: Request, settings: SettingsDep) -> None:
         raise HTTPException(401, "wrong API key", headers=_CHALLENGE)
 
 
-def require_resources(holder: HolderDep) -> Resources:
+async def require_resources(holder: HolderDep) -> Resources:
     """The current models and index (a request keeps this reference to its end), else 503."""
     res = holder.get()
     if res is None:

@@ -16,7 +16,7 @@ from service.schemas import ErrorOut
 from service.sessions import SessionStore
 
 
-def get_sessions(request: Request) -> SessionStore:
+async def get_sessions(request: Request) -> SessionStore:
     return request.app.state.sessions
 
 

@@ -38,11 +38,11 @@ router = APIRouter(
 WindowMs = Annotated[float, Query(gt=0, le=10_000, description="window length, ms")]
 
 
-def get_recordings(request: Request) -> RecordingStore | SharedRecordingStore:
+async def get_recordings(request: Request) -> RecordingStore | SharedRecordingStore:
     return request.app.state.recordings
 
 
-def get_samples(request: Request) -> DatasetSamples:
+async def get_samples(request: Request) -> DatasetSamples:
     samples = request.app.state.samples
     if samples is None:
         raise HTTPException(404, "no dataset: start the service with --dataset DIR")
