@@ -92,12 +92,6 @@ import uvicorn
 from fastapi import Depends, FastAPI, Request
 
 SYNC = sys.argv[2] == "sync"
-if SYNC:
-    def dep(request: Request) -> int:
-        return 1
-else:
-    async def dep(request: Request) -> int:
-        return 1
 
 def make(i):  # five distinct dependencies, as /localize has
     if SYNC:
