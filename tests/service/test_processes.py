@@ -97,16 +97,30 @@ def test_two_processes(artifacts, windows, tmp_path):
             time.sleep(0.25)
         assert _metric(text, "evpr_reloads_total", outcome="ok") == 2
 
-        # a process that dies is replaced, and the service keeps answering meanwhile
+        # a process that dies is replaced, and the service keeps answering meanwhile. The
+        # connections the kernel had already queued on the dead process's own SO_REUSEPORT
+        # socket are reset with it (docs/service.md): those few may fail, no other may
+        def post_or_reset(i: int) -> tuple[int, str] | None:
+            try:
+                return post(i)
+            except httpx.TransportError:
+                return None
+
         victim = int(sorted(pids)[0])
         os.kill(victim, signal.SIGKILL)
-        replaced, deadline = set(), time.monotonic() + 60
+        replaced, resets, deadline = set(), 0, time.monotonic() + 60
         with ThreadPoolExecutor(4) as pool:
             while time.monotonic() < deadline and not replaced:
-                answers = list(pool.map(post, range(8)))
-                assert {code for code, _ in answers} == {200}
-                replaced = {pid for _, pid in answers} - pids
-        assert replaced, server.log()[-3000:]
+                answers = list(pool.map(post_or_reset, range(8)))
+                resets += answers.count(None)
+                answered = [a for a in answers if a is not None]
+                assert answered and {code for code, _ in answered} == {200}
+                replaced = {pid for _, pid in answered} - pids
+            assert replaced, server.log()[-3000:]
+            assert resets <= 16, resets
+            # once replaced, every request is answered again
+            answers = list(pool.map(post, range(16)))
+        assert {code for code, _ in answers} == {200}
         text = httpx.get(url + "/metrics", trust_env=False).text
         assert _metric(text, "evpr_requests_in_flight") == 0  # the dead one's gauge is gone
     assert server.process.returncode in (0, -signal.SIGTERM), server.log()[-2000:]
