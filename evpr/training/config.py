@@ -25,6 +25,9 @@ class TrainConfig:
             route's 181 daytime train images (the same hardness, not the very hardest).
         refresh_every: steps between refreshes of the mining descriptor cache.
         margin: triplet margin alpha (paper: 0.1).
+        retrieval_loss: ``"triplet"`` (the paper's) or ``"infonce"`` (in-batch InfoNCE over the
+            same mined negatives, :func:`evpr.training.losses.contrastive_loss`).
+        temperature: InfoNCE's temperature tau (cosine similarities over tau).
         cls_weight: weight of L_cls in L = L_triplet + cls_weight * L_cls (paper: 1). 0: the
             descriptor alone, the classification heads and the re-ranker neither run nor
             trained in this stage (the re-ranker stage trains them on the frozen retriever).
@@ -78,6 +81,8 @@ class TrainConfig:
     n_candidates: int = 20
     refresh_every: int = 100
     margin: float = 0.1
+    retrieval_loss: str = "triplet"
+    temperature: float = 0.1
     cls_weight: float = 1.0
     reranker_lr_mult: float = 1.0
     optimizer: str = "adam"
@@ -115,6 +120,12 @@ class TrainConfig:
             raise EvprError(f"schedule={self.schedule!r}: expected 'cosine' or 'constant'")
         if self.select not in ("retrieval", "hybrid", "last"):
             raise EvprError(f"select={self.select!r}: expected 'retrieval', 'hybrid' or 'last'")
+        if self.retrieval_loss not in ("triplet", "infonce"):
+            raise EvprError(
+                f"retrieval_loss={self.retrieval_loss!r}: expected 'triplet' or 'infonce'"
+            )
+        if self.temperature <= 0:
+            raise EvprError(f"temperature must be positive, got {self.temperature}")
         if self.cls_weight < 0:
             raise EvprError(f"cls_weight={self.cls_weight}: expected >= 0")
         if self.select == "hybrid" and self.cls_weight == 0:
@@ -145,8 +156,18 @@ class TrainConfig:
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"batch_size": 4, "n_neg": 10, "refresh_every": 500, "eval_batch_size": 16},
     # the last checkpoint, not val's choice: on the demo routes' 30 val places val's choice
-    # lost 0.044 test Recall@1 on average to the last epoch (docs/training.md)
-    "lite": {"batch_size": 8, "n_neg": 2, "refresh_every": 100, "select": "last"},
+    # lost 0.044 test Recall@1 on average to the last epoch (docs/training.md); InfoNCE
+    # instead of the triplet loss: +0.05 test Recall@1 over three routes and two seeds at
+    # equal steps (+0.12-0.17 in three runs of two routes, level in one, -0.04/-0.05 on the
+    # third route; docs/training.md, "Loss")
+    "lite": {
+        "batch_size": 8,
+        "n_neg": 2,
+        "refresh_every": 100,
+        "select": "last",
+        "retrieval_loss": "infonce",
+        "temperature": 0.1,
+    },
     "tiny": {
         "batch_size": 4,
         "n_neg": 2,

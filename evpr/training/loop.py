@@ -17,7 +17,7 @@ from evpr.errors import EvprError
 from evpr.model.network import CrossModalNet
 from evpr.training.config import TrainConfig
 from evpr.training.data import InputStore, TripletSet
-from evpr.training.losses import classification_loss, triplet_loss
+from evpr.training.losses import classification_loss, contrastive_loss, triplet_loss
 from evpr.training.mining import DescriptorCache
 
 log = logging.getLogger(__name__)
@@ -192,22 +192,25 @@ class Trainer:
             far = tr.far[a]
             for c, (p, j) in enumerate(cands):
                 mask[r, c] = p == tr.anchor_pool[a] and far[j]
+        neg_mask = torch.from_numpy(mask).to(dev)
         l_trip, stats = triplet_loss(
-            a_retr.float(),
-            d_retr[:b].float(),
-            d_retr.float(),
-            torch.from_numpy(mask).to(dev),
-            cfg.margin,
+            a_retr.float(), d_retr[:b].float(), d_retr.float(), neg_mask, cfg.margin
         )
+        l_retr = l_trip  # what the step optimises; the triplet loss is logged either way
+        if cfg.retrieval_loss == "infonce":
+            l_retr = contrastive_loss(
+                a_retr.float(), d_retr[:b].float(), d_retr.float(), neg_mask, cfg.temperature
+            )
+            stats["infonce"] = float(l_retr.detach())
         if joint:
             k = min(len(c) for c in neg_cols)
             neg_idx = torch.tensor([c[:k] for c in neg_cols], device=dev)
             s_ap = self.model.reranker.pair(a_cls.float(), d_cls[:b].float())
             s_an = self.model.reranker(a_cls.float(), d_cls.float()[neg_idx])
             l_cls = classification_loss(s_ap, s_an)
-            loss = l_trip + cfg.cls_weight * l_cls
+            loss = l_retr + cfg.cls_weight * l_cls
         else:
-            l_cls, loss = torch.full((), float("nan")), l_trip
+            l_cls, loss = torch.full((), float("nan")), l_retr
         lr = scheduled_lr(cfg, self.step, self.progress())
         for g in self.opt.param_groups:
             g["lr"] = lr * g.get("lr_mult", 1.0)
@@ -258,13 +261,15 @@ class Trainer:
             if on_step is not None:
                 on_step(self.step)
             if self.step % 50 == 0:
+                nce = f" infonce {s['infonce']:.4f}" if "infonce" in s else ""
                 log.info(
-                    "step %d lr %.2g loss %.4f (triplet %.4f cls %.4f) violating %.2f d_ap %.3f "
+                    "step %d lr %.2g loss %.4f (triplet %.4f%s cls %.4f) violating %.2f d_ap %.3f "
                     "d_an %.3f",
                     self.step,
                     s["lr"],
                     s["loss"],
                     s["triplet"],
+                    nce,
                     s["cls"],
                     s["violating"],
                     s["d_ap"],

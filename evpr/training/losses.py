@@ -6,6 +6,9 @@
   negative collapsed to the margin in a probe (issue 4).
 - ``L_cls = BCE(S_ap, 1) + BCE(S_an, 0)`` on the re-ranker logits of anchor-positive and
   anchor-negative pairs (the negative term averaged over an anchor's negatives).
+
+``contrastive_loss`` (InfoNCE over the same negatives) replaces ``L_triplet`` in the ``lite``
+preset (``TrainConfig.retrieval_loss``; docs/training.md, "Loss").
 """
 
 from __future__ import annotations
@@ -60,3 +63,31 @@ def classification_loss(s_ap: torch.Tensor, s_an: torch.Tensor) -> torch.Tensor:
     pos = F.binary_cross_entropy_with_logits(s_ap, torch.ones_like(s_ap))
     neg = F.binary_cross_entropy_with_logits(s_an, torch.zeros_like(s_an))
     return pos + neg
+
+
+def contrastive_loss(
+    anchor: torch.Tensor,
+    positive: torch.Tensor,
+    candidates: torch.Tensor,
+    neg_mask: torch.Tensor,
+    temperature: float,
+) -> torch.Tensor:
+    """In-batch InfoNCE over the same negatives as :func:`triplet_loss` (an option, not the
+    paper's loss): per anchor ``-log softmax`` of its positive among itself and its negatives,
+    on cosine similarities over ``temperature``.
+
+    Args:
+        anchor: (B, D) L2-normalised anchor descriptors; positive: (B, D) their positives.
+        candidates: (M, D) database-side descriptors of the batch.
+        neg_mask: bool (B, M), True where ``candidates[m]`` is a negative of anchor b; the
+            other candidates (the anchor's own positive among them) are left out.
+        temperature: tau > 0; cosine 1 apart is ``1 / tau`` in logits.
+
+    Returns:
+        the scalar loss, averaged over the anchors.
+    """
+    s_ap = (anchor * positive).sum(dim=1, keepdim=True)  # (B, 1)
+    s_an = anchor @ candidates.T  # (B, M)
+    s_an = s_an.masked_fill(~neg_mask, float("-inf"))
+    logits = torch.cat([s_ap, s_an], dim=1).float() / temperature
+    return -(logits[:, 0] - torch.logsumexp(logits, dim=1)).mean()

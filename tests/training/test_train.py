@@ -183,6 +183,8 @@ def test_bad_arguments(tiny_dataset, tmp_path):
         ({"threads": 0}, "threads"),
         ({"cls_weight": -1.0}, "cls_weight"),
         ({"cls_weight": 0.0, "select": "hybrid"}, "classifier untrained"),
+        ({"retrieval_loss": "arcface"}, "retrieval_loss"),
+        ({"temperature": 0.0}, "temperature"),
     ):
         with pytest.raises(EvprError, match=words):
             train_main(dataset=tiny_dataset, out=tmp_path / "d", preset="tiny", **kw)
@@ -234,11 +236,13 @@ def test_cli_parses():
         _parse_set(["novalue"])
 
 
-def test_training_improves_recall(tiny_dataset, tmp_path):
+@pytest.mark.parametrize("retrieval_loss", ["triplet", "infonce"])
+def test_training_improves_recall(tiny_dataset, tmp_path, retrieval_loss):
     """Training must beat the untrained network (NetVLAD-initialised, step 0) at matching event
-    frames to the RGB images of the places it trains on. The tiny route's val stretch (7
-    places, chance Recall@1 ~0.75) cannot rank networks, so the train split is evaluated: this
-    tests that the losses, mining and optimiser learn, not that 23 places generalise."""
+    frames to the RGB images of the places it trains on, with either retrieval loss. The tiny
+    route's val stretch (7 places, chance Recall@1 ~0.75) cannot rank networks, so the train
+    split is evaluated: this tests that the losses, mining and optimiser learn, not that 23
+    places generalise."""
     train_main(
         dataset=tiny_dataset,
         out=tmp_path / "run",
@@ -248,6 +252,11 @@ def test_training_improves_recall(tiny_dataset, tmp_path):
         val_split="train",
         val_every=1000,
         min_crop=1.0,
+        retrieval_loss=retrieval_loss,
+    )
+    assert (
+        json.loads((tmp_path / "run" / "config.json").read_text())["train"]["retrieval_loss"]
+        == retrieval_loss
     )
     m = _metrics(tmp_path / "run")
     assert m[0]["tag"] == "init" and m[-1]["step"] == 40
@@ -344,3 +353,14 @@ def test_select_last_keeps_the_last_validation(tiny_dataset, tmp_path):
     assert best["metrics"]["step"] == 4 and best["metrics"]["tag"] == vals[-1]["tag"]
     with pytest.raises(EvprError, match="'last'"):
         train_main(dataset=tiny_dataset, out=tmp_path / "x", preset="tiny", select="first")
+
+
+def test_presets_retrieval_losses():
+    """``paper`` trains with the paper's triplet loss; ``lite`` with InfoNCE (its measured
+    default, docs/training.md); ``--set retrieval_loss=triplet`` brings the paper's back."""
+    from evpr.training.config import train_config
+
+    assert train_config("paper").retrieval_loss == "triplet"
+    lite = train_config("lite")
+    assert (lite.retrieval_loss, lite.temperature) == ("infonce", 0.1)
+    assert train_config("lite", retrieval_loss="triplet").retrieval_loss == "triplet"
