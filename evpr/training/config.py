@@ -28,7 +28,8 @@ class TrainConfig:
         retrieval_loss: ``"triplet"`` (the paper's) or ``"infonce"`` (in-batch InfoNCE over the
             same mined negatives, :func:`evpr.training.losses.contrastive_loss`).
         temperature: InfoNCE's temperature tau (cosine similarities over tau).
-        cls_weight: weight of L_cls in L = L_triplet + cls_weight * L_cls (paper: 1). 0: the
+        cls_weight: weight of L_cls in L = L_retrieval + cls_weight * L_cls (paper: 1; the
+            retrieval loss is ``retrieval_loss``'s). 0: the
             descriptor alone, the classification heads and the re-ranker neither run nor
             trained in this stage (the re-ranker stage trains them on the frozen retriever).
         reranker_lr_mult: the re-ranker's (CBP + MLP) learning rate, as a multiple of ``lr``
