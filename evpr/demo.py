@@ -1,7 +1,9 @@
 """``make demo``: the main job end to end on the embedded default, the synthetic route.
 
 1. generate the demo route (``evpr simulate --preset demo``);
-2. train the ``lite`` network on its train split (bounded by ``--train-minutes``);
+2. train the ``lite`` network on its train split (bounded by ``--train-minutes``), starting
+   from the shipped pretrained weights at a fine-tuning rate (``--init``: ``pretrained``, a
+   checkpoint, or ``none`` for random weights; :mod:`evpr.model.init_weights`);
 3. export the branches to ONNX (parity-checked; int8 when its Recall@1 change is < 0.01);
 4. build the index of the daytime test-split RGB images;
 5. start ``evpr serve`` on 127.0.0.1, replay the held-out (test-split) event queries of every
@@ -219,13 +221,16 @@ def main(
     device: str = "auto",
     sequence: int = 5,
     seed: int = 0,
+    init: str | None = "pretrained",
 ) -> Path:
     """Run the demo into ``out``; returns the path of ``report.json``.
 
     ``sequence``: the length of the sequence-matching replay (the retrieval order's candidates
     of up to that many consecutive queries, one session per traverse). ``seed``: the route
     (``evpr simulate --seed``; 0 is the demo route, any other a route the defaults were never
-    tuned on).
+    tuned on). ``init``: the initial weights of training (``"pretrained"``: the shipped ones,
+    trained on a route of another seed; a checkpoint path; None: random weights); from an
+    init, training fine-tunes at ``evpr.training.train.FINETUNE_LR``.
     """
     from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
@@ -255,6 +260,7 @@ def main(
             preset="lite",
             max_minutes=train_minutes,
             device=device,
+            init=init,
             overwrite=True,
         )
     timings["train_s"] = time.perf_counter() - t
@@ -332,6 +338,11 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--sequence", type=int, default=5, help="length of the sequence-matching replay")
     p.add_argument(
+        "--init",
+        default="pretrained",
+        help="initial weights: pretrained (the shipped ones, default), a checkpoint, or none",
+    )
+    p.add_argument(
         "--seed", type=int, default=0, help="route seed (0: the demo route; others: unseen routes)"
     )
     a = p.parse_args(argv)
@@ -348,6 +359,7 @@ def cli(argv: list[str] | None = None) -> int:
             device=a.device,
             sequence=a.sequence,
             seed=a.seed,
+            init=None if a.init == "none" else a.init,
         )
     except EvprError as exc:
         print(f"demo: error: {exc}", file=sys.stderr)

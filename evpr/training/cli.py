@@ -63,6 +63,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cache-dir", type=Path, default=None, help="keep event frames here")
     p.add_argument("--vgg-weights", type=Path, default=None, help="local torchvision VGG16 .pth")
     p.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT|pretrained",
+        help="start both branches from a checkpoint or init file of the same architecture, or "
+        "from the preset's shipped pretrained weights ('pretrained'; docs/training.md)",
+    )
+    p.add_argument(
         "--set",
         action="append",
         default=[],
@@ -120,6 +127,7 @@ def _handler(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         cache_dir=args.cache_dir,
         vgg_weights=args.vgg_weights,
+        init=args.init,
         threads=args.threads,
         stage=args.stage,
         from_checkpoint=args.from_checkpoint,

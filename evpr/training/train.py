@@ -35,6 +35,7 @@ from evpr.model.backbone import load_vgg16_weights
 from evpr.model.checkpoint import read_checkpoint, save_checkpoint
 from evpr.model.config import ModelConfig, get_preset
 from evpr.model.device import amp_enabled, select_device
+from evpr.model.init_weights import load_init, resolve_init
 from evpr.model.network import CrossModalNet
 from evpr.preprocess import default_spec
 from evpr.training.config import TrainConfig, train_config
@@ -54,6 +55,9 @@ STAGES = ("all", "retrieval", "rerank")
 RETRIEVAL_BEST = "retrieval.pt"
 #: The re-ranker stage's directory inside RUN_DIR.
 RERANK_DIR = "rerank"
+#: Adam's rate when ``init`` is given and ``lr`` is not: fine-tuning a pretrained network at the
+#: from-scratch 1e-3 undid part of what it knew (docs/training.md, "Initial weights").
+FINETUNE_LR = 1e-4
 
 
 def _seed(seed: int) -> None:
@@ -164,6 +168,7 @@ def main(
     overwrite: bool = False,
     cache_dir: Path | None = None,
     vgg_weights: Path | None = None,
+    init: str | Path | None = None,
     threads: int | None = None,
     stage: str = "all",
     from_checkpoint: Path | None = None,
@@ -197,6 +202,11 @@ def main(
         overwrite: discard a previous run in ``out``.
         cache_dir: keep event frames on disk here (reused across runs).
         vgg_weights: a local torchvision-format VGG16 state dict to initialise the backbones.
+        init: start both branches (backbones, retrieval heads, NetVLAD centres) from an evpr
+            checkpoint or init file of the same architecture, or ``"pretrained"``: the
+            preset's shipped weights (:mod:`evpr.model.init_weights`); NetVLAD's k-means
+            initialisation is then skipped, and the learning rate defaults to
+            :data:`FINETUNE_LR` (``lr`` overrides it). Recorded in ``config.json``.
         threads: CPU threads for torch and OpenCV (None: torch's default). On a 2-core machine
             shared with other work, 1 thread was 1.3-5x faster per step than 2 (OpenMP threads
             spin while their partner is descheduled); see docs/training.md.
@@ -217,10 +227,16 @@ def main(
         raise EvprError(f"stage={stage!r}: expected one of {', '.join(STAGES)}")
     if (stage == "rerank") != (from_checkpoint is not None):
         raise EvprError("--from CKPT goes with --stage rerank, and --stage rerank needs it")
+    if init is not None and (stage == "rerank" or vgg_weights is not None):
+        raise EvprError("--init starts a retrieval stage: not with --stage rerank or --vgg-weights")
     _, t_over, r_over = _split_overrides(overrides)
     if stage == "rerank":  # the stage's defaults are those of the checkpoint's preset
         preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
     else:  # bad options fail before anything is written
+        if init is not None:
+            args["init"] = str(resolve_init(init, preset))
+            if lr is None and args["optimizer"] != "sgd":
+                args["lr"] = FINETUNE_LR
         _new_train_config(preset, args, t_over)
     rcfg = rerank_config(preset, **r_over)
     best = RETRIEVAL_BEST if stage == "all" else "best.pt"
@@ -383,6 +399,10 @@ def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path,
         log.info(
             "resumed from %s at step %d (epoch %d)", out / "last.pt", trainer.step, trainer.epoch
         )
+    elif a.get("init"):  # a trained network's branches: no k-means of random features
+        info = load_init(model, a["init"])
+        conf = json.loads((out / "config.json").read_text())
+        (out / "config.json").write_text(json.dumps({**conf, "init": info}, indent=2) + "\n")
     else:
         if a["vgg_weights"]:
             load_vgg16_weights(model.event_branch.backbone, a["vgg_weights"])

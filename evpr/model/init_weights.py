@@ -1,0 +1,145 @@
+"""Initial weights for training: a trained network's branches, or the shipped pretrained ones.
+
+The paper starts both branches from ImageNet VGG16 (Sec. III-B, IV-A); ``--vgg-weights`` does
+that for ``paper``. ``lite`` has no public weights, and the demo route has only 174 train
+places, so ``--init`` starts the two branches (backbones, retrieval heads, NetVLAD centres)
+from another run instead: any evpr checkpoint of the same architecture, or ``pretrained``,
+the weights this repository ships in ``evpr/pretrained/`` (trained on simulated routes of
+other seeds than the ones we evaluate on; ``scripts/pretrain_lite.sh`` rebuilds them).
+
+An init file (``evpr-init/1``) is a slim checkpoint: the model config and the branches'
+tensors (backbone, retrieval head, the joint classification head) in float16 (half the size;
+the k-means init they replace is far coarser), plus where they came from. The re-ranker (CBP +
+MLP) is not carried: the re-ranker stage trains it, and its heads, on the new route.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from evpr.errors import ModelError
+from evpr.model.checkpoint import FORMAT as CKPT_FORMAT
+from evpr.model.network import CrossModalNet
+
+log = logging.getLogger(__name__)
+
+FORMAT = "evpr-init/1"
+#: ``--init pretrained`` resolves to ``PRETRAINED_DIR / f"{preset}-synthetic.pt"``.
+PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
+#: State-dict prefixes an init carries: the two branches (one when they are shared).
+BRANCHES = ("event_branch.", "image_branch.")
+
+
+def pretrained_path(preset: str) -> Path:
+    """The shipped init file of ``preset``; ModelError when there is none."""
+    path = PRETRAINED_DIR / f"{preset}-synthetic.pt"
+    if not path.is_file():
+        have = sorted(p.name for p in PRETRAINED_DIR.glob("*-synthetic.pt"))
+        raise ModelError(
+            f"no pretrained weights for preset {preset!r} (shipped: {', '.join(have) or 'none'}; "
+            "scripts/pretrain_lite.sh builds lite's)"
+        )
+    return path
+
+
+def resolve_init(init: str | Path, preset: str) -> Path:
+    """``"pretrained"`` -> the shipped file of ``preset``; anything else is a path."""
+    if str(init) == "pretrained":
+        return pretrained_path(preset)
+    path = Path(init)
+    if not path.is_file():
+        raise ModelError(
+            f"--init {path}: no such file (a checkpoint, an init file or 'pretrained')"
+        )
+    return path
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:  # an init file holds tensors, strings and numbers only: no code is unpickled
+        d = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - a full checkpoint may hold other objects
+        try:
+            d = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # noqa: BLE001 - truncated / not a torch file
+            raise ModelError(f"cannot read init weights {path}: {exc}") from exc
+    if not isinstance(d, dict) or d.get("format") not in (FORMAT, CKPT_FORMAT):
+        fmt = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise ModelError(
+            f"{path}: not an evpr checkpoint or init file (format {fmt!r}, expected "
+            f"{CKPT_FORMAT!r} or {FORMAT!r})"
+        )
+    if not isinstance(d.get("state_dict"), dict) or not isinstance(d.get("config"), dict):
+        raise ModelError(f"{path}: no 'state_dict' or 'config'")
+    return d
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
+    """Copy the branch weights of ``path`` into ``model`` (in place, cast to its dtype).
+
+    Every branch tensor of ``model`` must be in the file with the same shape: a different
+    architecture (another preset, other input sizes, shared against separate branches) is a
+    ModelError naming the first mismatches, never a partial load. Returns what was loaded:
+    ``{"path", "sha256", "tensors", "source"}`` (``source``: the file's own provenance).
+    """
+    path = Path(path)
+    d = _read(path)
+    src: dict[str, torch.Tensor] = d["state_dict"]
+    own = {k: v for k, v in model.state_dict().items() if k.startswith(BRANCHES)}
+    missing = [k for k in own if k not in src]
+    wrong = [
+        f"{k} {tuple(src[k].shape)} != {tuple(v.shape)}"
+        for k, v in own.items()
+        if k in src and tuple(src[k].shape) != tuple(v.shape)
+    ]
+    if missing or wrong:
+        bad = (missing + wrong)[:4]
+        raise ModelError(
+            f"{path}: its weights do not fit this network ({d['config'].get('name')!r} "
+            f"against {model.config.name!r}; {len(missing)} missing, {len(wrong)} of another "
+            f"shape: {'; '.join(bad)})"
+        )
+    state = model.state_dict()
+    state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
+    model.load_state_dict(state)
+    info = {
+        "path": str(path),
+        "sha256": _sha256(path),
+        "tensors": len(own),
+        "source": d.get("source", {"checkpoint": str(path)}),
+    }
+    log.info("initial weights: %d tensors of both branches from %s", len(own), path)
+    return info
+
+
+def write_init(checkpoint: str | Path, out: str | Path, source: dict[str, Any]) -> Path:
+    """Write the slim init file of ``checkpoint`` to ``out`` (atomically): its config and
+    branch tensors in float16 (integer buffers as they are), with ``source`` (where the
+    weights came from: route seeds, steps, commit) recorded in it."""
+    d = _read(Path(checkpoint))
+    sd = {
+        k: (v.half() if v.is_floating_point() else v).contiguous()
+        for k, v in d["state_dict"].items()
+        if k.startswith(BRANCHES)
+    }
+    if not sd:
+        raise ModelError(f"{checkpoint}: no branch weights")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    torch.save({"format": FORMAT, "config": d["config"], "state_dict": sd, "source": source}, tmp)
+    os.replace(tmp, out)
+    return out

@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# Rebuild evpr/pretrained/lite-synthetic.pt: the initial weights of `evpr train --init pretrained`
+# (and of `make demo`), lite's two branches trained on a long simulated route whose seed is none
+# of the routes the project evaluates on (0: the demo route; 1, 2: the unseen-route checks).
+#
+#   scripts/pretrain_lite.sh [WORK_DIR]        (default WORK_DIR: runs/pretrain)
+#
+# 1. evpr simulate --preset demo --seed $SEED --places $PLACES: 6 traverses (daytime ... night);
+#    640 places give 476 train places, 2.7 times the demo route's 174;
+# 2. evpr train --preset lite --stage retrieval --max-minutes $MINUTES (the retrieval stage:
+#    the re-ranker is trained on each route's own shortlists, so it is not pretrained);
+# 3. its best.pt (lite: the last validation) -> the slim float16 init file, with its provenance
+#    (seeds, places, steps, minutes, val Recall@1, commit) recorded inside it.
+#
+# Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr).
+# About 10 minutes of simulation and MINUTES of training on 2 CPU cores. Every stage skips work
+# already done (delete WORK_DIR to redo it); the init file is written atomically.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+WORK=${1:-runs/pretrain}
+SEED=${SEED:-100}
+PLACES=${PLACES:-640}
+MINUTES=${MINUTES:-20}
+DEVICE=${DEVICE:-auto}
+EVPR=${EVPR:-.venv/bin/evpr}
+PY=$(dirname "$EVPR")/python
+OUT=evpr/pretrained/lite-synthetic.pt
+case " 0 1 2 " in *" $SEED "*)
+    echo "SEED=$SEED is a route the project evaluates on: pick another" >&2
+    exit 2
+    ;;
+esac
+
+DATA="$WORK/route-$SEED"
+RUN="$WORK/run"
+test -f "$DATA/dataset.json" ||
+    "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --out "$DATA"
+"$EVPR" train --dataset "$DATA" --preset lite --stage retrieval --max-minutes "$MINUTES" \
+    --out "$RUN" --device "$DEVICE" --cache-dir "$WORK/cache"
+
+COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
+"$PY" - "$RUN" "$OUT" "$SEED" "$PLACES" "$COMMIT" <<'EOF'
+import json, sys
+from pathlib import Path
+
+from evpr.model.init_weights import write_init
+
+run, out, seed, places, commit = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+done = json.loads((run / "done.json").read_text())
+last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+source = {
+    "route_seeds": [seed],
+    "places": places,
+    "steps": done["steps"],
+    "minutes": round(done["minutes"], 1),
+    "val_r1": round(float(last["mean_r1"]), 3),
+    "commit": commit,
+    "built_by": "scripts/pretrain_lite.sh",
+}
+print(write_init(run / "best.pt", out, source), json.dumps(source))
+EOF
