@@ -15,7 +15,6 @@ MLP) is not carried: the re-ranker stage trains it, and its heads, on the new ro
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 from evpr.errors import ModelError
 from evpr.model.checkpoint import FORMAT as CKPT_FORMAT
 from evpr.model.network import CrossModalNet
+from evpr.runtime.hashing import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -79,14 +79,6 @@ def _read(path: Path) -> dict[str, Any]:
     return d
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
     """Copy the branch weights of ``path`` into ``model`` (in place, cast to its dtype).
 
@@ -98,7 +90,8 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
     path = Path(path)
     d = _read(path)
     src: dict[str, torch.Tensor] = d["state_dict"]
-    own = {k: v for k, v in model.state_dict().items() if k.startswith(BRANCHES)}
+    state = model.state_dict()
+    own = {k: v for k, v in state.items() if k.startswith(BRANCHES)}
     missing = [k for k in own if k not in src]
     wrong = [
         f"{k} {tuple(src[k].shape)} != {tuple(v.shape)}"
@@ -112,12 +105,11 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
             f"against {model.config.name!r}; {len(missing)} missing, {len(wrong)} of another "
             f"shape: {'; '.join(bad)})"
         )
-    state = model.state_dict()
     state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
     model.load_state_dict(state)
     info = {
         "path": str(path),
-        "sha256": _sha256(path),
+        "sha256": sha256_file(path),
         "tensors": len(own),
         "source": d.get("source", {"checkpoint": str(path)}),
     }
