@@ -7,14 +7,16 @@
 #
 # 1. evpr simulate --preset demo --seed $SEED --places $PLACES: 6 traverses (daytime ... night);
 #    640 places give 476 train places, 2.7 times the demo route's 174;
-# 2. evpr train --preset lite --stage retrieval --max-minutes $MINUTES (the retrieval stage:
-#    the re-ranker is trained on each route's own shortlists, so it is not pretrained);
-# 3. its best.pt (lite: the last validation) -> the slim float16 init file, with its provenance
-#    (seeds, places, steps, minutes, val Recall@1, commit) recorded inside it.
+# 2. evpr train --preset lite --max-minutes $MINUTES: the retrieval stage, then the re-ranker
+#    stage on its shortlists (30 epochs, about 6 minutes);
+# 3. the retrieval stage's network (retrieval.pt; lite: the last validation) and the re-ranker
+#    stage's heads and MLP (best.pt) -> the slim float16 init file, with its provenance
+#    (seeds, places, steps, minutes, val Recall@1, the re-ranker's val gain, commit) inside it.
 #
 # Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr).
-# About 10 minutes of simulation and MINUTES of training on 2 CPU cores. Every stage skips work
-# already done (delete WORK_DIR to redo it); the init file is written atomically.
+# About 10 minutes of simulation, MINUTES of retrieval training and 6 of the re-ranker on 2 CPU
+# cores. Every stage skips work already done (delete WORK_DIR to redo it); the init file is
+# written atomically.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -36,7 +38,7 @@ DATA="$WORK/route-$SEED"
 RUN="$WORK/run"
 test -f "$DATA/dataset.json" ||
     "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --out "$DATA"
-"$EVPR" train --dataset "$DATA" --preset lite --stage retrieval --max-minutes "$MINUTES" \
+"$EVPR" train --dataset "$DATA" --preset lite --max-minutes "$MINUTES" \
     --out "$RUN" --device "$DEVICE" --cache-dir "$WORK/cache"
 
 COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
@@ -49,14 +51,21 @@ from evpr.model.init_weights import write_init
 run, out, seed, places, commit = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 done = json.loads((run / "done.json").read_text())
 last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
+rerank = json.loads((run / "rerank" / "done.json").read_text())
 source = {
     "route_seeds": [seed],
     "places": places,
     "steps": done["steps"],
     "minutes": round(done["minutes"], 1),
     "val_r1": round(float(last["mean_r1"]), 3),
+    "reranker": {
+        "epochs": rerank["epochs"],
+        "minutes": round(rerank["minutes"], 1),
+        "val_gain": round(float(rerank["rerank_gain"]), 3),
+    },
     "commit": commit,
     "built_by": "scripts/pretrain_lite.sh",
 }
-print(write_init(run / "best.pt", out, source), json.dumps(source))
+path = write_init(run / "retrieval.pt", out, source, reranker=run / "best.pt")
+print(path, json.dumps(source))
 EOF

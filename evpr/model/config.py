@@ -25,6 +25,12 @@ VGG16_CONV5_3 += [512, 512, 512, "M", 512, 512, 512]
 
 #: What the classification head may read (``ModelConfig.cls_input``).
 CLS_INPUTS = ("backbone", "retrieval")
+#: Config fields of the re-ranker's trainable part: the classification heads of both branches,
+#: the Count Sketch and the MLP (``evpr train --set 'rerank_heads={...}'`` may change them).
+RERANKER_FIELDS = frozenset(
+    {"cls_input", "cls_channels", "cls_pool", "cls_dim", "cls_normalize", "sketch_dim",
+     "sketch_seed", "mlp_hidden", "mlp_init"}
+)  # fmt: skip
 
 
 @dataclass

@@ -9,8 +9,13 @@ other seeds than the ones we evaluate on; ``scripts/pretrain_lite.sh`` rebuilds 
 
 An init file (``evpr-init/1``) is a slim checkpoint: the model config and the branches'
 tensors (backbone, retrieval head, the joint classification head) in float16 (half the size;
-the k-means init they replace is far coarser), plus where they came from. The re-ranker (CBP +
-MLP) is not carried: the re-ranker stage trains it, and its heads, on the new route.
+the k-means init they replace is far coarser), plus where they came from. It may also carry a
+trained **re-ranker**: the classification heads of both branches and the MLP (and its fixed
+Count Sketch) of a re-ranker stage run on those branches, with the head config they were built
+to (``reranker = {"heads": {field: value}, "state_dict": {...}}``). The retrieval stage never
+loads it (its joint heads are the branches' own); the re-ranker stage starts from it when its
+heads have that config (:func:`load_reranker_init`), instead of fresh heads: on two routes that
+turned a test gain over retrieval of -0.003 / +0.003 into +0.018 / +0.017 (docs/training.md).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 
 from evpr.errors import ModelError
 from evpr.model.checkpoint import FORMAT as CKPT_FORMAT
+from evpr.model.config import RERANKER_FIELDS
 from evpr.model.network import CrossModalNet
 from evpr.runtime.hashing import sha256_file
 
@@ -34,6 +40,17 @@ FORMAT = "evpr-init/1"
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 #: State-dict prefixes an init carries: the two branches (one when they are shared).
 BRANCHES = ("event_branch.", "image_branch.")
+
+
+def is_reranker_key(key: str) -> bool:
+    """A state-dict key of the re-ranker's trainable part: a classification head or the
+    re-ranker (CBP + MLP)."""
+    return ".classification." in key or key.startswith("reranker.")
+
+
+def reranker_heads(config: dict[str, Any]) -> dict[str, Any]:
+    """The :data:`RERANKER_FIELDS` of a model config dict (what a carried re-ranker fits)."""
+    return {k: config.get(k) for k in sorted(RERANKER_FIELDS)}
 
 
 def pretrained_path(preset: str) -> Path:
@@ -117,21 +134,76 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
     return info
 
 
-def write_init(checkpoint: str | Path, out: str | Path, source: dict[str, Any]) -> Path:
+def load_reranker_init(model: CrossModalNet, path: str | Path) -> dict[str, Any] | None:
+    """Copy the re-ranker carried by ``path`` (classification heads + MLP) into ``model``.
+
+    Returns None, and changes nothing, when the file carries none or one built to other heads
+    than ``model``'s (:func:`reranker_heads`; a log line names the difference); a re-ranker
+    of the same heads but other tensor shapes is a ModelError. Otherwise
+    ``{"path", "sha256", "tensors", "heads"}``.
+    """
+    path = Path(path)
+    rr = _read(path).get("reranker")
+    if not isinstance(rr, dict) or not isinstance(rr.get("state_dict"), dict):
+        return None
+    own_heads = reranker_heads(model.config.to_dict())
+    if rr.get("heads") != own_heads:
+        diff = {k: v for k, v in (rr.get("heads") or {}).items() if own_heads.get(k) != v}
+        log.info("%s: its re-ranker has other heads (%s); the re-ranker starts afresh", path, diff)
+        return None
+    src: dict[str, torch.Tensor] = rr["state_dict"]
+    state = model.state_dict()
+    own = {k: v for k, v in state.items() if is_reranker_key(k)}
+    bad = [k for k, v in own.items() if k not in src or tuple(src[k].shape) != tuple(v.shape)]
+    if bad:
+        raise ModelError(f"{path}: its re-ranker does not fit this network ({bad[:4]})")
+    state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
+    model.load_state_dict(state)
+    log.info("initial re-ranker: %d tensors from %s", len(own), path)
+    return {"path": str(path), "sha256": sha256_file(path), "tensors": len(own), "heads": own_heads}
+
+
+def _half(sd: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in sd.items()}
+
+
+def write_init(
+    checkpoint: str | Path,
+    out: str | Path,
+    source: dict[str, Any],
+    reranker: str | Path | None = None,
+) -> Path:
     """Write the slim init file of ``checkpoint`` to ``out`` (atomically): its config and
     branch tensors in float16 (integer buffers as they are), with ``source`` (where the
-    weights came from: route seeds, steps, commit) recorded in it."""
+    weights came from: route seeds, steps, commit) recorded in it.
+
+    ``reranker``: a re-ranker stage's checkpoint trained on ``checkpoint`` (the same frozen
+    backbones and retrieval heads, else a ModelError); its heads and MLP are carried too.
+    """
     d = _read(Path(checkpoint))
-    sd = {
-        k: (v.half() if v.is_floating_point() else v).contiguous()
-        for k, v in d["state_dict"].items()
-        if k.startswith(BRANCHES)
-    }
-    if not sd:
+    branches = {k: v for k, v in d["state_dict"].items() if k.startswith(BRANCHES)}
+    if not branches:
         raise ModelError(f"{checkpoint}: no branch weights")
+    doc = {"format": FORMAT, "config": d["config"], "state_dict": _half(branches)}
+    if reranker is not None:
+        r = _read(Path(reranker))
+        rsd = r["state_dict"]
+        moved = [
+            k
+            for k, v in branches.items()
+            if not is_reranker_key(k) and (k not in rsd or not torch.equal(rsd[k], v))
+        ]
+        if moved:
+            raise ModelError(
+                f"{reranker}: not a re-ranker trained on {checkpoint} (other retrieval "
+                f"weights: {moved[:3]})"
+            )
+        heads = {k: v for k, v in rsd.items() if is_reranker_key(k)}
+        doc["reranker"] = {"heads": reranker_heads(r["config"]), "state_dict": _half(heads)}
+    doc["source"] = source
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    torch.save({"format": FORMAT, "config": d["config"], "state_dict": sd, "source": source}, tmp)
+    torch.save(doc, tmp)
     os.replace(tmp, out)
     return out

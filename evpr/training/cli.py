@@ -67,7 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="CKPT|pretrained",
         help="start both branches from a checkpoint or init file of the same architecture, or "
-        "from the preset's shipped pretrained weights ('pretrained'; docs/training.md)",
+        "from the preset's shipped pretrained weights ('pretrained'; docs/training.md); the "
+        "re-ranker stage starts from the re-ranker it carries, if any",
     )
     p.add_argument(
         "--set",

@@ -206,7 +206,9 @@ def main(
             checkpoint or init file of the same architecture, or ``"pretrained"``: the
             preset's shipped weights (:mod:`evpr.model.init_weights`); NetVLAD's k-means
             initialisation is then skipped, and the learning rate defaults to
-            :data:`FINETUNE_LR` (``lr`` overrides it). Recorded in ``config.json``.
+            :data:`FINETUNE_LR` (``lr`` overrides it). Recorded in ``config.json``. The
+            re-ranker stage's fresh heads start from the re-ranker the file carries, if it has
+            one built to the same heads (with ``stage="rerank"`` that is all it is used for).
         threads: CPU threads for torch and OpenCV (None: torch's default). On a 2-core machine
             shared with other work, 1 thread was 1.3-5x faster per step than 2 (OpenMP threads
             spin while their partner is descheduled); see docs/training.md.
@@ -227,11 +229,13 @@ def main(
         raise EvprError(f"stage={stage!r}: expected one of {', '.join(STAGES)}")
     if (stage == "rerank") != (from_checkpoint is not None):
         raise EvprError("--from CKPT goes with --stage rerank, and --stage rerank needs it")
-    if init is not None and (stage == "rerank" or vgg_weights is not None):
-        raise EvprError("--init starts a retrieval stage: not with --stage rerank or --vgg-weights")
+    if init is not None and vgg_weights is not None:
+        raise EvprError("--init and --vgg-weights both start the branches: give one")
     _, t_over, r_over = _split_overrides(overrides)
     if stage == "rerank":  # the stage's defaults are those of the checkpoint's preset
         preset = read_checkpoint(from_checkpoint)["config"].get("name", preset)
+        if init is not None:  # its carried re-ranker only (the branches are the checkpoint's)
+            args["init"] = str(resolve_init(init, preset))
     else:  # bad options fail before anything is written
         if init is not None:
             args["init"] = str(resolve_init(init, preset))
@@ -257,7 +261,18 @@ def main(
     try:
         store, dev = None, select_device(device)
         if stage == "rerank":
-            return _rerank_stage(from_checkpoint, dataset, out, rcfg, dev, seed, resume, overwrite)
+            return _rerank_stage(
+                from_checkpoint,
+                dataset,
+                out,
+                rcfg,
+                dev,
+                seed,
+                resume,
+                overwrite,
+                None,
+                args["init"],
+            )
         if not finished:
             _, store = _run(dict(args, dataset=dataset, out=out, best=best, dev=dev), overrides, t0)
         if stage == "retrieval":
@@ -270,8 +285,9 @@ def main(
             return out / "best.pt"
         resume_stage = (rdir / "last.pt").is_file()
         rbest = _rerank_stage(
-            out / RETRIEVAL_BEST, dataset, rdir, rcfg, dev, seed, resume_stage, False, store
-        )
+            out / RETRIEVAL_BEST, dataset, rdir, rcfg, dev, seed, resume_stage, False, store,
+            args["init"],
+        )  # fmt: skip
         tmp = out / f"best.pt.tmp-{os.getpid()}"
         shutil.copyfile(rbest, tmp)
         os.replace(tmp, out / "best.pt")
@@ -293,11 +309,16 @@ def _rerank_stage(
     resume: bool,
     overwrite: bool,
     store: InputStore | None = None,
+    init: str | None = None,
 ) -> Path:
-    """The re-ranker stage on ``checkpoint`` (imported here: only runs that have it)."""
+    """The re-ranker stage on ``checkpoint`` (imported here: only runs that have it); ``init``:
+    the run's ``--init`` file, whose carried re-ranker the stage's fresh heads start from."""
     from evpr.training.rerank.stage import main as stage_main
 
-    return stage_main(checkpoint, dataset, out, cfg, dev, resume, overwrite, seed, store)
+    return stage_main(
+        checkpoint, dataset, out, cfg, dev, resume, overwrite, seed, store,
+        None if init is None else Path(init),
+    )  # fmt: skip
 
 
 def _run(a: dict[str, Any], overrides: dict[str, Any], t0: float) -> tuple[Path, InputStore]:

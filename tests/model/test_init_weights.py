@@ -14,7 +14,9 @@ from evpr.model.init_weights import (
     BRANCHES,
     FORMAT,
     PRETRAINED_DIR,
+    is_reranker_key,
     load_init,
+    load_reranker_init,
     pretrained_path,
     resolve_init,
     write_init,
@@ -94,6 +96,50 @@ def test_the_shipped_lite_weights_fit_the_lite_preset():
     src = info["source"]
     assert {"route_seeds", "places", "steps", "commit"} <= set(src)
     assert not {0, 1, 2} & set(src["route_seeds"])  # never the routes we evaluate on
+    # and the re-ranker its stage trained, built to the heads lite's stage builds
+    from evpr.training.rerank.config import rerank_config
+
+    heads = get_preset("lite", **rerank_config("lite").heads)
+    assert load_reranker_init(CrossModalNet(heads), path)["tensors"] > 0
+    assert load_reranker_init(model, path) is None  # the joint heads: another input
+    assert src["reranker"]["epochs"] > 0
+
+
+def _reranker(model):
+    return {k: v.clone() for k, v in model.state_dict().items() if is_reranker_key(k)}
+
+
+def test_an_init_file_carries_the_reranker_trained_on_its_branches(tiny_checkpoint, tmp_path):
+    """``write_init(..., reranker=)`` adds a re-ranker stage's heads and MLP; they load into a
+    network of the same heads only, and only from a stage run on the same branches."""
+    run = tiny_checkpoint.parent  # retrieval.pt and the re-ranker stage's best.pt
+    path = write_init(run / "retrieval.pt", tmp_path / "init.pt", {}, reranker=tiny_checkpoint)
+    d = torch.load(path, weights_only=True)
+    assert d["reranker"]["heads"]["cls_pool"] == d["config"]["cls_pool"]
+    assert all(is_reranker_key(k) for k in d["reranker"]["state_dict"])
+    stage, _ = load_checkpoint(tiny_checkpoint)
+    torch.manual_seed(3)
+    fresh = CrossModalNet(stage.config)
+    branches = {k: v for k, v in _branches(fresh).items() if not is_reranker_key(k)}
+    info = load_reranker_init(fresh, path)
+    assert info["tensors"] == len(_reranker(stage)) and len(info["sha256"]) == 64
+    for k, v in _reranker(stage).items():
+        torch.testing.assert_close(fresh.state_dict()[k], v, atol=2e-3, rtol=2e-3)
+    for k, v in branches.items():  # the branches are load_init's business, not this one's
+        assert torch.equal(fresh.state_dict()[k], v)
+    other = CrossModalNet(get_preset("tiny", mlp_hidden=[12, 6]))
+    before = _reranker(other)
+    assert load_reranker_init(other, path) is None  # other heads: they start afresh
+    assert all(torch.equal(v, before[k]) for k, v in _reranker(other).items())
+    assert load_reranker_init(fresh, write_init(tiny_checkpoint, tmp_path / "b.pt", {})) is None
+    # a re-ranker trained on other branches is refused
+    moved = torch.load(run / "retrieval.pt", weights_only=False)
+    key = next(k for k in moved["state_dict"] if "backbone" in k)
+    moved["state_dict"][key] = moved["state_dict"][key] + 1.0
+    torch.save(moved, tmp_path / "moved.pt")
+    with pytest.raises(ModelError, match="not a re-ranker trained on"):
+        write_init(tmp_path / "moved.pt", tmp_path / "c.pt", {}, reranker=tiny_checkpoint)
+    assert not (tmp_path / "c.pt").exists()
 
 
 def test_training_from_an_init(tiny_checkpoint, tiny_dataset, tmp_path):
@@ -135,8 +181,12 @@ def test_init_arguments_are_checked_before_anything_is_written(
         ({"init": "pretrained", "preset": "paper"}, "no pretrained weights"),
         ({"init": str(tiny_checkpoint), "vgg_weights": tiny_checkpoint}, "--vgg-weights"),
         (
-            {"init": str(tiny_checkpoint), "stage": "rerank", "from_checkpoint": tiny_checkpoint},
-            "--stage rerank",
+            {
+                "init": str(tmp_path / "gone.pt"),
+                "stage": "rerank",
+                "from_checkpoint": tiny_checkpoint,
+            },
+            "no such file",
         ),
     ):
         kw.setdefault("preset", "tiny")

@@ -386,3 +386,40 @@ def test_fused_weights_start_at_the_trained_one(tiny_checkpoint, tiny_dataset, t
         assert ws[0] == 0.0 and round(learnt, 3) in ws
         assert all(w >= min(learnt, 8.0) - 1e-3 for w in ws[1:])
         assert {16.0, 32.0, 64.0, 128.0} <= set(ws) and 4.0 not in ws
+
+
+def test_stage_starts_from_a_carried_reranker(tiny_checkpoint, tiny_dataset, tmp_path):
+    """With ``init`` carrying a re-ranker of the same heads, the stage's heads start from it
+    (its epoch 0 scores what the carried re-ranker scored), in ``--stage rerank`` and in a
+    whole run; without one, or with one of other heads, they start fresh."""
+    from evpr.model.init_weights import write_init
+
+    heads = {"rerank_heads": {"cls_input": "retrieval"}}
+    _stage(tiny_checkpoint, tiny_dataset, tmp_path / "a", **LEARNING_RUN, **heads)
+    trained = _metrics(tmp_path / "a" / "metrics.jsonl")
+    assert trained[-1]["train_auc"] > trained[0]["train_auc"] + 0.1
+    init = write_init(
+        tiny_checkpoint.parent / "retrieval.pt", tmp_path / "init.pt", {},
+        reranker=tmp_path / "a" / "best.pt",
+    )  # fmt: skip
+    run = dict(LEARNING_RUN, rerank_epochs=1, **heads)
+    _stage(tiny_checkpoint, tiny_dataset, tmp_path / "b", init=str(init), **run)
+    m = _metrics(tmp_path / "b" / "metrics.jsonl")
+    assert m[0]["train_auc"] == pytest.approx(trained[-1]["train_auc"], abs=0.02)
+    conf = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert conf["init"]["path"] == str(init) and conf["init"]["tensors"] > 0
+    # other heads than the carried ones: fresh heads, as without init
+    _stage(
+        tiny_checkpoint,
+        tiny_dataset,
+        tmp_path / "c",
+        init=str(init),
+        **dict(run, rerank_heads={"cls_input": "retrieval", "cls_dim": 16}),
+    )
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["init"] is None
+    # a whole run hands its --init to the re-ranker stage
+    whole = train_main(
+        dataset=tiny_dataset, out=tmp_path / "d", preset="tiny", device="cpu", max_steps=2,
+        init=str(init), **run,
+    )  # fmt: skip
+    assert json.loads((whole.parent / "rerank" / "config.json").read_text())["init"]["tensors"]

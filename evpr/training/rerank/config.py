@@ -7,14 +7,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from evpr.errors import EvprError
+from evpr.model.config import RERANKER_FIELDS
 
 #: ``evpr train --set rerank_<field>=...`` sets a field of :class:`RerankConfig`.
 PREFIX = "rerank_"
 #: Model config fields ``RerankConfig.heads`` may change: the re-ranker's trainable part.
-HEAD_FIELDS = frozenset(
-    {"cls_input", "cls_channels", "cls_pool", "cls_dim", "cls_normalize", "sketch_dim",
-     "sketch_seed", "mlp_hidden", "mlp_init"}
-)  # fmt: skip
+HEAD_FIELDS = RERANKER_FIELDS
 
 
 @dataclass

@@ -41,6 +41,7 @@ from evpr.errors import EvprError
 from evpr.events.frame import FrameConfig
 from evpr.model.checkpoint import read_checkpoint, save_checkpoint
 from evpr.model.config import ModelConfig
+from evpr.model.init_weights import is_reranker_key, load_reranker_init
 from evpr.model.network import CrossModalNet, calibrate_batchnorm
 from evpr.scoring import DISTANCE_WEIGHTS, candidate_sq_distances
 from evpr.training.data import InputStore, latlon
@@ -276,11 +277,6 @@ class RerankStage:
         self.rng.bit_generator.state = st["rng"]
 
 
-def _is_head(key: str) -> bool:
-    """A state-dict key of the re-ranker's trainable part (or of its fixed Count Sketch)."""
-    return ".classification." in key or key.startswith("reranker.")
-
-
 def _load_model(cfg: ModelConfig, state: dict[str, Any], new_heads: bool) -> CrossModalNet:
     """The network of ``cfg`` with the checkpoint's weights; with ``new_heads`` its heads and
     re-ranker keep their fresh initialisation (they have another shape)."""
@@ -288,8 +284,10 @@ def _load_model(cfg: ModelConfig, state: dict[str, Any], new_heads: bool) -> Cro
     if not new_heads:
         model.load_state_dict(state)
         return model
-    res = model.load_state_dict({k: v for k, v in state.items() if not _is_head(k)}, strict=False)
-    if res.unexpected_keys or not all(_is_head(k) for k in res.missing_keys):
+    res = model.load_state_dict(
+        {k: v for k, v in state.items() if not is_reranker_key(k)}, strict=False
+    )
+    if res.unexpected_keys or not all(is_reranker_key(k) for k in res.missing_keys):
         raise EvprError(f"the checkpoint does not fit this network: {res}")
     return model
 
@@ -304,6 +302,7 @@ def main(
     overwrite: bool = False,
     seed: int = 0,
     store: InputStore | None = None,
+    init: Path | None = None,
 ) -> Path:
     """Train the re-ranker of ``checkpoint`` (retrieval frozen); returns ``out/best.pt``.
 
@@ -316,6 +315,9 @@ def main(
         device: a torch device (``evpr.model.device.select_device``).
         store: the retrieval stage's :class:`InputStore` when run after it (its event frames
             are reused); built here otherwise.
+        init: an init file or checkpoint (``evpr train --init``) whose carried re-ranker the
+            heads start from when they would start fresh and it was built to the same heads
+            (:func:`evpr.model.init_weights.load_reranker_init`); else fresh heads.
     """
     t0 = time.monotonic()
     from evpr.model.device import amp_enabled, select_device
@@ -339,8 +341,14 @@ def main(
     if store is None or store.spec != spec:
         frame = FrameConfig.from_dict(spec["event"].get("frame") or {})
         store = InputStore(ds, spec, frame, float(tcfg.get("cache_scale", 1.25)))
-    model = _load_model(mcfg, ckpt["state_dict"], bool(cfg.heads))
-    if cfg.heads and mcfg.cls_input == "retrieval" and not model.config.share_branches:
+    # heads of another shape are built anew; a checkpoint whose heads already have the shape
+    # asked for (a re-ranker stage's, or pretrained ones) is trained on
+    new_heads = any(ckpt["config"].get(k) != v for k, v in cfg.heads.items())
+    model = _load_model(mcfg, ckpt["state_dict"], new_heads)
+    started = load_reranker_init(model, Path(init)) if init is not None and new_heads else None
+    if started is not None:
+        log.info("re-ranker stage: heads and MLP start from %s", init)
+    elif new_heads and mcfg.cls_input == "retrieval" and not model.config.share_branches:
         # both heads read the retrieval head's local features, which the triplet loss aligned
         # across the modalities: heads started alike give aligned classification features
         # from the first step (independently drawn heads: +0.025 on test against +0.034, four
@@ -352,7 +360,7 @@ def main(
     (out / "config.json").write_text(
         json.dumps(
             {"rerank": cfg.to_dict(), "from": str(checkpoint), "dataset": str(ds.root),
-             "device": str(dev), "seed": seed, "model": mcfg.to_dict()},
+             "device": str(dev), "seed": seed, "model": mcfg.to_dict(), "init": started},
             indent=2,
         ) + "\n"
     )  # fmt: skip
