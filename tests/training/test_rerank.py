@@ -373,19 +373,29 @@ def test_heads_on_retrieval_features_learn_and_export(tiny_checkpoint, tiny_data
     assert mj["config"]["cls_input"] == "retrieval"
 
 
-def test_fused_weights_start_at_the_trained_one(tiny_checkpoint, tiny_dataset, tmp_path):
-    """With the loss on the fused score, val is offered the classifier's order (0), the learnt
-    weight and the grid's weights above the trained one, never a smaller one."""
+@pytest.mark.parametrize("factor", [1.0, 4.0])
+def test_fused_weights_start_at_a_multiple_of_the_trained_one(
+    tiny_checkpoint, tiny_dataset, tmp_path, factor
+):
+    """With the loss on the fused score, val is offered the classifier's order (0) and the
+    grid's weights from ``min_weight_factor`` x the trained one up (with factor 1, the learnt
+    weight too), never a smaller one."""
     _stage(
         tiny_checkpoint, tiny_dataset, tmp_path / "stage", rerank_epochs=2,
-        rerank_residual_weight=8.0,
+        rerank_residual_weight=8.0, rerank_min_weight_factor=factor,
     )  # fmt: skip
     for x in _metrics(tmp_path / "stage" / "metrics.jsonl"):
         ws = sorted(float(w) for w in x["fusion"]["table"])
         learnt = x["learnt_distance_weight"]
-        assert ws[0] == 0.0 and round(learnt, 3) in ws
-        assert all(w >= min(learnt, 8.0) - 1e-3 for w in ws[1:])
-        assert {16.0, 32.0, 64.0, 128.0} <= set(ws) and 4.0 not in ws
+        assert ws[0] == 0.0
+        assert all(w >= factor * min(learnt, 8.0) - 1e-3 for w in ws[1:])
+        assert {32.0, 64.0, 128.0} <= set(ws) and 4.0 not in ws
+        if factor == 1.0:
+            assert round(learnt, 3) in ws and 16.0 in ws
+        else:
+            assert 16.0 not in ws and round(learnt, 3) not in ws
+    with pytest.raises(EvprError, match="min_weight_factor"):
+        _stage(tiny_checkpoint, tiny_dataset, tmp_path / "x", rerank_min_weight_factor=0.5)
 
 
 def test_stage_starts_from_a_carried_reranker(tiny_checkpoint, tiny_dataset, tmp_path):

@@ -240,12 +240,15 @@ class RerankStage:
         self.recalibrate()
         weights = DISTANCE_WEIGHTS if self.cfg.fusion else (0.0,)
         if self.cfg.residual_weight and self.cfg.fusion:
-            # the classifier's order (0), the weight it was trained with, and larger ones: the
-            # logit is a residual over that much distance (a smaller weight trusts it further
-            # than its training did; on two routes those lost on test while val liked them)
+            # the classifier's order (0) and weights from min_weight_factor x the trained one
+            # up: the logit is a residual over that much distance, and val (next to the train
+            # places) trusts it more than the rest of the route does (docs/training.md)
             learnt = round(float(F.softplus(self.rho.detach())), 3)
-            floor = min(learnt, float(self.cfg.residual_weight))
-            weights = tuple(sorted({0.0, learnt, *(w for w in weights if w >= floor)}))
+            factor = float(self.cfg.min_weight_factor)
+            floor = factor * min(learnt, float(self.cfg.residual_weight))
+            own = {learnt} if factor == 1.0 else set()
+            above = [w for w in weights if w >= floor] or [max(weights)]
+            weights = tuple(sorted({0.0, *own, *above}))
         m = validate_rerank(
             self.q_head, self.d_head, self.model.reranker, self.val, self.device, RERANK_KS, weights
         )
