@@ -15,7 +15,8 @@ Count Sketch) of a re-ranker stage run on those branches, with the head config t
 to (``reranker = {"heads": {field: value}, "state_dict": {...}}``). The retrieval stage never
 loads it (its joint heads are the branches' own); the re-ranker stage starts from it when its
 heads have that config (:func:`load_reranker_init`), instead of fresh heads: on two routes that
-turned a test gain over retrieval of -0.003 / +0.003 into +0.018 / +0.017 (docs/training.md).
+turned a test gain over retrieval of +0.002 / +0.006 into +0.015 / +0.010 (two stage seeds
+each; docs/training.md).
 """
 
 from __future__ import annotations
