@@ -102,14 +102,24 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
 
     Every branch tensor of ``model`` must be in the file with the same shape: a different
     architecture (another preset, other input sizes, shared against separate branches) is a
-    ModelError naming the first mismatches, never a partial load. Returns what was loaded:
-    ``{"path", "sha256", "tensors", "source"}`` (``source``: the file's own provenance).
+    ModelError naming the first mismatches, never a partial load. The one exception: when the
+    file's classification heads were built to another head config (a re-ranker stage's
+    checkpoint, ``lite``: on the local features), the model's stay as they are. Returns what
+    was loaded: ``{"path", "sha256", "tensors", "classification_heads", "source"}``
+    (``source``: the file's own provenance).
     """
     path = Path(path)
     d = _read(path)
     src: dict[str, torch.Tensor] = d["state_dict"]
     state = model.state_dict()
-    own = {k: v for k, v in state.items() if k.startswith(BRANCHES)}
+    # a re-ranker stage's checkpoint has its classification heads built to the stage's config
+    # (lite: on the local features), not to the joint training's: those stay fresh here
+    other_heads = reranker_heads(d["config"]) != reranker_heads(model.config.to_dict())
+    own = {
+        k: v
+        for k, v in state.items()
+        if k.startswith(BRANCHES) and not (other_heads and is_reranker_key(k))
+    }
     missing = [k for k in own if k not in src]
     wrong = [
         f"{k} {tuple(src[k].shape)} != {tuple(v.shape)}"
@@ -129,14 +139,19 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
         "path": str(path),
         "sha256": sha256_file(path),
         "tensors": len(own),
+        "classification_heads": not other_heads,
         "source": d.get("source", {"checkpoint": str(path)}),
     }
-    log.info("initial weights: %d tensors of both branches from %s", len(own), path)
+    log.info(
+        "initial weights: %d tensors of both branches from %s%s", len(own), path,
+        " (its classification heads have another config: those start fresh)" if other_heads else "",
+    )  # fmt: skip
     return info
 
 
 def load_reranker_init(model: CrossModalNet, path: str | Path) -> dict[str, Any] | None:
-    """Copy the re-ranker carried by ``path`` (classification heads + MLP) into ``model``.
+    """Copy the re-ranker carried by ``path`` (classification heads + MLP) into ``model``: an
+    init file's ``reranker``, or a whole checkpoint's own heads and MLP.
 
     Returns None, and changes nothing, when the file carries none or one built to other heads
     than ``model``'s (:func:`reranker_heads`; a log line names the difference); a re-ranker
@@ -144,7 +159,11 @@ def load_reranker_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]
     ``{"path", "sha256", "tensors", "heads"}``.
     """
     path = Path(path)
-    rr = _read(path).get("reranker")
+    d = _read(path)
+    rr = d.get("reranker")
+    if rr is None and d.get("format") == CKPT_FORMAT:  # a whole network: its own re-ranker
+        sd = {k: v for k, v in d["state_dict"].items() if is_reranker_key(k)}
+        rr = {"heads": reranker_heads(d["config"]), "state_dict": sd}
     if not isinstance(rr, dict) or not isinstance(rr.get("state_dict"), dict):
         return None
     own_heads = reranker_heads(model.config.to_dict())

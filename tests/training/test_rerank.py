@@ -433,3 +433,12 @@ def test_stage_starts_from_a_carried_reranker(tiny_checkpoint, tiny_dataset, tmp
         init=str(init), **run,
     )  # fmt: skip
     assert json.loads((whole.parent / "rerank" / "config.json").read_text())["init"]["tensors"]
+    # a re-ranker stage's own checkpoint as --init: its branches (the joint heads, built to
+    # another config, stay fresh) and its re-ranker
+    whole = train_main(
+        dataset=tiny_dataset, out=tmp_path / "e", preset="tiny", device="cpu", max_steps=2,
+        init=str(tmp_path / "a" / "best.pt"), **run,
+    )  # fmt: skip
+    conf = json.loads((whole.parent / "config.json").read_text())["init"]
+    assert conf["tensors"] > 0 and conf["classification_heads"] is False
+    assert json.loads((whole.parent / "rerank" / "config.json").read_text())["init"]["tensors"]
