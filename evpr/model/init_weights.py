@@ -78,6 +78,30 @@ def resolve_init(init: str | Path, preset: str) -> Path:
     return path
 
 
+def _mismatches(own: dict[str, torch.Tensor], src: dict[str, torch.Tensor]) -> tuple[list, list]:
+    """Keys of ``own`` absent from ``src``, and ``"key (src shape) != (own shape)"`` of those
+    present with another shape."""
+    missing = [k for k in own if k not in src]
+    wrong = [
+        f"{k} {tuple(src[k].shape)} != {tuple(v.shape)}"
+        for k, v in own.items()
+        if k in src and tuple(src[k].shape) != tuple(v.shape)
+    ]
+    return missing, wrong
+
+
+def _copy_into(
+    model: CrossModalNet,
+    state: dict[str, torch.Tensor],
+    own: dict[str, torch.Tensor],
+    src: dict[str, torch.Tensor],
+) -> None:
+    """Load ``src``'s tensors of the keys of ``own`` into ``model`` (its ``state`` updated),
+    each cast to the model's dtype."""
+    state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
+    model.load_state_dict(state)
+
+
 def _read(path: Path) -> dict[str, Any]:
     try:  # an init file holds tensors, strings and numbers only: no code is unpickled
         d = torch.load(path, map_location="cpu", weights_only=True)
@@ -120,12 +144,7 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
         for k, v in state.items()
         if k.startswith(BRANCHES) and not (other_heads and is_reranker_key(k))
     }
-    missing = [k for k in own if k not in src]
-    wrong = [
-        f"{k} {tuple(src[k].shape)} != {tuple(v.shape)}"
-        for k, v in own.items()
-        if k in src and tuple(src[k].shape) != tuple(v.shape)
-    ]
+    missing, wrong = _mismatches(own, src)
     if missing or wrong:
         bad = (missing + wrong)[:4]
         raise ModelError(
@@ -133,8 +152,7 @@ def load_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]:
             f"against {model.config.name!r}; {len(missing)} missing, {len(wrong)} of another "
             f"shape: {'; '.join(bad)})"
         )
-    state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
-    model.load_state_dict(state)
+    _copy_into(model, state, own, src)
     info = {
         "path": str(path),
         "sha256": sha256_file(path),
@@ -174,11 +192,12 @@ def load_reranker_init(model: CrossModalNet, path: str | Path) -> dict[str, Any]
     src: dict[str, torch.Tensor] = rr["state_dict"]
     state = model.state_dict()
     own = {k: v for k, v in state.items() if is_reranker_key(k)}
-    bad = [k for k, v in own.items() if k not in src or tuple(src[k].shape) != tuple(v.shape)]
-    if bad:
-        raise ModelError(f"{path}: its re-ranker does not fit this network ({bad[:4]})")
-    state.update({k: src[k].to(dtype=v.dtype) for k, v in own.items()})
-    model.load_state_dict(state)
+    missing, wrong = _mismatches(own, src)
+    if missing or wrong:
+        raise ModelError(
+            f"{path}: its re-ranker does not fit this network ({(missing + wrong)[:4]})"
+        )
+    _copy_into(model, state, own, src)
     log.info("initial re-ranker: %d tensors from %s", len(own), path)
     return {"path": str(path), "sha256": sha256_file(path), "tensors": len(own), "heads": own_heads}
 

@@ -262,17 +262,9 @@ def main(
         store, dev = None, select_device(device)
         if stage == "rerank":
             return _rerank_stage(
-                from_checkpoint,
-                dataset,
-                out,
-                rcfg,
-                dev,
-                seed,
-                resume,
-                overwrite,
-                None,
-                args["init"],
-            )
+                from_checkpoint, dataset, out, rcfg, dev, seed, resume, overwrite,
+                init=args["init"],
+            )  # fmt: skip
         if not finished:
             _, store = _run(dict(args, dataset=dataset, out=out, best=best, dev=dev), overrides, t0)
         if stage == "retrieval":
@@ -286,7 +278,7 @@ def main(
         resume_stage = (rdir / "last.pt").is_file()
         rbest = _rerank_stage(
             out / RETRIEVAL_BEST, dataset, rdir, rcfg, dev, seed, resume_stage, False, store,
-            args["init"],
+            init=args["init"],
         )  # fmt: skip
         tmp = out / f"best.pt.tmp-{os.getpid()}"
         shutil.copyfile(rbest, tmp)

@@ -11,8 +11,6 @@ from evpr.model.config import RERANKER_FIELDS
 
 #: ``evpr train --set rerank_<field>=...`` sets a field of :class:`RerankConfig`.
 PREFIX = "rerank_"
-#: Model config fields ``RerankConfig.heads`` may change: the re-ranker's trainable part.
-HEAD_FIELDS = RERANKER_FIELDS
 
 
 @dataclass
@@ -74,9 +72,10 @@ class RerankConfig:
             directory.
         batch_embed: batch size of the feature extraction.
         heads: model config overrides of the classification heads and the re-ranker
-            (:data:`HEAD_FIELDS`, e.g. ``{"cls_pool": [4, 4]}``): those modules are built anew
-            (freshly initialised) to that shape; the rest of the network is the
-            checkpoint's. Empty (default): the checkpoint's heads, trained on.
+            (:data:`evpr.model.config.RERANKER_FIELDS`, e.g. ``{"cls_pool": [4, 4]}``): those
+            modules are built anew (freshly initialised) to that shape, unless the checkpoint's
+            already have it; the rest of the network is the checkpoint's. Empty (default): the
+            checkpoint's heads, trained on.
         train_heads: train the classification heads with the MLP (False: the MLP alone, on
             the checkpoint's classification features).
     """
@@ -121,10 +120,10 @@ class RerankConfig:
             raise EvprError(f"rerank random_negatives must be >= 0, got {self.random_negatives!r}")
         if self.max_minutes is not None and not self.max_minutes > 0:
             raise EvprError(f"rerank max_minutes must be positive, got {self.max_minutes!r}")
-        if not isinstance(self.heads, dict) or set(self.heads) - HEAD_FIELDS:
-            bad = sorted(set(self.heads) - HEAD_FIELDS) if isinstance(self.heads, dict) else []
+        if not isinstance(self.heads, dict) or set(self.heads) - RERANKER_FIELDS:
+            bad = sorted(set(self.heads) - RERANKER_FIELDS) if isinstance(self.heads, dict) else []
             raise EvprError(
-                f"rerank heads must be a dict of {sorted(HEAD_FIELDS)}, got {self.heads!r}"
+                f"rerank heads must be a dict of {sorted(RERANKER_FIELDS)}, got {self.heads!r}"
                 + (f" ({bad} cannot change)" if bad else "")
             )
         if not self.residual_weight >= 0 or not self.listwise_weight >= 0:
