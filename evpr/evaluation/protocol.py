@@ -125,12 +125,19 @@ class QuerySetResult:
         chance: ``{N: chance Recall@N}`` over the same queries.
         n_queries: answerable queries (at least one database sample within the radius).
         n_unanswerable: queries excluded because no database sample is within the radius.
+        errors: answerable queries whose first answer is wrong (1 - Recall@1, counted).
+        error_m: the median distance in metres from those queries to their wrong first
+            answer (NaN without errors): 35-70 m is a near miss, hundreds of metres a
+            look-alike elsewhere on the route (docs/training.md, "Where the retriever's errors
+            are").
     """
 
     recall: dict[int, float]
     chance: dict[int, float]
     n_queries: int
     n_unanswerable: int
+    errors: int = 0
+    error_m: float = float("nan")
 
     def to_dict(self) -> dict:
         return {
@@ -138,6 +145,8 @@ class QuerySetResult:
             "chance": {str(k): v for k, v in self.chance.items()},
             "n_queries": self.n_queries,
             "n_unanswerable": self.n_unanswerable,
+            "errors": self.errors,
+            "error_m": self.error_m,
         }
 
 
@@ -160,13 +169,22 @@ def score_ranking(
     from evpr.training.recall import recall_at_n
 
     r = recall_at_n(ranked, query_latlon, db_latlon, ns, radius_m)
-    pos = ground_truth(query_latlon, db_latlon, radius_m)
-    pos = pos[pos.any(axis=1)]
+    dist = pairwise_m(query_latlon, db_latlon)  # (Q, M) metres
+    pos = dist <= float(radius_m)
+    ok = pos.any(axis=1)
+    top = np.asarray(ranked, dtype=np.int64)[:, 0]  # -1: padding, no answer
+    first = np.full(len(top), np.nan)
+    if dist.shape[1]:
+        first = np.where(top >= 0, dist[np.arange(len(dist)), np.clip(top, 0, None)], np.nan)
+    wrong = ok & ~(first <= float(radius_m))
+    far = first[wrong & np.isfinite(first)]
     return QuerySetResult(
         recall={int(k): float(v) for k, v in r["recall"].items()},
-        chance=chance_recall(pos, ns),
+        chance=chance_recall(pos[ok], ns),
         n_queries=int(r["n_queries"]),
         n_unanswerable=int(r["n_unanswerable"]),
+        errors=int(wrong.sum()),
+        error_m=float(np.median(far)) if far.size else float("nan"),
     )
 
 

@@ -143,6 +143,38 @@ def per_traverse_table(results: dict[str, Any]) -> str:
     return recall_table(results, method_order(results["methods"]), level="traverses")
 
 
+def error_table(results: dict[str, Any], level: str = "traverses") -> str | None:
+    """Where the first answers go wrong: per method and column, the queries whose first
+    answer is wrong and the median distance from the query to it (``errors @ error_m``), or
+    None when ``results`` predate those fields."""
+    present = [
+        k
+        for k in method_order(results["methods"])
+        if any("errors" in b for b in results["methods"][k].get(level, {}).values())
+    ]
+    if not present:
+        return None
+    columns = (
+        results["protocol"]["scenarios"]
+        if level == "scenarios"
+        else list(results["protocol"]["traverses"])
+    )
+    lines = ["| Methods | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
+    for key in present:
+        label = results["methods"][key].get("label", METHOD_LABELS.get(key, key))
+        cells = []
+        for col in columns:
+            b = results["methods"][key].get(level, {}).get(col) or {}
+            n, m = b.get("errors"), b.get("error_m")
+            if n is None:
+                cells.append("-")
+            else:
+                far = m is not None and math.isfinite(m)
+                cells.append(f"{n} @ {m:.0f} m" if far else f"{n}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def markdown_report(results: dict[str, Any]) -> str:
     """Table II, Table III and the per-traverse table with their captions, as markdown."""
     p = results["protocol"]
@@ -190,6 +222,19 @@ def markdown_report(results: dict[str, Any]) -> str:
             "",
         ]
     parts += ["### Per traverse", "", per_traverse_table(results), ""]
+    errors = error_table(results)
+    if errors:
+        parts += [
+            "### Where the first answers are wrong",
+            "",
+            "Per traverse: the queries whose first answer is wrong, @ the median distance from "
+            "the query to that answer. Near misses lie just beyond the radius; look-alikes "
+            "elsewhere on the route hundreds of metres away. Recall@K - Recall@1 is what "
+            "re-ranking the top K can at most recover.",
+            "",
+            errors,
+            "",
+        ]
     return "\n".join(parts)
 
 

@@ -55,6 +55,9 @@ def test_recall_known_answers():
     assert res.chance[1] == pytest.approx((4 + 7 + 4) / 60)
     d = res.to_dict()
     assert d["n_unanswerable"] == 1 and set(d["recall"]) == {"1", "3", "4", "30"}
+    # wrong first answers: database 0 (0 m) for the queries at 100 m and 190 m
+    assert res.errors == 2 and d["errors"] == 2
+    assert res.error_m == pytest.approx(145.0, abs=0.5) and d["error_m"] == res.error_m
 
 
 def test_recall_padding_and_short_lists():
@@ -63,6 +66,15 @@ def test_recall_padding_and_short_lists():
     ranked = np.array([[-1, 0], [15, -1]])  # padding never counts
     res = P.score_ranking(ranked, q, db, ns=(1, 2, 30))
     assert res.recall == {1: 0.0, 2: 0.5, 30: 0.5}
+    # both first answers are wrong; only the real one (database 15 at 150 m, for the query
+    # at 100 m) has a distance
+    assert res.errors == 2 and res.error_m == pytest.approx(50.0, abs=0.5)
+
+
+def test_error_profile_without_errors():
+    db = _db_and_queries()
+    res = P.score_ranking(np.array([[0, 1]]), _line([5.0]), db, ns=(1,))
+    assert res.errors == 0 and math.isnan(res.error_m)
 
 
 def test_chance_level_and_chance_recall():

@@ -128,3 +128,16 @@ def test_report_json_and_png_written(results, tmp_path):
     assert img is not None and img.shape[0] > 200 and img.shape[1] > 600
     assert float(np.std(img)) > 5  # something was drawn
     assert sorted(p.name for p in tmp_path.iterdir()) == ["curves.png", "results.json", "tables.md"]
+
+
+def test_error_table(results):
+    assert T.error_table(results) is None  # results from before the error profile
+    assert "first answers are wrong" not in T.markdown_report(results)
+    trav = results["methods"]["retrieval"]["traverses"]
+    for i, c in enumerate(trav):
+        trav[c].update(errors=3 + i, error_m=150.0 + i if i else float("nan"))
+    rows = _rows(T.error_table(results))
+    assert rows[0] == ["Methods", "daytime", "sunset1", "sunset2", "night"]
+    assert rows[2] == ["Ours (retrieval)", "3", "4 @ 151 m", "5 @ 152 m", "6 @ 153 m"]
+    assert len(rows) == 3  # only the methods that have the fields
+    assert "### Where the first answers are wrong" in T.markdown_report(results)
