@@ -173,9 +173,9 @@ def score_ranking(
     pos = dist <= float(radius_m)
     ok = pos.any(axis=1)
     top = np.asarray(ranked, dtype=np.int64)[:, 0]  # -1: padding, no answer
-    first = np.full(len(top), np.nan)
-    if dist.shape[1]:
-        first = np.where(top >= 0, dist[np.arange(len(dist)), np.clip(top, 0, None)], np.nan)
+    has = (top >= 0) & (dist.shape[1] > 0)
+    first = np.full(len(top), np.nan)  # metres from each query to its first answer
+    first[has] = dist[np.flatnonzero(has), top[has]]
     wrong = ok & ~(first <= float(radius_m))
     far = first[wrong & np.isfinite(first)]
     return QuerySetResult(

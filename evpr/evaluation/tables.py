@@ -62,6 +62,17 @@ def _cell(results: dict, key: str, level: str, column: str, n: int) -> float | N
     return m[level][column]["recall"].get(str(n))
 
 
+def _columns(results: dict[str, Any], level: str) -> list[str]:
+    """The columns of ``level``: the scenarios, or every traverse, in protocol order."""
+    p = results["protocol"]
+    return list(p["scenarios"]) if level == "scenarios" else list(p["traverses"])
+
+
+def _label(results: dict[str, Any], key: str) -> str:
+    """A method's row label: its own, else the default for its key."""
+    return results["methods"][key].get("label", METHOD_LABELS.get(key, key))
+
+
 def recall_table(
     results: dict[str, Any],
     methods: Sequence[str],
@@ -83,18 +94,14 @@ def recall_table(
     """
     ns = [int(n) for n in results["protocol"]["ns"]]
     if columns is None:
-        columns = (
-            results["protocol"]["scenarios"]
-            if level == "scenarios"
-            else list(results["protocol"]["traverses"])
-        )
+        columns = _columns(results, level)
     present = [k for k in methods if k in results["methods"]]
     lines = [
         "| Methods | N | " + " | ".join(columns) + " |",
         "|---|---:|" + "---:|" * len(columns),
     ]
     for key in present:
-        label = results["methods"][key].get("label", METHOD_LABELS.get(key, key))
+        label = _label(results, key)
         for i, n in enumerate(ns):
             cells = []
             for col in columns:
@@ -154,24 +161,20 @@ def error_table(results: dict[str, Any], level: str = "traverses") -> str | None
     ]
     if not present:
         return None
-    columns = (
-        results["protocol"]["scenarios"]
-        if level == "scenarios"
-        else list(results["protocol"]["traverses"])
-    )
+    columns = _columns(results, level)
     lines = ["| Methods | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
     for key in present:
-        label = results["methods"][key].get("label", METHOD_LABELS.get(key, key))
         cells = []
         for col in columns:
             b = results["methods"][key].get(level, {}).get(col) or {}
             n, m = b.get("errors"), b.get("error_m")
             if n is None:
                 cells.append("-")
-            else:
-                far = m is not None and math.isfinite(m)
-                cells.append(f"{n} @ {m:.0f} m" if far else f"{n}")
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            elif m is not None and math.isfinite(m):
+                cells.append(f"{n} @ {m:.0f} m")
+            else:  # no wrong answer had a distance (none, or padding only)
+                cells.append(f"{n}")
+        lines.append(f"| {_label(results, key)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
