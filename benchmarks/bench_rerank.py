@@ -11,6 +11,7 @@ Goal (issue 11): re-ranking adds < 2 ms to a ``lite`` request at depth 10.
 
     .venv/bin/python benchmarks/bench_rerank.py --models demo/models --index demo/index
         [--dataset demo/data] [--depths 5,10,20,30] [--requests 200]
+        [--distance-weight W --edge-weight E]   (the fused order with the edge check)
 
 Without ``--models/--index`` a randomly initialised ``--preset`` (default lite) network is
 exported and a ``--db-size`` image index built in a scratch directory (weights do not change
@@ -38,20 +39,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--requests", type=int, default=200, help="requests per row")
     ap.add_argument("--top-k", type=int, default=5)
     ap.add_argument("--ort-threads", type=int, default=None)
+    ap.add_argument(
+        "--edge-weight",
+        type=float,
+        default=None,
+        help="the edge check's weight (default: model.json's; needs an index with edge maps)",
+    )
+    ap.add_argument(
+        "--distance-weight",
+        type=float,
+        default=None,
+        help="the fused weight (default: model.json's; the edge check needs one > 0)",
+    )
     args = ap.parse_args(argv)
 
-    from service.app import rerank_distance_weight
+    from service.app import rerank_distance_weight, rerank_edge_weight
     from service.pipeline import localize
     from service.schemas import LocalizeOptions
     from service.settings import Settings
 
     models, index, res, windows, source, scratch = load_or_build(args, "bench-rerank-")
     depths = [int(d) for d in args.depths.split(",")]
-    w = rerank_distance_weight(Settings(), res)
+    settings = Settings(
+        rerank_edge_weight=args.edge_weight, rerank_distance_weight=args.distance_weight
+    )
+    w = rerank_distance_weight(settings, res)
+    ew = rerank_edge_weight(settings, res)
     print(
         f"models {models} ({res.models.identity.get('preset')}, {res.models.precision}), index "
         f"{index} ({len(res.index)} images, {res.index.factory}); {source}; "
-        f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); fused weight {w:g}"
+        f"{os.cpu_count()} CPUs (load average {os.getloadavg()[0]:.1f}); fused weight {w:g}, "
+        f"edge weight {ew:g}"
     )
     off = LocalizeOptions(rerank=False)
     on = LocalizeOptions(rerank=True)
@@ -60,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         out = localize(
             res, windows[i % len(windows)], opts, top_k=args.top_k, rerank_depth=depth,
-            distance_weight=w,
+            distance_weight=w, edge_weight=ew,
         )  # fmt: skip
         return (time.perf_counter() - t0) * 1e3, out["timings_ms"]["rerank"]
 

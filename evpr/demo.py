@@ -153,7 +153,9 @@ def format_report(report: dict) -> str:
     cols = [f"R@{n}" for n in RECALL_N]
     depth = report.get("rerank_depth")
     w = report.get("rerank_distance_weight") or 0.0
-    how = f"the top {depth}" + (f" by logit - {w:g} x distance" if w else " by logit")
+    e = report.get("rerank_edge_weight") or 0.0
+    fused = f"(distance + {e:g} x edge cost)" if e else "distance"
+    how = f"the top {depth}" + (f" by logit - {w:g} x {fused}" if w else " by logit")
     groups = [("retrieval", ret), ("hybrid", hyb)]
     if seq:
         groups.append((f"sequence {seq.get('length')}", seq))
@@ -304,6 +306,7 @@ def main(
             "sequence": seq,
             "rerank_depth": depth,
             "rerank_distance_weight": defaults.get("rerank_distance_weight"),
+            "rerank_edge_weight": defaults.get("rerank_edge_weight"),
             "default_rerank": defaults.get("rerank"),
             "default_rerank_from": defaults.get("rerank_from"),
             "chance_r1": chance_r1(data),

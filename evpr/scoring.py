@@ -9,6 +9,10 @@ Numpy only: training, evaluation and the service (which never imports torch) sha
   NetVLAD descriptors, so in [0, 4]). Not in the paper: an option for a classifier that ranks
   well but not better than the descriptor on its own; ``w`` is chosen on val
   (:func:`choose_fusion`, docs/training.md).
+- ``edge_weight = λ > 0`` (with ``w > 0``): ``logit - w * (d + λ * e)``, with ``e`` the edge
+  check's cost of the candidate (:mod:`evpr.events.edges`: how far, in pixels, its image's
+  edges lie from the query's events). Not in the paper either; ``λ`` is chosen on val with
+  ``w`` and the depth.
 
 Ties keep the retrieval order (stable sorts).
 """
@@ -21,20 +25,42 @@ import numpy as np
 
 #: Fused-score weights tried on val (0 is the paper's pure classifier order).
 DISTANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
+#: Edge-check weights tried on val: descriptor-distance units per pixel of edge cost (0: no
+#: edge check). Chosen a priori as doublings around the ratio of a typical gap in squared
+#: descriptor distance (~0.05) to one in edge cost (~0.1-0.3 px); docs/training.md.
+EDGE_WEIGHTS: tuple[float, ...] = (0.0, 0.16, 0.32, 0.64, 1.28)
 
 
-def fused_scores(logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float) -> np.ndarray:
-    """``logits - distance_weight * sq_dist`` (float64, same shape); higher = better."""
+def fused_scores(
+    logits: np.ndarray,
+    sq_dist: np.ndarray,
+    distance_weight: float,
+    edge_cost: np.ndarray | None = None,
+    edge_weight: float = 0.0,
+) -> np.ndarray:
+    """``logits - distance_weight * (sq_dist + edge_weight * edge_cost)`` (float64, same
+    shape); higher = better. The edge term counts only with a fused weight > 0 and an
+    ``edge_cost`` (:func:`evpr.events.edges.edge_costs`, pixels)."""
     s = np.asarray(logits, dtype=np.float64)
     if distance_weight:
-        s = s - float(distance_weight) * np.asarray(sq_dist, dtype=np.float64)
+        d = np.asarray(sq_dist, dtype=np.float64)
+        if edge_weight and edge_cost is not None:
+            d = d + float(edge_weight) * np.asarray(edge_cost, dtype=np.float64)
+        s = s - float(distance_weight) * d
     return s
 
 
-def rerank_order(logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float) -> np.ndarray:
+def rerank_order(
+    logits: np.ndarray,
+    sq_dist: np.ndarray,
+    distance_weight: float,
+    edge_cost: np.ndarray | None = None,
+    edge_weight: float = 0.0,
+) -> np.ndarray:
     """Positions that sort candidates best first: ``argsort(-fused)``, stable, along the last
-    axis. ``logits``/``sq_dist``: (..., K) in retrieval order."""
-    return np.argsort(-fused_scores(logits, sq_dist, distance_weight), axis=-1, kind="stable")
+    axis. ``logits``/``sq_dist``/``edge_cost``: (..., K) in retrieval order."""
+    fused = fused_scores(logits, sq_dist, distance_weight, edge_cost, edge_weight)
+    return np.argsort(-fused, axis=-1, kind="stable")
 
 
 def candidate_sq_distances(
@@ -47,35 +73,67 @@ def candidate_sq_distances(
 
 
 def reorder_top(
-    ranked: np.ndarray, logits: np.ndarray, sq_dist: np.ndarray, distance_weight: float
+    ranked: np.ndarray,
+    logits: np.ndarray,
+    sq_dist: np.ndarray,
+    distance_weight: float,
+    edge_cost: np.ndarray | None = None,
+    edge_weight: float = 0.0,
 ) -> np.ndarray:
     """``ranked`` (Q, L) with its first K = ``logits.shape[1]`` re-ordered by
-    :func:`rerank_order` (``sq_dist``: (Q, >= K) in ranked order), the rest unchanged."""
+    :func:`rerank_order` (``sq_dist``, ``edge_cost``: (Q, >= K) in ranked order), the rest
+    unchanged."""
     k = logits.shape[1]
-    order = rerank_order(logits, np.asarray(sq_dist)[:, :k], distance_weight)
+    edge = None if edge_cost is None else np.asarray(edge_cost)[:, :k]
+    order = rerank_order(logits, np.asarray(sq_dist)[:, :k], distance_weight, edge, edge_weight)
     top = np.take_along_axis(np.asarray(ranked)[:, :k], order, axis=1)
     return np.concatenate([top, np.asarray(ranked)[:, k:]], axis=1)
 
 
 def choose_fusion(
-    r1: Callable[[int, float], float],
+    r1: Callable[[int, float, float], float],
     depths: Sequence[int],
     weights: Sequence[float] = DISTANCE_WEIGHTS,
     baseline: float = 0.0,
+    edge_weights: Sequence[float] = (0.0,),
 ) -> dict:
-    """The (depth, weight) with the best Recall@1 ``r1(depth, weight)`` on val.
+    """The (depth, weight, edge weight) with the best Recall@1 ``r1(depth, weight,
+    edge_weight)`` on val.
 
-    Ties prefer the smaller weight (the paper's order first), then the shallower depth. Returns
-    ``{"depth", "distance_weight", "r1", "gain" (r1 - baseline), "table": {weight: {depth:
-    r1}}}`` with string keys (JSON).
+    The edge weight is offered only with a fused weight > 0 (the paper's order has no distance
+    to add it to). Ties prefer the smaller weight (the paper's order first), then the smaller
+    edge weight, then the shallower depth. Returns ``{"depth", "distance_weight",
+    "edge_weight", "r1", "gain" (r1 - baseline), "table": {weight: {depth: r1}}}`` (edge weight
+    0), and with edge weights > 0 offered ``"edge_table": {edge_weight: {weight: {depth:
+    r1}}}``; string keys (JSON).
     """
     weights = [float(w) for w in weights]
     depths = [int(k) for k in depths]
-    table = {str(w): {str(k): float(r1(k, w)) for k in depths} for w in weights}
-    best = min(
-        ((w, k) for w in weights for k in depths),
-        key=lambda wk: (-table[str(wk[0])][str(wk[1])], wk[0], wk[1]),
-    )
-    w, k = best
-    top = table[str(w)][str(k)]
-    return {"depth": k, "distance_weight": w, "r1": top, "gain": top - baseline, "table": table}
+    edges = sorted({float(e) for e in edge_weights} | {0.0})
+    scores: dict[tuple[float, float, int], float] = {}
+    for e in edges:
+        for w in weights:
+            if e and not w:
+                continue
+            for k in depths:
+                scores[(w, e, k)] = float(r1(k, w, e))
+    w, e, k = min(scores, key=lambda wek: (-scores[wek], *wek))
+    top = scores[(w, e, k)]
+    table = {str(ww): {str(kk): scores[(ww, 0.0, kk)] for kk in depths} for ww in weights}
+    out = {
+        "depth": k,
+        "distance_weight": w,
+        "edge_weight": e,
+        "r1": top,
+        "gain": top - baseline,
+        "table": table,
+    }
+    if len(edges) > 1:
+        out["edge_table"] = {
+            str(ee): {
+                str(ww): {str(kk): scores[(ww, ee, kk)] for kk in depths} for ww in weights if ww
+            }
+            for ee in edges
+            if ee
+        }
+    return out

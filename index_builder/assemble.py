@@ -2,8 +2,10 @@
 
 ``assemble(dest, parts, ...)`` trains the FAISS index on a sample (if its factory needs
 training), then for each part adds the descriptors to the index, copies the classification
-features into a float16 ``.npy`` opened as a memory map, and inserts the metadata rows; finally
-it writes ``index.faiss`` and ``manifest.json`` (checksums of the three data files).
+features into a float16 ``.npy`` opened as a memory map (and the packed edge maps into
+``edges.u1.npy``, likewise, when given an :class:`~evpr.runtime.index_store.EdgeLayout`), and
+inserts the metadata rows; finally it writes ``index.faiss`` and ``manifest.json`` (checksums of
+the data files).
 """
 
 from __future__ import annotations
@@ -24,11 +26,13 @@ from evpr import __version__
 from evpr.errors import IndexError_
 from evpr.runtime.index_store import (
     CLS_FILE,
-    DATA_FILES,
+    EDGES_FILE,
     FORMAT,
     INDEX_FILE,
     MANIFEST_FILE,
     META_FILE,
+    EdgeLayout,
+    data_files,
     import_faiss,
     sha256_file,
 )
@@ -36,8 +40,12 @@ from index_builder.sources import ImageRecord
 
 log = logging.getLogger(__name__)
 
-# One part: descriptors float32 (n, Dr), features (n, F), and the n records, in row order.
-Part = tuple[np.ndarray, np.ndarray, Sequence[ImageRecord]]
+# One part: descriptors float32 (n, Dr), features (n, F), and the n records, in row order;
+# with edge maps, also their packed maps uint8 (n, h, ceil(w/8)) last.
+Part = (
+    tuple[np.ndarray, np.ndarray, Sequence[ImageRecord]]
+    | tuple[np.ndarray, np.ndarray, Sequence[ImageRecord], np.ndarray]
+)
 
 SCHEMA = """
 CREATE TABLE images (
@@ -153,17 +161,22 @@ def assemble(
     search_params: str | None = None,
     extra: dict[str, Any] | None = None,
     index: Any | None = None,
+    edges: EdgeLayout | None = None,
 ) -> dict[str, Any]:
-    """Write ``index.faiss``, ``cls_features.f16.npy``, ``metadata.sqlite``, ``manifest.json``.
+    """Write ``index.faiss``, ``cls_features.f16.npy``, ``metadata.sqlite``, ``manifest.json``
+    (and ``edges.u1.npy`` with ``edges``).
 
     Args:
         dest: an existing empty directory.
-        parts: called once; yields the parts in row order, ``count`` rows in all.
+        parts: called once; yields the parts in row order, ``count`` rows in all (with
+            ``edges``: each with its packed edge maps, see :data:`Part`).
         train_sample: descriptors to train the index on (required when the factory needs it).
         search_params: FAISS ParameterSpace string; None: :func:`default_search_params`.
         extra: more manifest keys (models, source, build information).
         index: an empty FAISS index already trained for ``factory`` to fill (an update keeps
             its index's training); None: a new one, trained on ``train_sample`` if needed.
+        edges: the layout of the parts' edge maps, written to ``edges.u1.npy`` and the
+            manifest's ``edges`` block; None: an index without edge maps.
 
     Returns:
         The manifest written.
@@ -181,11 +194,17 @@ def assemble(
     feats = np.lib.format.open_memmap(
         dest / CLS_FILE, mode="w+", dtype=np.float16, shape=(count, cls_dim)
     )
+    edge_rows = None
+    if edges is not None:
+        edge_rows = np.lib.format.open_memmap(
+            dest / EDGES_FILE, mode="w+", dtype=np.uint8, shape=(count, *edges.packed_shape)
+        )
     con = sqlite3.connect(dest / META_FILE)
     try:
         con.executescript(SCHEMA)
         row = 0
-        for retr, cls, records in parts():
+        for part in parts():
+            retr, cls, records, packed = _split_part(part, edges)
             n = len(records)
             if n == 0:
                 continue
@@ -198,6 +217,8 @@ def assemble(
                 raise IndexError_(f"more than the announced {count} rows")
             index.add(np.ascontiguousarray(retr, dtype=np.float32))
             feats[row : row + n] = np.asarray(cls, dtype=np.float16)
+            if edge_rows is not None:
+                edge_rows[row : row + n] = _check_packed(packed, n, edge_rows.shape[1:])
             try:
                 con.executemany(
                     "INSERT INTO images VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
@@ -214,10 +235,14 @@ def assemble(
     finally:
         con.close()
     feats.flush()
-    del feats
+    if edge_rows is not None:
+        edge_rows.flush()
+    del feats, edge_rows
     params = default_search_params(index, factory) if search_params is None else search_params
     faiss.write_index(index, str(dest / INDEX_FILE))
-    checksums = {name: sha256_file(dest / name) for name in DATA_FILES}
+    edges_block = {} if edges is None else {"edges": edges.to_manifest()}
+    files = data_files(edges_block)
+    checksums = {name: sha256_file(dest / name) for name in files}
     manifest = {
         "format": FORMAT,
         "index_id": sha256_text(json.dumps(checksums, sort_keys=True))[:16],
@@ -228,16 +253,40 @@ def assemble(
         "cls_dim": int(cls_dim),
         "count": int(count),
         "cls_dtype": "float16",
+        **edges_block,
         "train_size": len(train_sample) if needs_training and train_sample is not None else None,
         **(extra or {}),
         "checksums": checksums,
-        "sizes": {name: (dest / name).stat().st_size for name in DATA_FILES},
+        "sizes": {name: (dest / name).stat().st_size for name in files},
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "evpr_version": __version__,
         "faiss_version": faiss.__version__,
     }
     (dest / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, default=str) + "\n")
     return manifest
+
+
+def _split_part(
+    part: Part, edges: EdgeLayout | None
+) -> tuple[np.ndarray, np.ndarray, Sequence[ImageRecord], np.ndarray | None]:
+    """``(retr, cls, records, packed edges or None)`` of a part; its edge maps are required
+    exactly when the index gets them (``edges``)."""
+    retr, cls, records, *rest = part
+    if (edges is not None) != (len(rest) == 1) or len(rest) > 1:
+        want = "(retr, cls, records, edges)" if edges is not None else "(retr, cls, records)"
+        raise IndexError_(f"a part has {len(part)} items, expected {want}")
+    return retr, cls, records, (rest[0] if rest else None)
+
+
+def _check_packed(packed: Any, n: int, row_shape: tuple[int, ...]) -> np.ndarray:
+    """A part's packed edge maps, checked: uint8 ``(n, *row_shape)``."""
+    arr = np.asarray(packed)
+    if arr.dtype != np.uint8 or arr.shape != (n, *row_shape):
+        raise IndexError_(
+            f"part of {n} rows has edge maps {arr.dtype} {arr.shape}, expected uint8 "
+            f"(n, {', '.join(map(str, row_shape))}) (packed, the manifest's edge grid)"
+        )
+    return arr
 
 
 def sha256_text(text: str) -> str:

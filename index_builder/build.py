@@ -1,8 +1,9 @@
 """``evpr index build``: embed a database of images and write an INDEX_DIR atomically.
 
 Pipeline: list the images (dataset traverse or CSV) -> embed them with the image branch
-(ONNX Runtime, ``evpr.runtime.models.ModelBundle``; batches, shards in a work directory,
-resumable) -> train the FAISS index on a sample if it needs training -> stream the shards into
+(ONNX Runtime, ``evpr.runtime.models.ModelBundle``) and compute their edge maps for the edge
+check (``ModelBundle.image_edges``; batches, shards in a work directory, resumable) -> train
+the FAISS index on a sample if it needs training -> stream the shards into
 ``<out>.tmp-<pid>`` -> rename into place. See ``docs/index.md``.
 """
 
@@ -16,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import IndexError_, ModelError
-from evpr.runtime.index_store import read_manifest, sha256_file
+from evpr.errors import EvprError, IndexError_, ModelError
+from evpr.events.edges import EdgeConfig
+from evpr.runtime.index_store import EdgeLayout, read_manifest, sha256_file
 from index_builder.assemble import assemble, make_index
 from index_builder.atomic import cleanup_stale, sigterm_raises, staged_dir
 from index_builder.embed import SKIP_HINT, embed_all
@@ -129,11 +131,29 @@ def _up_to_date(
         diffs.append(f"factory ({m.get('factory')!r})")
     if search_params is not None and m.get("search_params") != search_params:
         diffs.append(f"search parameters ({m.get('search_params')!r})")
+    if "edges" not in m:
+        log.warning(
+            "%s has no edge maps (built before the edge check): the edge check is unavailable "
+            "for it; pass --overwrite to rebuild it with them",
+            out,
+        )
+    elif (m["edges"] or {}).get("config") != _edge_config(ident["model_json"]):
+        diffs.append("edge-check parameters")
     if diffs:
         raise IndexError_(
             f"{out} exists, built with different {', '.join(diffs)}; pass --overwrite to rebuild"
         )
     return True
+
+
+def _edge_config(model_json: dict[str, Any]) -> dict[str, Any] | None:
+    """The edge-check parameters ``model.json`` gives (as ``ModelBundle.edge_config``, as a
+    dict), or None when its ``edge_check`` is invalid (loading the models says why)."""
+    d = model_json.get("edge_check")
+    try:
+        return (EdgeConfig.from_dict(d) if isinstance(d, dict) else EdgeConfig()).to_dict()
+    except (EvprError, TypeError):
+        return None
 
 
 def _train_sample(work: WorkDir, counts: list[int], n: int, seed: int) -> np.ndarray:
@@ -240,12 +260,14 @@ def main(
     if not retr_dim:  # model.json without it (older exports): checked with the loaded models
         _check_factory(factory, search_params, bundle.retrieval_dim)
     bundle.batch_size = batch_size  # images per ONNX Runtime call
+    edges = EdgeLayout.of_bundle(bundle)
     key = {
         "models": ident["files"],
         "precision": getattr(bundle, "precision", precision),
         "backend": getattr(bundle, "backend", "onnxruntime"),
         "source": source["fingerprint"],
         "shard_size": shard_size,
+        "edges": edges.to_manifest(),  # model.json's edge_check is not in the graphs' hashes
     }
     with sigterm_raises():
         work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
@@ -285,7 +307,7 @@ def main(
             def parts():
                 for i in range(n_shards):
                     sh = work.read(i)
-                    yield sh.retr, sh.cls, [records[r] for r in sh.rows]
+                    yield sh.retr, sh.cls, [records[r] for r in sh.rows], sh.edges
 
             extra = {
                 "models": {**ident, "identity": getattr(bundle, "identity", None)},
@@ -303,8 +325,9 @@ def main(
             }
             with staged_dir(out) as tmp:
                 manifest = assemble(
-                    tmp, parts, count, dims[0], dims[1], factory, sample, search_params, extra
-                )
+                    tmp, parts, count, dims[0], dims[1], factory, sample, search_params, extra,
+                    edges=edges,
+                )  # fmt: skip
             ok = True
         finally:
             work.close(remove=ok)

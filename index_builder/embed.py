@@ -1,5 +1,7 @@
 """Embedding the database images in batches, shard by shard, with images decoded ahead.
 
+Each batch of decoded images gets its descriptors (``bundle.embed_images``) and its edge maps
+for the edge check (``bundle.image_edges``, :mod:`evpr.events.edges`; stored packed).
 Memory is bounded by one shard of descriptors plus two batches of decoded images, whatever the
 size of the database; the shards go to the work directory as soon as they are complete.
 """
@@ -16,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from evpr.errors import IndexError_
+from evpr.events.edges import pack_edges
 from index_builder.shards import Shard, WorkDir
 from index_builder.sources import BadImageError, ImageRecord, read_image
 
@@ -43,14 +46,15 @@ def embed_shard(
     pool: ThreadPoolExecutor,
     progress: tqdm | None = None,
 ) -> Shard:
-    """Embed ``records`` (database rows ``first_row ...``) with ``bundle.embed_images``.
+    """Embed ``records`` (database rows ``first_row ...``) with ``bundle.embed_images`` and
+    compute their edge maps with ``bundle.image_edges``.
 
     Returns a :class:`Shard` of the images that could be read; raises :class:`BadImageError`
     on the first bad image unless ``skip_bad``.
     """
     batches = [records[i : i + batch_size] for i in range(0, len(records), batch_size)]
     futures: list[Future] = [pool.submit(_decode, b) for b in batches[:2]]
-    retr_parts, cls_parts, rows, bad = [], [], [], []
+    retr_parts, cls_parts, edge_parts, rows, bad = [], [], [], [], []
     for bi, _batch in enumerate(batches):
         decoded = futures[bi].result()
         if bi + 2 < len(batches):
@@ -81,12 +85,23 @@ def embed_shard(
                 )
             retr_parts.append(retr)
             cls_parts.append(cls.astype(np.float16))
+            edge_parts.append(_packed_edges(bundle, images))
             rows.extend(kept)
         if progress is not None:
             progress.update(len(decoded))
     if not rows:
-        return Shard(np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float16), [], bad)
-    return Shard(np.concatenate(retr_parts), np.concatenate(cls_parts), rows, bad)
+        empty = _packed_edges(bundle, [])
+        return Shard(np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float16), [], bad, empty)
+    edges = np.concatenate(edge_parts)
+    return Shard(np.concatenate(retr_parts), np.concatenate(cls_parts), rows, bad, edges)
+
+
+def _packed_edges(bundle: Any, images: Sequence[np.ndarray]) -> np.ndarray:
+    """uint8 (B, h, ceil(w/8)): ``bundle.image_edges(images)`` (bool (B, h, w)), packed."""
+    edges = np.asarray(bundle.image_edges(images))
+    if edges.ndim != 3 or edges.shape[0] != len(images):
+        raise IndexError_(f"the model returned edge maps {edges.shape} for {len(images)} images")
+    return pack_edges(edges)
 
 
 def shards_to_do(

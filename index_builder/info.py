@@ -6,7 +6,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from evpr.runtime.index_store import DATA_FILES, read_manifest
+from evpr.errors import IndexError_
+from evpr.runtime.index_store import EdgeLayout, data_files, read_manifest
 
 
 def _size(n: float) -> str:
@@ -18,10 +19,12 @@ def _size(n: float) -> str:
 
 
 def info(index_dir: str | os.PathLike) -> dict[str, Any]:
-    """The summary as a dict (count, factory, dims, sizes, bytes per image, models, source)."""
+    """The summary as a dict (count, factory, dims, sizes, bytes per image, edge maps, models,
+    source)."""
     index_dir = Path(index_dir)
     m = read_manifest(index_dir)
-    sizes = {n: (index_dir / n).stat().st_size for n in DATA_FILES if (index_dir / n).is_file()}
+    files = data_files(m)
+    sizes = {n: (index_dir / n).stat().st_size for n in files if (index_dir / n).is_file()}
     count = int(m["count"])
     models = m.get("models") or {}
     mj = models.get("model_json") or {}
@@ -33,6 +36,7 @@ def info(index_dir: str | os.PathLike) -> dict[str, Any]:
         "search_params": m.get("search_params", ""),
         "retrieval_dim": m["retrieval_dim"],
         "cls_dim": m["cls_dim"],
+        "edges": _edges(m, index_dir),
         "sizes": sizes,
         "index_bytes_per_image": sizes.get("index.faiss", 0) / max(count, 1),
         "total_bytes_per_image": sum(sizes.values()) / max(count, 1),
@@ -51,6 +55,27 @@ def info(index_dir: str | os.PathLike) -> dict[str, Any]:
     }
 
 
+def _edges(m: dict[str, Any], index_dir: Path) -> dict[str, Any] | None:
+    """The manifest's ``edges`` block as :class:`EdgeLayout` reads it (None: no edge maps;
+    ``{"error": ...}``: a block that does not parse)."""
+    if "edges" not in m:
+        return None
+    try:
+        lay = EdgeLayout.from_manifest(m["edges"], index_dir)
+    except IndexError_ as exc:
+        return {"error": str(exc)}
+    return lay.to_manifest()
+
+
+def _edges_line(edges: dict[str, Any] | None) -> str:
+    if edges is None:
+        return "none (built before the edge check: no edge check; rebuild to get them)"
+    if "error" in edges:
+        return f"unreadable: {edges['error']}"
+    fw, fh = edges["frame_grid"]
+    return f"{edges['width']} x {edges['height']} (of the {fw} x {fh} event frame grid)"
+
+
 def format_info(d: dict[str, Any]) -> str:
     """The summary as aligned text lines."""
     src = d["source"]
@@ -66,6 +91,7 @@ def format_info(d: dict[str, Any]) -> str:
             f"{d['factory']}" + (f"  search {d['search_params']}" if d["search_params"] else ""),
         ),
         ("dims", f"retrieval {d['retrieval_dim']}, classification {d['cls_dim']} (float16)"),
+        ("edge maps", _edges_line(d.get("edges"))),
         ("files", ", ".join(f"{n} {_size(s)}" for n, s in d["sizes"].items())),
         (
             "per image",

@@ -8,8 +8,8 @@ this one runs the same shards as a Ray Data pipeline:
 2. ``map_batches`` with an actor pool of ``workers`` :class:`ShardEmbedder` actors, each with
    ``threads`` CPUs and its own :class:`~evpr.runtime.models.ModelBundle` (the runtime the
    driver resolved, so every actor embeds with the same graphs): an actor reads and decodes
-   its shard's images (two batches ahead, as locally) and embeds them with
-   :func:`index_builder.embed.embed_shard`, the local builder's own function;
+   its shard's images (two batches ahead, as locally) and embeds them, edge maps included,
+   with :func:`index_builder.embed.embed_shard`, the local builder's own function;
 3. the driver writes each shard to the work directory as it arrives (the local builder's
    :class:`~index_builder.shards.WorkDir`, so a killed build resumes from its finished shards,
    on Ray or locally), then the build goes on exactly as the local one: the FAISS training
@@ -59,8 +59,9 @@ class ShardEmbedder:
 
     Each input batch holds one row: ``shard`` (its index), ``first_row`` (its first database
     row) and ``records`` (the pickled :class:`ImageRecord` list). The output row carries the
-    pickled :class:`~index_builder.shards.Shard`, or the evpr error (a bad image without
-    ``skip_bad``) for the driver to raise, as the local build would.
+    pickled :class:`~index_builder.shards.Shard` (descriptors, features and packed edge maps),
+    or the evpr error (a bad image without ``skip_bad``) for the driver to raise, as the local
+    build would.
     """
 
     def __init__(

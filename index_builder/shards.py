@@ -2,9 +2,11 @@
 
 ``<out>/../.<out name>.work/`` holds ``work.json`` (what the shards were computed from: model
 file hashes, database fingerprint, shard size) and, per shard ``i`` of ``shard_size`` database
-rows, ``shard-<i>.retr.npy`` (float32 (n, Dr)), ``shard-<i>.cls.npy`` (float16 (n, F)) and
-``shard-<i>.json`` (rows kept, images skipped). The ``.json`` is written last, atomically: a
-shard without it is not done. A build with a different key starts the work directory afresh.
+rows, ``shard-<i>.retr.npy`` (float32 (n, Dr)), ``shard-<i>.cls.npy`` (float16 (n, F)),
+``shard-<i>.edges.npy`` (uint8 (n, h, ceil(w/8)): packed edge maps, :mod:`evpr.events.edges`)
+and ``shard-<i>.json`` (rows kept, images skipped). The ``.json`` is written last, atomically: a
+shard without it (or without one of its arrays, e.g. one written before the edge maps were) is
+not done. A build with a different key starts the work directory afresh.
 """
 
 from __future__ import annotations
@@ -34,6 +36,15 @@ class Shard:
     cls: np.ndarray  # float16 (n, F)
     rows: list[int]
     bad: list[dict[str, str]]  # {"path", "reason"} of the images skipped
+    edges: np.ndarray  # uint8 (n, h, ceil(w/8)): packed bool (n, h, w) edge maps (pack_edges)
+
+
+# A shard's arrays: file suffix -> (Shard field, dtype on disk).
+_ARRAYS: dict[str, tuple[str, type]] = {
+    "retr.npy": ("retr", np.float32),
+    "cls.npy": ("cls", np.float16),
+    "edges.npy": ("edges", np.uint8),
+}
 
 
 def default_work_dir(out: Path) -> Path:
@@ -84,11 +95,12 @@ class WorkDir:
         return self.path / f"shard-{i:05d}.{ext}"
 
     def done(self, i: int) -> bool:
-        return all(self._name(i, e).is_file() for e in ("json", "retr.npy", "cls.npy"))
+        return all(self._name(i, e).is_file() for e in ("json", *_ARRAYS))
 
     def write(self, i: int, shard: Shard) -> None:
-        _save_npy(self._name(i, "retr.npy"), np.ascontiguousarray(shard.retr, dtype=np.float32))
-        _save_npy(self._name(i, "cls.npy"), np.ascontiguousarray(shard.cls, dtype=np.float16))
+        for ext, (field, dtype) in _ARRAYS.items():
+            arr = np.ascontiguousarray(getattr(shard, field), dtype=dtype)
+            _save_npy(self._name(i, ext), arr)
         meta = {"rows": shard.rows, "bad": shard.bad}
         tmp = self._name(i, "json.part")
         tmp.write_text(json.dumps(meta))
@@ -108,15 +120,16 @@ class WorkDir:
         mode = "r" if mmap else None
         try:
             meta = json.loads(self._name(i, "json").read_text())
-            retr = np.load(self._name(i, "retr.npy"), mmap_mode=mode)
-            cls = np.load(self._name(i, "cls.npy"), mmap_mode=mode)
+            arrays = {
+                f: np.load(self._name(i, ext), mmap_mode=mode) for ext, (f, _) in _ARRAYS.items()
+            }
         except (OSError, ValueError) as exc:
             raise IndexError_(
                 f"{self.path}: shard {i} is unreadable ({exc}); rebuild with --no-resume"
             ) from None
-        if len(retr) != len(meta["rows"]) or len(cls) != len(meta["rows"]):
+        if any(len(a) != len(meta["rows"]) for a in arrays.values()):
             raise IndexError_(f"{self.path}: shard {i} is inconsistent; rebuild with --no-resume")
-        return Shard(retr, cls, list(meta["rows"]), list(meta["bad"]))
+        return Shard(rows=list(meta["rows"]), bad=list(meta["bad"]), **arrays)
 
     def close(self, remove: bool = False) -> None:
         self._lock.close()

@@ -10,9 +10,12 @@ update in ``updates``.
 
 The old rows' descriptors are read back from the index (``reconstruct``; IVF indexes get a
 direct map first). For Flat and HNSW-Flat indexes that is exact; for PQ/SQ codes it is the
-stored (quantised) vector, which re-encodes to the same codes up to float rounding. A running
-service picks the new version up on ``POST /admin/reload`` (requests in flight finish on the old
-one).
+stored (quantised) vector, which re-encodes to the same codes up to float rounding. Their
+features and edge maps (:mod:`evpr.events.edges`) are copied from their files; added images get
+theirs computed as a build does. An index built before the edge check has no edge maps: it is
+updated without them, with a warning that the edge check is unavailable for it until it is
+rebuilt. A running service picks the new version up on ``POST /admin/reload`` (requests in
+flight finish on the old one).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from evpr.errors import IndexError_
-from evpr.runtime.index_store import META_FILE, IndexStore, import_faiss
+from evpr.runtime.index_store import META_FILE, EdgeLayout, IndexStore, import_faiss
 from index_builder.assemble import Part, assemble, faiss_message
 from index_builder.atomic import cleanup_stale, staged_dir
 from index_builder.sources import ImageRecord, csv_records
@@ -83,6 +86,13 @@ def _rows(index_dir: Path) -> list[ImageRecord]:
         con.close()
 
 
+def _part(
+    retr: np.ndarray, cls: np.ndarray, records: list[ImageRecord], edges: np.ndarray | None
+) -> Part:
+    """An assembly part, with its packed edge maps when the index has them (not None)."""
+    return (retr, cls, records) if edges is None else (retr, cls, records, edges)
+
+
 def _old_parts(store: IndexStore, records: list[ImageRecord], keep: np.ndarray) -> Iterator[Part]:
     """The kept old rows (indices into the old rows, ascending) in chunks."""
     vectors = _reconstructor(store.faiss_index)
@@ -91,7 +101,18 @@ def _old_parts(store: IndexStore, records: list[ImageRecord], keep: np.ndarray) 
         lo, hi = int(rows[0]), int(rows[-1]) + 1
         retr = vectors(lo, hi)[rows - lo]
         cls = np.asarray(store.cls_features(rows), dtype=np.float32)
-        yield retr, cls, [records[int(r)] for r in rows]
+        edges = store.packed_edges(rows) if store.has_edges else None
+        yield _part(retr, cls, [records[int(r)] for r in rows], edges)
+
+
+def _warn_without_edges(store: IndexStore) -> None:
+    """Log that an index built before the edge check stays without edge maps."""
+    if not store.has_edges:
+        log.warning(
+            "%s has no edge maps (built before the edge check): updated without them, the edge "
+            "check is unavailable for it; rebuild it ('evpr index build --overwrite') to get them",
+            store.index_dir,
+        )
 
 
 def _write_version(
@@ -122,6 +143,7 @@ def _write_version(
             search_params=old.get("search_params"),
             extra=extra,
             index=_empty_clone(store.faiss_index),
+            edges=store.edge_layout,
         )
     return index_dir
 
@@ -138,8 +160,9 @@ def add(
     to INDEX_DIR, embedded with ``models`` (the models the index was built with, checked).
 
     Raises:
-        IndexError_: an id already in the index (or twice in the CSV), other models, an index
-            type that cannot give its vectors back.
+        IndexError_: an id already in the index (or twice in the CSV), other models (or other
+            edge-check parameters than the index's edge maps), an index type that cannot give
+            its vectors back.
     """
     from evpr.runtime.models import ModelBundle
     from index_builder.embed import embed_shard
@@ -163,6 +186,8 @@ def add(
     problem = store.check_models(bundle)
     if problem:
         raise IndexError_(f"{index_dir} was not built with {models}: {problem}")
+    _check_edge_layout(store, bundle, models)
+    _warn_without_edges(store)
     n_old = len(store)
     with ThreadPoolExecutor(2) as pool:
         shard = embed_shard(bundle, new, n_old, batch_size, skip_bad, pool)
@@ -174,7 +199,8 @@ def add(
 
     def parts() -> Iterator[Part]:
         yield from _old_parts(store, records, keep)
-        yield shard.retr, shard.cls.astype(np.float32), added
+        edges = shard.edges if store.has_edges else None
+        yield _part(shard.retr, shard.cls.astype(np.float32), added, edges)
 
     update = {
         "op": "add",
@@ -218,6 +244,7 @@ def remove(index_dir: Path, ids: Sequence[str], missing_ok: bool = False) -> Pat
     keep = np.setdiff1d(np.arange(n_old), np.asarray(rows))
     if len(keep) == 0:
         raise IndexError_(f"removing all {n_old} images would leave an empty index")
+    _warn_without_edges(store)
     records = _rows(index_dir)
     update = {
         "op": "remove",
@@ -235,6 +262,19 @@ def remove(index_dir: Path, ids: Sequence[str], missing_ok: bool = False) -> Pat
         time.perf_counter() - t0,
     )
     return index_dir
+
+
+def _check_edge_layout(store: IndexStore, bundle: Any, models: Path) -> None:
+    """The added images' edge maps must be the index's kind (same grid and parameters)."""
+    if store.edge_layout is None:
+        return
+    theirs = EdgeLayout.of_bundle(bundle)
+    if theirs != store.edge_layout:
+        raise IndexError_(
+            f"{store.index_dir}'s edge maps were computed with other edge-check parameters "
+            f"({store.edge_layout.to_manifest()}) than {models} gives ({theirs.to_manifest()}); "
+            "rebuild the index ('evpr index build --overwrite')"
+        )
 
 
 def read_ids(values: Sequence[str], ids_file: Path | None) -> list[str]:

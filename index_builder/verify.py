@@ -1,10 +1,11 @@
 """``evpr index verify INDEX_DIR [--models MODEL_DIR]``: is this index intact, and was it built
 with exactly these models?
 
-Checks: every file present; sha256 of each data file equals the manifest's; the FAISS index,
-the features and the metadata hold ``count`` rows of the recorded dimensions; metadata rows are
-finite coordinates; with ``--models``, the sha256 of model.json and of every model file equal
-those the index was built with, and the dimensions agree.
+Checks: every file present; sha256 of each data file (the edge maps too, where the index has
+them) equals the manifest's; the FAISS index, the features, the edge maps and the metadata hold
+``count`` rows of the recorded dimensions; metadata rows are finite coordinates; with
+``--models``, the sha256 of model.json and of every model file equal those the index was built
+with, and the dimensions agree.
 """
 
 from __future__ import annotations

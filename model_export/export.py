@@ -28,6 +28,7 @@ from typing import Any
 
 from evpr import __version__
 from evpr.errors import DatasetError, ModelError, is_int_at_least
+from evpr.events.edges import EdgeConfig
 from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.models import (
     FP32_FILES,
@@ -120,6 +121,10 @@ def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str,
         "rerank_distance_weight": float(
             (ckpt.get("metrics") or {}).get("rerank_distance_weight") or 0.0
         ),
+        # the edge check's weight chosen with them (0: none; evpr.events.edges) and its
+        # parameters, which the index builder's edge maps follow
+        "rerank_edge_weight": float((ckpt.get("metrics") or {}).get("rerank_edge_weight") or 0.0),
+        "edge_check": (ckpt.get("metrics") or {}).get("edge_check") or EdgeConfig().to_dict(),
         "retrieval_dim": int(cfg["num_clusters"]) * int(cfg["vlad_dim"]),
         "cls_dim": int(cfg["cls_dim"]),
         "opset": None,

@@ -163,6 +163,16 @@ def rerank_distance_weight(s: Settings, res: Resources | None) -> float:
     return res.models.rerank_distance_weight if res is not None else 0.0
 
 
+def rerank_edge_weight(s: Settings, res: Resources | None) -> float:
+    """EVPR_RERANK_EDGE_WEIGHT if set, else model.json's (chosen on val), else 0; 0 also when
+    the index's edge maps do not fit the models (``Resources.edges``)."""
+    if res is None or not res.edges:
+        return 0.0
+    if s.rerank_edge_weight is not None:
+        return float(s.rerank_edge_weight)
+    return res.models.rerank_edge_weight
+
+
 def default_rerank(s: Settings, res: Resources | None) -> bool:
     """EVPR_DEFAULT_RERANK if set, else model.json's recommendation (re-ranking beat the
     retrieval order on val in training), else True (the paper's method)."""
@@ -360,6 +370,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 "rerank_from": rerank_from,
                 "rerank_depth": default_rerank_depth(s, res),
                 "rerank_distance_weight": rerank_distance_weight(s, res),
+                "rerank_edge_weight": rerank_edge_weight(s, res),
+                "edge_check": bool(res and res.edges),
                 "sequence_length": s.sequence_length,
                 "sequence_depth": s.sequence_depth,
                 "sequence_rerank": s.sequence_rerank,
@@ -423,6 +435,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                     shortlist=s.sequence_depth if method else 0,
                     max_events_per_s=s.max_events_per_s,
                     rerank_shortlist=fused,
+                    edge_weight=rerank_edge_weight(s, res),
                 )
                 if method is not None:
                     t_seq = time.perf_counter()

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from evpr.errors import EvprError, IndexError_
+from evpr.events.edges import edge_costs, frame_edges
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
@@ -77,17 +78,25 @@ def localize(
     top_k: int,
     rerank_depth: int,
     distance_weight: float = 0.0,
+    edge_weight: float = 0.0,
 ) -> dict:
     """Run the pipeline; returns the response dict (see ``service.schemas.LocalizeOut``).
 
-    ``distance_weight``: re-ranked candidates are ordered by ``logit - distance_weight *
-    retrieval_distance`` (:func:`evpr.scoring.rerank_order`; 0: the classifier's order).
+    ``distance_weight``, ``edge_weight``: re-ranked candidates are ordered by ``logit - w *
+    (retrieval_distance + edge_weight * edge_cost)`` (:func:`evpr.scoring.rerank_order`; w =
+    0: the classifier's order; the edge cost only where ``res.edges``).
 
     Raises:
         evpr.errors.EmptyWindowError: the chosen window holds no usable events.
     """
     return localize_with_shortlist(
-        res, stream, opts, top_k=top_k, rerank_depth=rerank_depth, distance_weight=distance_weight
+        res,
+        stream,
+        opts,
+        top_k=top_k,
+        rerank_depth=rerank_depth,
+        distance_weight=distance_weight,
+        edge_weight=edge_weight,
     )[0]
 
 
@@ -142,6 +151,7 @@ def localize_with_shortlist(
     shortlist: int = 0,
     max_events_per_s: float = 0.0,
     rerank_shortlist: bool = False,
+    edge_weight: float = 0.0,
 ) -> tuple[dict, np.ndarray, np.ndarray]:
     """:func:`localize`, also returning the shortlist and its costs for sequence matching.
 
@@ -158,6 +168,10 @@ def localize_with_shortlist(
             whole shortlist with the classifier, and return its fused costs ``distance -
             logit / distance_weight`` (the fused score over ``-distance_weight``, in distance
             units) instead of the distances (``docs/sequences.md``, "Costs").
+        edge_weight: the edge check's weight in the fused score (``evpr.events.edges``; with
+            ``distance_weight`` > 0 and an index whose edge maps fit, ``res.edges``): the
+            candidates' edge costs, in pixels, are added to their distances times it (and to
+            the fused costs of the shortlist).
 
     Returns:
         ``(response dict, costs float64 (S,), ids int64 (S,))``: the shortlist in retrieval
@@ -193,7 +207,7 @@ def localize_with_shortlist(
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3
 
-    scores = None
+    scores = edge = None
     short_cost = short_dist.astype(np.float64)
     if opts.rerank and len(ids):
         k = min(len(ids), max(top_k, rerank_depth))
@@ -203,17 +217,26 @@ def localize_with_shortlist(
         all_logits = np.mean(
             [np.asarray(res.models.rerank(c, cand), dtype=np.float64) for c in cls], axis=0
         )
+        all_edge = None
+        if edge_weight > 0 and distance_weight > 0 and res.edges:
+            cfg = res.models.edge_config
+            q_edges = np.stack([frame_edges(f, cfg) for f in frames])  # one per window
+            all_edge = edge_costs(q_edges, res.index.edges(short_ids[:scored]), cfg)
         if fuse:
-            short_cost = short_cost - all_logits[: len(short_ids)] / float(distance_weight)
+            extra = 0.0 if all_edge is None else float(edge_weight) * all_edge[: len(short_ids)]
+            short_cost = short_cost + extra - all_logits[: len(short_ids)] / float(distance_weight)
         dist, ids, logits = dist[:k], ids[:k], all_logits[:k]
+        edge = None if all_edge is None else all_edge[:k]
         scores = _sigmoid(logits)
-        order = rerank_order(logits, dist, distance_weight)
+        order = rerank_order(logits, dist, distance_weight, edge, edge_weight)
         dist, ids, scores = dist[order], ids[order], scores[order]
+        edge = None if edge is None else edge[order]
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3
 
     dist, ids = dist[:top_k], ids[:top_k]
     scores = scores[:top_k] if scores is not None else None
+    edge = edge[:top_k] if edge is not None else None
     meta = res.index.metadata(ids)
     matches = []
     for rank, (d, m) in enumerate(zip(dist, meta, strict=True), start=1):
@@ -227,6 +250,7 @@ def localize_with_shortlist(
                 "path": m.get("path"),
                 "retrieval_distance": float(d),
                 "rerank_score": float(scores[rank - 1]) if scores is not None else None,
+                "edge_cost": float(edge[rank - 1]) if edge is not None else None,
             }
         )
     lat = np.array([m["lat"] for m in matches])

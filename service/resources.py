@@ -29,6 +29,7 @@ class Resources:
     index_dir: Path
     frame_config: FrameConfig
     frame_grid: tuple[int, int]  # (width, height) the event frames are built on
+    edges: bool = False  # the index's edge maps fit these models: the edge check can run
 
     @cached_property
     def _model_info(self) -> dict:
@@ -110,8 +111,28 @@ def load_resources(
     if problem:
         raise EvprError(f"index {index_dir} does not match models {models_dir}: {problem}")
     frame_config, grid = frame_setup(models.spec)
+    edges = edge_check_usable(models, index, grid)
     log.info("loaded models %s and index %s (%d images)", models_dir, index_dir, len(index))
-    return Resources(models, index, models_dir, index_dir, frame_config, grid)
+    return Resources(models, index, models_dir, index_dir, frame_config, grid, edges)
+
+
+def edge_check_usable(models: Any, index: Any, grid: tuple[int, int]) -> bool:
+    """Whether the index's edge maps were made as these models' edge check reads them (same
+    parameters, same grid); logs why not when model.json asks for the check."""
+    wanted = models.rerank_edge_weight > 0
+    cfg = models.edge_config
+    if not index.has_edges:
+        why = "the index has no edge maps (built before they existed: rebuild it)"
+    elif index.edge_config != cfg or tuple(index.edge_grid) != cfg.grid(*grid):
+        why = (
+            f"the index's edge maps ({index.edge_grid}, {index.edge_config}) differ from the "
+            f"models' ({cfg.grid(*grid)}, {cfg})"
+        )
+    else:
+        return True
+    if wanted:
+        log.warning("edge check off: %s; re-ranking uses the logit and distance only", why)
+    return False
 
 
 class ResourceHolder:

@@ -86,6 +86,11 @@ class Match(BaseModel):
     path: str | None = None
     retrieval_distance: float
     rerank_score: float | None = Field(None, description="classifier probability in [0, 1]")
+    edge_cost: float | None = Field(
+        None,
+        description="the edge check: mean distance (px) from the image's edges to the query's "
+        "events (lower is better); null when the re-ranking did not use it",
+    )
 
 
 class Location(BaseModel):

@@ -88,6 +88,13 @@ class Settings(BaseSettings):
         description="re-ranked order by logit - w * squared descriptor distance; unset: "
         "model.json's rerank_distance_weight (chosen on val), else 0 (the classifier order)",
     )
+    rerank_edge_weight: float | None = Field(
+        None,
+        ge=0,
+        description="the edge check's weight in the fused score (logit - w * (distance + "
+        "edge_weight * edge cost)); unset: model.json's rerank_edge_weight (chosen on val), "
+        "else 0; 0 turns the check off",
+    )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")
 
     max_sessions: int = Field(

@@ -43,6 +43,7 @@ class Match:
     rerank_score: float | None = None
     timestamp: int | float | str | None = None
     path: str | None = None
+    edge_cost: float | None = None  # the edge check's cost (px) when re-ranking used it
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from evpr.evaluation import methods as M
 from evpr.evaluation import protocol as P
 from evpr.evaluation import sequences as S
 from evpr.evaluation import tables as T
+from evpr.events.edges import EdgeConfig, shortlist_edge_costs
 
 log = logging.getLogger(__name__)
 
@@ -133,20 +134,47 @@ class _Runner:
     def embed_windows(self, model, ckpt: dict, sp: _Split, windows_ms) -> dict[str, list]:
         """Per traverse: the query embeddings (:class:`~evpr.evaluation.methods.Embeddings`)
         of each window length (ms)."""
-        import copy
-
         q_mod, _ = M.checkpoint_modalities(ckpt)
         out: dict[str, list] = {t: [] for t in sp.queries}
         kw = dict(loader=self.loader, device=self.device, batch_size=self.batch_size)
         for w in windows_ms:
-            spec = copy.deepcopy(ckpt["preprocess"])
-            frame = dict(spec["event"].get("frame") or {})
-            frame["window_us"] = int(round(float(w) * 1000))
-            spec["event"]["frame"] = frame
+            spec = _window_spec(ckpt, w)
             for t, q in sp.queries.items():
                 e = M.embed_samples(model, "query", q, q_mod, spec, desc=f"{w:g} ms {t}", **kw)
                 out[t].append(e)
         return out
+
+
+def _window_spec(ckpt: dict, window_ms: float) -> dict:
+    """The checkpoint's preprocessing spec with its event window set to ``window_ms``."""
+    import copy
+
+    spec = copy.deepcopy(ckpt["preprocess"])
+    frame = dict(spec["event"].get("frame") or {})
+    frame["window_us"] = int(round(float(window_ms) * 1000))
+    spec["event"]["frame"] = frame
+    return spec
+
+
+def _sequence_edge_costs(
+    runner: _Runner, ckpt: dict, sp: _Split, short: dict[str, np.ndarray], windows_ms
+) -> dict[str, np.ndarray]:
+    """Per traverse: float32 (Q, S) edge costs of the sequence shortlists, averaged over the
+    windows' frames of an ensemble (as the service averages them), else of the model's one."""
+    cfg = _edge_config(ckpt)
+    q_mod, d_mod = M.checkpoint_modalities(ckpt)
+    specs = [_window_spec(ckpt, w) for w in windows_ms] if windows_ms else [ckpt["preprocess"]]
+    db = M.edge_maps(runner.loader, sp.db, d_mod, specs[0], cfg)
+    out = {}
+    for t, r in short.items():
+        costs = [
+            shortlist_edge_costs(
+                M.edge_maps(runner.loader, sp.queries[t], q_mod, sc, cfg), db, r, cfg
+            )
+            for sc in specs
+        ]
+        out[t] = np.mean(costs, axis=0).astype(np.float32)
+    return out
 
 
 def _sequence_methods(
@@ -200,17 +228,20 @@ def _sequence_methods(
             **_score(sp, retrieved),
         }
     short = {t: r[:, : S.SEQUENCE_DEPTH] for t, r in retrieved.items()}
-    logits = None
+    logits = edge = None
+    edge_weight = float(served.get("edge_weight") or 0.0)
     if costs == "fused":  # a window ensemble's logit is the mean of its windows' logits
         dev = runner.device
         logits = {
             t: np.mean([M.rerank_scores(model, c, db.cls[r], dev) for c in q_cls[t]], axis=0)
             for t, r in short.items()
         }
+        if edge_weight > 0:
+            edge = _sequence_edge_costs(runner, ckpt, sp, short, windows_ms)
     for length in lengths:
         ranked = S.sequence_rankings(
             sp.queries, q_retr, short, sp.db, db.retr, int(length), method, params, spread,
-            logits, weight,
+            logits, weight, edge, edge_weight,
         )  # fmt: skip
         methods[S.method_key(length, windows_ms, costs)] = {
             "label": S.method_label(length, method, windows_ms, costs),
@@ -224,16 +255,40 @@ def _sequence_methods(
         "depth": S.SEQUENCE_DEPTH,
         "costs": costs,
         "distance_weight": weight if costs == "fused" else None,
+        "edge_weight": edge_weight if costs == "fused" else None,
         "params": params.to_dict(),
         "how": "each traverse's queries in time order; query n ranked over queries n-L+1..n",
     }
     return methods, info
 
 
-def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict]:
-    """The hybrid's depth K (classifier order) and the fused score's (depth, weight), each
-    with the best mean Recall@1 over the val scenarios (:func:`evpr.scoring.choose_fusion`)."""
-    from evpr.scoring import DISTANCE_WEIGHTS, choose_fusion, reorder_top
+def _edge_config(ckpt: dict) -> EdgeConfig:
+    """The edge check's parameters the checkpoint's re-ranker stage chose with (its metrics'
+    ``edge_check``), else the defaults."""
+    d = (ckpt.get("metrics") or {}).get("edge_check")
+    return EdgeConfig.from_dict(d) if isinstance(d, dict) else EdgeConfig()
+
+
+def _edge_costs(
+    runner: _Runner, ckpt: dict, sp: _Split, retrieved: dict[str, np.ndarray], depth: int
+) -> dict[str, np.ndarray]:
+    """Per traverse: float32 (Q, depth) edge costs of the first ``depth`` retrieved."""
+    spec, cfg = ckpt["preprocess"], _edge_config(ckpt)
+    q_mod, d_mod = M.checkpoint_modalities(ckpt)
+    db = M.edge_maps(runner.loader, sp.db, d_mod, spec, cfg)
+    return {
+        t: shortlist_edge_costs(
+            M.edge_maps(runner.loader, sp.queries[t], q_mod, spec, cfg), db, r[:, :depth], cfg
+        )
+        for t, r in retrieved.items()
+    }
+
+
+def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict, dict]:
+    """The hybrid's depth K (classifier order), the fused score's (depth, weight) and the
+    fused score with the edge check's (depth, weight, edge weight), each with the best mean
+    Recall@1 over the val scenarios (:func:`evpr.scoring.choose_fusion`)."""
+    from evpr.scoring import DISTANCE_WEIGHTS, EDGE_WEIGHTS, choose_fusion, reorder_top
 
     db, qs = runner.embed(model, ckpt, val, "val")
     cands = [k for k in K_CANDIDATES if k <= len(val.db)] or [len(val.db)]
@@ -242,15 +297,19 @@ def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dic
         t: M.rerank_scores(model, qs[t].cls, db.cls[r], runner.device) for t, r in retrieved.items()
     }
     sq = {t: M.squared_distances(qs[t], db, r) for t, r in retrieved.items()}
+    edge = _edge_costs(runner, ckpt, val, retrieved, max(cands))
 
-    def r1(k: int, w: float) -> float:
-        ranked = {t: reorder_top(r, logits[t][:, :k], sq[t], w) for t, r in retrieved.items()}
+    def r1(k: int, w: float, e: float) -> float:
+        ranked = {
+            t: reorder_top(r, logits[t][:, :k], sq[t], w, edge[t], e) for t, r in retrieved.items()
+        }
         res = _score(val, ranked)["scenarios"]
         vals = [v["recall"]["1"] for v in res.values() if v["n_queries"]]
         return float(np.mean(vals)) if vals else -1.0
 
     pure = choose_fusion(r1, cands, (0.0,))
     fused = choose_fusion(r1, cands, DISTANCE_WEIGHTS)
+    with_edges = choose_fusion(r1, cands, DISTANCE_WEIGHTS, edge_weights=EDGE_WEIGHTS)
     best = pure["depth"]
     log.info("rerank K chosen on val: %d (mean Recall@1 %s)", best, pure["table"]["0.0"])
     sel = {
@@ -263,7 +322,15 @@ def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dic
         "how": "depth and weight chosen on val: best mean Recall@1 over scenarios",
         "val_mean_recall_at_1": fused["table"],
     }
-    return best, sel, fusion
+    fusion_edges = {
+        "depth": with_edges["depth"],
+        "distance_weight": with_edges["distance_weight"],
+        "edge_weight": with_edges["edge_weight"],
+        "edge_check": _edge_config(ckpt).to_dict(),
+        "how": "depth and weights chosen on val: best mean Recall@1 over scenarios",
+        "val_mean_recall_at_1": with_edges.get("edge_table", {}),
+    }
+    return best, sel, fusion, fusion_edges
 
 
 def main(
@@ -387,22 +454,30 @@ def main(
             if rerank_k == "auto":
                 val = _Split(ds, "val") if split != "val" else sp
                 if val.db and val.queries:
-                    k, sel, fusion = _choose_k(runner, model, ckpt, val)
+                    k, sel, fusion, fusion_edges = _choose_k(runner, model, ckpt, val)
                 else:
                     k, sel = FALLBACK_RERANK_K, {"how": "no val split: fallback default"}
-                    fusion = None
+                    fusion = fusion_edges = None
             else:
                 k, sel = int(rerank_k), {"how": "given"}
                 fusion = _model_fusion(ckpt, k)
+                fusion_edges = _model_fusion(ckpt, k, edges=True)
             results["rerank_k"], results["rerank_k_selection"] = k, sel
             results["fusion"] = fusion
+            results["fusion_edges"] = fusion_edges
         db, qs = runner.embed(model, ckpt, sp, role)
         fu = results.get("fusion") if role == "cross_modal" else None
+        fe = results.get("fusion_edges") if role == "cross_modal" else None
         served = _served(ckpt) if role == "cross_modal" else None
         if served is not None:
             results["served"] = served
-        depth = max(max(ns), k or 0, (fu or {}).get("depth", 0), (served or {}).get("depth", 0))
+        depths = [k or 0, (fu or {}).get("depth", 0), (fe or {}).get("depth", 0)]
+        depths.append((served or {}).get("depth", 0))
+        depth = max(max(ns), *depths)
         retrieved = {t: M.retrieve(q.retr, db.retr, depth) for t, q in qs.items()}
+        edge = None
+        if role == "cross_modal" and (fe or (served or {}).get("edge_weight")):
+            edge = _edge_costs(runner, ckpt, sp, retrieved, max(depths))
         keys = {"cross_modal": "retrieval"}.get(role, role)
         results["methods"][keys] = {"label": T.METHOD_LABELS[keys], **_score(sp, retrieved)}
         if role == "cross_modal":
@@ -423,10 +498,22 @@ def main(
                     "label": T.METHOD_LABELS["fused"],
                     **_score(sp, fused),
                 }
-            if served is not None:  # what POST /localize re-ranks with by default
-                sk, sw = served["depth"], served["distance_weight"]
+            if fe is not None and edge is not None:
+                ek, ew, ee = int(fe["depth"]), float(fe["distance_weight"]), fe["edge_weight"]
                 ranked = {
-                    t: M.hybrid_ranking(model, qs[t], db, r, sk, dev, sw)
+                    t: M.hybrid_ranking(model, qs[t], db, r, ek, dev, ew, edge[t], ee)
+                    for t, r in retrieved.items()
+                }
+                results["methods"]["fused_edges"] = {
+                    "label": T.METHOD_LABELS["fused_edges"],
+                    **_score(sp, ranked),
+                }
+            if served is not None:  # what POST /localize re-ranks with by default
+                sk, sw, se = served["depth"], served["distance_weight"], served["edge_weight"]
+                ranked = {
+                    t: M.hybrid_ranking(
+                        model, qs[t], db, r, sk, dev, sw, None if edge is None else edge[t], se
+                    )
                     for t, r in retrieved.items()
                 }
                 results["methods"]["served"] = {
@@ -467,18 +554,26 @@ def _served(ckpt: dict) -> dict | None:
     return {
         "depth": int(m["best_rerank_k"]),
         "distance_weight": float(m.get("rerank_distance_weight") or 0.0),
+        "edge_weight": float(m.get("rerank_edge_weight") or 0.0),
         "helps": m.get("rerank_helps"),
-        "how": "the checkpoint's choice on val (model.json rerank_depth, rerank_distance_weight)",
+        "how": "the checkpoint's choice on val (model.json rerank_depth, "
+        "rerank_distance_weight, rerank_edge_weight)",
     }
 
 
-def _model_fusion(ckpt: dict, k: int) -> dict | None:
-    """The fused score the checkpoint's training chose on val (its weight, at depth ``k``), or
-    None when it chose the classifier order."""
-    w = float((ckpt.get("metrics") or {}).get("rerank_distance_weight") or 0.0)
-    if not w:
+def _model_fusion(ckpt: dict, k: int, edges: bool = False) -> dict | None:
+    """The fused score the checkpoint's training chose on val (its weight, at depth ``k``; with
+    ``edges``, and its edge weight), or None when it chose the classifier order (or, with
+    ``edges``, no edge check)."""
+    m = ckpt.get("metrics") or {}
+    w = float(m.get("rerank_distance_weight") or 0.0)
+    e = float(m.get("rerank_edge_weight") or 0.0)
+    if not w or (edges and not e):
         return None
-    return {"depth": int(k), "distance_weight": w, "how": "weight from the checkpoint"}
+    out = {"depth": int(k), "distance_weight": w, "how": "weights from the checkpoint"}
+    if edges:
+        out["edge_weight"] = e
+    return out
 
 
 def _check_role(role: str, path: Path, q_mod: str, d_mod: str) -> None:

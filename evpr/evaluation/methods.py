@@ -229,6 +229,29 @@ def squared_distances(
     return candidate_sq_distances(queries.retr, database.retr, retrieved)
 
 
+def edge_maps(
+    loader: InputLoader,
+    samples: Sequence[Sample],
+    modality: str,
+    spec: dict[str, Any],
+    cfg: Any = None,
+) -> np.ndarray:
+    """bool (N, h, w) edge-check maps of ``samples`` (:mod:`evpr.events.edges`, parameters
+    ``cfg``, an ``EdgeConfig``; None: the defaults): the event frames' edges, or the images'
+    Canny edges on the spec's event frame grid."""
+    from evpr.events.edges import EdgeConfig, frame_edges, image_edges
+
+    cfg = cfg or EdgeConfig()
+    ev = spec["event"]
+    grid = (int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260))
+    if modality == "event":
+        maps = [frame_edges(loader._event_frame(s, ev), cfg) for s in samples]
+    else:
+        maps = [image_edges(loader._image(s, modality), grid, cfg) for s in samples]
+    w, h = cfg.grid(*grid)
+    return np.stack(maps) if maps else np.zeros((0, h, w), bool)
+
+
 def hybrid_ranking(
     model: Any,
     queries: Embeddings,
@@ -237,6 +260,8 @@ def hybrid_ranking(
     rerank_k: int,
     device: Any,
     distance_weight: float = 0.0,
+    edge_cost: np.ndarray | None = None,
+    edge_weight: float = 0.0,
 ) -> np.ndarray:
     """Re-rank the first ``rerank_k`` retrieved candidates by the classifier score.
 
@@ -245,6 +270,8 @@ def hybrid_ranking(
         rerank_k: K, the number of candidates re-ranked (clamped to L).
         distance_weight: 0 (the paper's classifier order) or the weight of the fused score
             ``logit - w * squared descriptor distance`` (:mod:`evpr.scoring`).
+        edge_cost, edge_weight: the edge check's costs float32 (Q, >= K) of ``retrieved``'s
+            first candidates and its weight (``logit - w * (distance + edge_weight * e)``).
 
     Returns:
         int64 (Q, L): the K re-ranked candidates (best first; ties keep the retrieval
@@ -254,6 +281,5 @@ def hybrid_ranking(
     if k <= 1 or retrieved.shape[0] == 0:
         return retrieved.copy()
     scores = rerank_scores(model, queries.cls, database.cls[retrieved[:, :k]], device)
-    return reorder_top(
-        retrieved, scores, squared_distances(queries, database, retrieved[:, :k]), distance_weight
-    )
+    sq = squared_distances(queries, database, retrieved[:, :k])
+    return reorder_top(retrieved, scores, sq, distance_weight, edge_cost, edge_weight)

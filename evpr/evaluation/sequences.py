@@ -82,6 +82,8 @@ def sequence_rankings(
     spread: Mapping[str, np.ndarray] | None = None,
     logits: Mapping[str, np.ndarray] | None = None,
     distance_weight: float = 0.0,
+    edge_cost: Mapping[str, np.ndarray] | None = None,
+    edge_weight: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Per traverse: int64 (Q, S) database indices ranked by sequence matching, in the order of
     ``queries[t]`` (S = the shortlist, ``retrieved[t]``'s width).
@@ -94,6 +96,9 @@ def sequence_rankings(
         spread: optional per-traverse (Q,) spread of a window ensemble, added to the costs.
         logits: optional per-traverse (Q, S) re-ranker logits of the shortlists: the costs are
             then fused with ``distance_weight`` (:func:`sequence_costs`).
+        edge_cost, edge_weight: optional per-traverse (Q, S) edge-check costs of the
+            shortlists (:mod:`evpr.events.edges`) and their weight: with ``logits``, added to
+            the distances before the fusion, as the service's sessions do.
     """
     routes: dict[str, int] = {}
     db_route = np.array([routes.setdefault(s.traverse, len(routes)) for s in db], np.int64)
@@ -106,6 +111,8 @@ def sequence_rankings(
         if spread is not None:
             cost = cost + spread[t][:, None]
         if logits is not None:
+            if edge_cost is not None and edge_weight:
+                cost = cost + float(edge_weight) * np.asarray(edge_cost[t], dtype=np.float64)
             cost = sequence_costs(cost, logits[t], distance_weight)
         order = np.argsort([s.t_us for s in samples], kind="stable")
         obs: list[Observation] = []

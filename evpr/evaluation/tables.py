@@ -32,10 +32,11 @@ METHOD_LABELS: dict[str, str] = {
     "retrieval": "Ours (retrieval)",
     "hybrid": "Ours (hybrid)",
     "fused": "Ours (hybrid, fused score)",
-    "served": "Ours (as served: the checkpoint's depth and weight)",
+    "fused_edges": "Ours (hybrid, fused score + edge check)",
+    "served": "Ours (as served: the checkpoint's depth and weights)",
 }
-TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid", "fused")
-TABLE_III_METHODS = ("retrieval", "hybrid", "fused", "served")
+TABLE_II_METHODS = ("rgb", "aps", "events", "hybrid", "fused", "fused_edges")
+TABLE_III_METHODS = ("retrieval", "hybrid", "fused", "fused_edges", "served")
 
 
 def method_order(methods) -> list[str]:
@@ -207,6 +208,15 @@ def markdown_report(results: dict[str, Any]) -> str:
                 f"The hybrid re-orders the top K by the classifier's logit (the paper); the fused "
                 f"score re-orders the top {fu['depth']} by logit - {fu['distance_weight']:g} x "
                 "the squared descriptor distance, depth and weight chosen on val.",
+                "",
+            ]
+        fe = results.get("fusion_edges") or {}
+        if "fused_edges" in results["methods"] and fe:
+            parts += [
+                f"The edge check adds each candidate's edge cost e (the mean distance, in "
+                f"pixels, from its image's edges to the query's events; evpr.events.edges): "
+                f"the top {fe['depth']} by logit - {fe['distance_weight']:g} x (distance + "
+                f"{fe['edge_weight']:g} x e), depth and weights chosen on val.",
                 "",
             ]
         parts += [table_iii(results), ""]

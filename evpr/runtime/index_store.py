@@ -4,8 +4,11 @@ Layout of INDEX_DIR (written by ``index_builder``, see ``docs/index.md``)::
 
     index.faiss            FAISS index of the retrieval descriptors (ids = row numbers 0..N-1)
     cls_features.f16.npy   float16 (N, F) classification features for re-ranking, memory-mapped
+    edges.u1.npy           uint8 (N, h, ceil(w/8)) packed bool edge maps for the edge check
+                           (:mod:`evpr.events.edges`), memory-mapped; optional (older indexes)
     metadata.sqlite        table ``images(row, id, lat, lon, timestamp, path[, route, position])``
-    manifest.json          models, factory string, dims, count, sha256 of every file, ...
+    manifest.json          models, factory string, dims, count, sha256 of every file, the edge
+                           maps' grid and parameters (``edges``), ...
 
 The retrieval descriptors are L2-normalised by the network (NetVLAD, Sec. III-B of the paper),
 so the L2 distance FAISS returns is ``2 - 2 cos``: the smaller the better.
@@ -19,12 +22,14 @@ import os
 import sqlite3
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evpr.errors import IndexError_
+from evpr.errors import EvprError, IndexError_
+from evpr.events.edges import EdgeConfig, unpack_edges
 from evpr.runtime.backends import graphs_of
 from evpr.runtime.hashing import sha256_file
 
@@ -33,23 +38,98 @@ log = logging.getLogger(__name__)
 FORMAT = "evpr-index/1"
 INDEX_FILE = "index.faiss"
 CLS_FILE = "cls_features.f16.npy"
+EDGES_FILE = "edges.u1.npy"
 META_FILE = "metadata.sqlite"
 MANIFEST_FILE = "manifest.json"
-DATA_FILES = (INDEX_FILE, CLS_FILE, META_FILE)
+DATA_FILES = (INDEX_FILE, CLS_FILE, META_FILE)  # every index has these; see data_files()
 META_COLUMNS = ("id", "lat", "lon", "timestamp", "path")
 
 __all__ = [
     "CLS_FILE",
     "DATA_FILES",
+    "EDGES_FILE",
     "FORMAT",
     "INDEX_FILE",
     "MANIFEST_FILE",
     "META_FILE",
+    "EdgeLayout",
     "IndexStore",
+    "data_files",
     "import_faiss",
     "read_manifest",
     "sha256_file",
 ]
+
+
+@dataclass(frozen=True)
+class EdgeLayout:
+    """What an index's edge maps are (the manifest's ``edges`` block).
+
+    Attributes:
+        width, height: the edge check's grid ``(w, h)``; a map is bool (h, w), stored packed
+            8 cells a byte: uint8 (h, ceil(w / 8)) a row (:func:`evpr.events.edges.pack_edges`).
+        frame_grid: ``(width, height)`` of the event frame grid the maps were computed for.
+        config: the edge check's parameters the maps were computed with.
+    """
+
+    width: int
+    height: int
+    frame_grid: tuple[int, int]
+    config: EdgeConfig
+
+    @property
+    def packed_shape(self) -> tuple[int, int]:
+        """``(h, ceil(w / 8))``: one row of the edges file."""
+        return self.height, (self.width + 7) // 8
+
+    @classmethod
+    def of_bundle(cls, bundle: Any) -> EdgeLayout:
+        """The layout of the maps ``bundle.image_edges`` computes (a
+        :class:`evpr.runtime.models.ModelBundle`: its ``edge_config`` and ``frame_grid``)."""
+        config = bundle.edge_config
+        fw, fh = (int(v) for v in bundle.frame_grid)
+        w, h = config.grid(fw, fh)
+        return cls(w, h, (fw, fh), config)
+
+    def to_manifest(self) -> dict[str, Any]:
+        """The manifest's ``edges`` block (JSON-able)."""
+        return {
+            "file": EDGES_FILE,
+            "width": self.width,
+            "height": self.height,
+            "frame_grid": list(self.frame_grid),
+            "config": self.config.to_dict(),
+        }
+
+    @classmethod
+    def from_manifest(cls, block: Any, where: Path | str = MANIFEST_FILE) -> EdgeLayout:
+        """Parse an ``edges`` block; raises :class:`IndexError_` naming what is wrong."""
+        try:
+            if not isinstance(block, dict):
+                raise TypeError(f"not an object: {block!r}")
+            if block.get("file", EDGES_FILE) != EDGES_FILE:
+                raise ValueError(f"file is {block.get('file')!r}, expected {EDGES_FILE!r}")
+            fw, fh = (int(v) for v in block["frame_grid"])
+            layout = cls(
+                int(block["width"]),
+                int(block["height"]),
+                (fw, fh),
+                EdgeConfig.from_dict(block["config"]),
+            )
+        except (EvprError, KeyError, TypeError, ValueError) as exc:
+            raise IndexError_(f"{where}: bad 'edges' block ({exc})") from None
+        if (layout.width, layout.height) != layout.config.grid(fw, fh):
+            raise IndexError_(
+                f"{where}: 'edges' grid {layout.width} x {layout.height} is not the check's grid "
+                f"{layout.config.grid(fw, fh)} of frame grid {fw} x {fh}"
+            )
+        return layout
+
+
+def data_files(manifest: dict[str, Any]) -> tuple[str, ...]:
+    """The data files an index with this manifest has: :data:`DATA_FILES`, plus
+    :data:`EDGES_FILE` when it has edge maps (indexes built before the edge check have none)."""
+    return (*DATA_FILES, EDGES_FILE) if "edges" in manifest else DATA_FILES
 
 
 def import_faiss() -> Any:
@@ -101,15 +181,25 @@ def _read_faiss(faiss, path: Path, mmap_index: bool):
 class IndexStore:
     """An opened INDEX_DIR: FAISS search, classification features and metadata by row id.
 
-    Safe for concurrent readers: the FAISS index is only searched, the features are a read-only
-    memory map and each thread gets its own read-only SQLite connection.
+    Safe for concurrent readers: the FAISS index is only searched, the features and edge maps
+    are read-only memory maps and each thread gets its own read-only SQLite connection.
     """
 
-    def __init__(self, index_dir: Path, manifest: dict, index: Any, cls: np.ndarray):
+    def __init__(
+        self,
+        index_dir: Path,
+        manifest: dict,
+        index: Any,
+        cls: np.ndarray,
+        edges: np.ndarray | None = None,
+        edge_layout: EdgeLayout | None = None,
+    ):
         self.index_dir = index_dir
         self.manifest = manifest
         self._index = index
         self._cls = cls
+        self._edges = edges  # uint8 (N, h, ceil(w/8)) memory map, or None
+        self._edge_layout = edge_layout
         # One read-only connection opened now, shared under a lock: it holds this version's
         # metadata file open, so an index update that replaces the directory while the store is
         # in use (evpr index add/remove) cannot make it read the next version's rows.
@@ -146,13 +236,19 @@ class IndexStore:
                 (``IO_FLAG_MMAP``; FAISS refuses the two flags together on IVF) stay in the
                 page cache, shared by every process that maps the file.
 
+        An index built before the edge check (no ``edges`` block in its manifest) loads
+        without edge maps: :attr:`has_edges` is False.
+
         Raises:
             IndexError_: a file is missing, unreadable, or the counts/dims/checksums disagree.
         """
         faiss = import_faiss()
         index_dir = Path(index_dir)
         manifest = read_manifest(index_dir)
-        missing = [n for n in DATA_FILES if not (index_dir / n).is_file()]
+        layout = None
+        if "edges" in manifest:
+            layout = EdgeLayout.from_manifest(manifest["edges"], index_dir / MANIFEST_FILE)
+        missing = [n for n in data_files(manifest) if not (index_dir / n).is_file()]
         if missing:
             raise IndexError_(f"{index_dir}: missing file(s) {', '.join(missing)}")
         if verify:
@@ -160,11 +256,9 @@ class IndexStore:
             if problems:
                 raise IndexError_(f"{index_dir}: {'; '.join(problems)}")
         index = _read_faiss(faiss, index_dir / INDEX_FILE, mmap_index)
-        try:
-            feats = np.load(index_dir / CLS_FILE, mmap_mode="r")
-        except (OSError, ValueError) as exc:
-            raise IndexError_(f"{index_dir / CLS_FILE}: unreadable .npy ({exc})") from None
-        store = cls(index_dir, manifest, index, feats)
+        feats = _load_npy(index_dir / CLS_FILE)
+        edges = None if layout is None else _load_npy(index_dir / EDGES_FILE)
+        store = cls(index_dir, manifest, index, feats, edges, layout)
         store._check_consistency()
         params = manifest.get("search_params", "") if search_params is None else search_params
         if params:
@@ -196,6 +290,16 @@ class IndexStore:
             raise IndexError_(
                 f"{d / CLS_FILE}: shape {self._cls.shape}, manifest says ({n}, {f}) (count, cls_dim)"
             )
+        if self._edge_layout is not None:
+            want = (n, *self._edge_layout.packed_shape)
+            e = self._edges
+            if e is None or e.dtype != np.uint8 or e.shape != want:
+                got = "nothing" if e is None else f"{e.dtype} {e.shape}"
+                raise IndexError_(
+                    f"{d / EDGES_FILE}: expected uint8 {want} (count, h, ceil(w/8) of the "
+                    f"manifest's {self._edge_layout.width} x {self._edge_layout.height} "
+                    f"edge grid), got {got}"
+                )
         try:
             rows = self._query("SELECT COUNT(*), MIN(row), MAX(row) FROM images")[0]
         except sqlite3.DatabaseError as exc:
@@ -271,11 +375,53 @@ class IndexStore:
     def cls_features(self, ids: Any) -> np.ndarray:
         """Classification features of rows ``ids``: float32 ``ids.shape + (F,)``, e.g. (k, F)."""
         arr = self._check_ids(ids)
-        flat = arr.ravel()
-        # Sorted unique reads touch each memory-mapped page once.
-        uniq, inv = np.unique(flat, return_inverse=True)
-        feats = np.asarray(self._cls[uniq], dtype=np.float32)[inv]
-        return feats.reshape(arr.shape + (self.cls_dim,))
+        return _gather(self._cls, arr).astype(np.float32, copy=False)
+
+    # -- edge maps (the edge check, evpr.events.edges) ---------------------------------------
+    @property
+    def has_edges(self) -> bool:
+        """Whether the index stores edge maps (indexes built before the edge check do not)."""
+        return self._edge_layout is not None
+
+    @property
+    def edge_layout(self) -> EdgeLayout | None:
+        """The edge maps' grid, frame grid and parameters; None without edge maps."""
+        return self._edge_layout
+
+    @property
+    def edge_config(self) -> EdgeConfig | None:
+        """The edge-check parameters the maps were computed with; None without edge maps."""
+        return None if self._edge_layout is None else self._edge_layout.config
+
+    @property
+    def edge_grid(self) -> tuple[int, int] | None:
+        """``(w, h)`` of the edge maps; None without edge maps."""
+        lay = self._edge_layout
+        return None if lay is None else (lay.width, lay.height)
+
+    def packed_edges(self, ids: Any) -> np.ndarray:
+        """Packed edge maps of rows ``ids``: uint8 ``ids.shape + (h, ceil(w/8))`` (as stored).
+
+        Raises:
+            IndexError_: the index has no edge maps, or an id is out of range.
+        """
+        if self._edges is None:
+            raise IndexError_(
+                f"{self.index_dir} has no edge maps (built before the edge check): the edge "
+                "check is unavailable for it; rebuild it with 'evpr index build --overwrite'"
+            )
+        return np.asarray(_gather(self._edges, self._check_ids(ids)), dtype=np.uint8)
+
+    def edges(self, ids: Any) -> np.ndarray:
+        """Edge maps of rows ``ids`` (int, e.g. (K,)): bool ``ids.shape + (h, w)``, e.g.
+        (K, h, w), for :func:`evpr.events.edges.edge_costs`.
+
+        Raises:
+            IndexError_: the index has no edge maps, or an id is out of range.
+        """
+        packed = self.packed_edges(ids)
+        assert self._edge_layout is not None  # packed_edges raised otherwise
+        return unpack_edges(packed, self._edge_layout.width)
 
     def metadata(self, ids: Any) -> list[dict[str, Any]]:
         """Metadata of rows ``ids`` (1-D), in order: dicts with ``row`` (the FAISS id) and
@@ -397,6 +543,23 @@ class IndexStore:
         return f"IndexStore({str(self.index_dir)!r}, count={len(self)}, factory={self.factory!r})"
 
 
+def _load_npy(path: Path) -> np.ndarray:
+    """``np.load`` memory-mapped read-only; :class:`IndexError_` when unreadable/truncated."""
+    try:
+        return np.load(path, mmap_mode="r")
+    except (OSError, ValueError) as exc:
+        raise IndexError_(f"{path}: unreadable .npy ({exc})") from None
+
+
+def _gather(rows: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """``rows[ids]`` of a memory-mapped (N, ...) array: ``ids.shape + rows.shape[1:]``.
+
+    Sorted unique reads touch each memory-mapped page once."""
+    uniq, inv = np.unique(ids.ravel(), return_inverse=True)
+    out = np.asarray(rows[uniq])[inv.ravel()]
+    return out.reshape(ids.shape + rows.shape[1:])
+
+
 def _identity_files(ident: dict) -> dict[str, str]:
     """{file name: sha256} from a ModelBundle identity (``files`` dict or ``*.onnx`` keys)."""
     files = ident.get("files")
@@ -406,10 +569,11 @@ def _identity_files(ident: dict) -> dict[str, str]:
 
 
 def checksum_problems(index_dir: Path, manifest: dict) -> list[str]:
-    """Compare the sha256 of every data file with ``manifest["checksums"]``."""
+    """Compare the sha256 of every data file (:func:`data_files`: the edge maps too, where the
+    index has them) with ``manifest["checksums"]``."""
     problems = []
     sums = manifest.get("checksums") or {}
-    for name in DATA_FILES:
+    for name in data_files(manifest):
         path = Path(index_dir) / name
         if name not in sums:
             problems.append(f"manifest has no checksum for {name}")

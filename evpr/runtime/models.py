@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from evpr.errors import ModelError
+from evpr.errors import EvprError, ModelError
+from evpr.events.edges import EdgeConfig, image_edges
 from evpr.preprocess import preprocess_event_frames, preprocess_images
 from evpr.runtime.backends import (  # noqa: F401  (the graph files, re-exported)
     FP32_FILES,
@@ -214,6 +215,40 @@ class ModelBundle:
         when absent."""
         v = self.meta.get("rerank_distance_weight")
         return float(v) if isinstance(v, (int, float)) and v >= 0 else 0.0
+
+    @property
+    def rerank_edge_weight(self) -> float:
+        """The edge check's weight chosen on val with the depth and the fused weight
+        (model.json ``rerank_edge_weight``, descriptor-distance units per pixel of edge cost;
+        :mod:`evpr.events.edges`); 0 (no edge check) when absent."""
+        v = self.meta.get("rerank_edge_weight")
+        return float(v) if isinstance(v, (int, float)) and v >= 0 else 0.0
+
+    @property
+    def edge_config(self) -> EdgeConfig:
+        """The edge check's parameters (model.json ``edge_check``; the defaults when absent)."""
+        d = self.meta.get("edge_check")
+        if not isinstance(d, dict):
+            return EdgeConfig()
+        try:
+            return EdgeConfig.from_dict(d)
+        except (EvprError, TypeError) as exc:
+            raise ModelError(f"{self.model_dir / MODEL_JSON}: bad 'edge_check': {exc}") from None
+
+    @property
+    def frame_grid(self) -> tuple[int, int]:
+        """``(width, height)`` of the grid the query event frames are built on."""
+        ev = self.spec["event"]
+        return int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260)
+
+    def image_edges(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """bool (B, h, w) edge maps of BGR database images for the edge check
+        (:func:`evpr.events.edges.image_edges` on this model's frame grid)."""
+        cfg, grid = self.edge_config, self.frame_grid
+        w, h = cfg.grid(*grid)
+        if not len(images):
+            return np.zeros((0, h, w), bool)
+        return np.stack([image_edges(im, grid, cfg) for im in images])
 
     @property
     def identity(self) -> dict[str, Any]:

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from evpr.datasets.format import Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.errors import EmptyWindowError, EvprError
+from evpr.events.edges import EdgeConfig, frame_edges, image_edges
 from evpr.events.frame import FrameConfig, event_frame
 from evpr.preprocess import preprocess_event_frames, preprocess_images, resize_to_input
 
@@ -78,6 +79,8 @@ class InputStore:
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._mem: dict[Key, np.ndarray] = {}
         self._view: dict[Key, np.ndarray] = {}
+        self._edges: dict[Key, np.ndarray] = {}
+        self.edge_config = EdgeConfig()
         self.missing: set[Key] = set()
 
     def _shrink(self, img: np.ndarray) -> np.ndarray:
@@ -91,6 +94,10 @@ class InputStore:
         part = self.spec["event" if key[2] == "event" else "image"]
         self._mem[key] = self._shrink(raw)
         self._view[key] = np.ascontiguousarray(resize_to_input(raw, part))
+        if key[2] == "event":  # the edge check's maps (evpr.events.edges), from full resolution
+            self._edges[key] = frame_edges(raw, self.edge_config)
+        else:
+            self._edges[key] = image_edges(raw, self.ds.sensor, self.edge_config)
 
     def _frames_file(self, traverse: str) -> Path | None:
         if self.cache_dir is None:
@@ -196,6 +203,17 @@ class InputStore:
                 modality,
             )
         return ok
+
+    def edges(self, samples: list[Sample], modality: str) -> np.ndarray:
+        """bool (N, h, w) edge-check maps of cached ``samples`` (:mod:`evpr.events.edges`:
+        an event frame's edges, or an image's Canny edges on the sensor grid)."""
+        w, h = self.edge_config.grid(*self.ds.sensor)
+        if not samples:
+            return np.zeros((0, h, w), bool)
+        try:
+            return np.stack([self._edges[_key(s, modality)] for s in samples])
+        except KeyError as exc:
+            raise EvprError(f"no cached {modality} input for {exc.args[0]}") from None
 
     def raw(self, s: Sample, modality: str) -> np.ndarray:
         return self._mem[_key(s, modality)]

@@ -71,7 +71,7 @@ def test_protocol_counts_and_values(evaluated, tiny_dataset):
     db = ds.samples("daytime", "test")
     assert res["protocol"]["database_size"] == len(db)
     assert set(res["methods"]) == {
-        "rgb", "aps", "events", "retrieval", "hybrid", "fused", "served"
+        "rgb", "aps", "events", "retrieval", "hybrid", "fused", "fused_edges", "served"
     }  # fmt: skip
     # "served": the depth and weight the checkpoint chose, as the service re-ranks by default
     metrics = torch.load(tiny_checkpoint_path(res), weights_only=False)["metrics"]
@@ -126,7 +126,7 @@ def test_skip_existing_then_cli_with_fixed_k(evaluated, tiny_dataset, tiny_check
     assert "Table III" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
     assert res["rerank_k"] == 5
-    assert set(res["methods"]) - {"fused"} == {"retrieval", "hybrid", "served"}
+    assert set(res["methods"]) - {"fused", "fused_edges"} == {"retrieval", "hybrid", "served"}
     # a given K: the fused row uses the checkpoint's own weight, when it chose one
     w = torch.load(tiny_checkpoint, weights_only=False)["metrics"]["rerank_distance_weight"]
     assert ("fused" in res["methods"]) == (w > 0)
@@ -186,32 +186,37 @@ def test_sequence_and_window_rows(tiny_dataset, tiny_checkpoint, tmp_path, capsy
         main(tiny_dataset, tiny_checkpoint, tmp_path / "c", sequence=[2], sequence_costs="x")
 
 
-def _with_fusion(ckpt: Path, out: Path, weight: float, helps: bool) -> Path:
-    """A copy of ``ckpt`` whose re-ranker stage chose depth 5 and the fused ``weight``."""
+def _with_fusion(ckpt: Path, out: Path, weight: float, helps: bool, edge: float = 0.0) -> Path:
+    """A copy of ``ckpt`` whose re-ranker stage chose depth 5, the fused ``weight`` and the
+    edge check's weight ``edge``."""
     d = torch.load(ckpt, map_location="cpu", weights_only=False)
     d["metrics"] = {
         **(d.get("metrics") or {}),
         "best_rerank_k": 5,
         "rerank_distance_weight": weight,
+        "rerank_edge_weight": edge,
         "rerank_helps": helps,
     }
     torch.save(d, out)
     return out
 
 
-def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path):
-    """--sequence-costs fused: the rows match on ``distance - logit / w`` over the whole
-    shortlist (sequence 1 is that order itself); auto follows the checkpoint's val choice;
-    fused without a weight is an error."""
+@pytest.mark.parametrize("edge", [0.0, 0.5])
+def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path, edge):
+    """--sequence-costs fused: the rows match on ``distance + edge * edge cost - logit / w``
+    over the whole shortlist (sequence 1 is that order itself); auto follows the checkpoint's
+    val choice; fused without a weight is an error."""
     from evpr.evaluation import evaluate as E
     from evpr.evaluation import methods as M
     from evpr.evaluation import sequences as S
+    from evpr.events.edges import shortlist_edge_costs
     from evpr.model import load_checkpoint
 
-    ck = _with_fusion(tiny_checkpoint, tmp_path / "fused.pt", 2.0, helps=True)
+    ck = _with_fusion(tiny_checkpoint, tmp_path / "fused.pt", 2.0, helps=True, edge=edge)
     kw = dict(rerank_k=5, device="cpu", sequence=[1, 3])
     res = json.loads((main(tiny_dataset, ck, tmp_path / "f", **kw) / "results.json").read_text())
     assert res["sequence"]["costs"] == "fused" and res["sequence"]["distance_weight"] == 2.0
+    assert res["sequence"]["edge_weight"] == edge
     assert {"sequence_1_fused", "sequence_3_fused"} <= set(res["methods"])
     assert res["methods"]["sequence_3_fused"]["label"] == "Ours (fused, sequence 3, seqslam)"
     # in-process: the top 30 by retrieval, ordered by the fused cost
@@ -219,12 +224,19 @@ def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path):
     model, ckpt = load_checkpoint(ck, dev)
     model.eval()
     sp = E._Split(ds, "test")
-    db, qs = E._Runner(ds, dev, 32).embed(model, ckpt, sp, "t")
+    runner = E._Runner(ds, dev, 32)
+    db, qs = runner.embed(model, ckpt, sp, "t")
+    spec = ckpt["preprocess"]
+    db_edges = M.edge_maps(runner.loader, sp.db, "rgb", spec)
     ranked, moved = {}, 0
     for t, q in qs.items():
         short = M.retrieve(q.retr, db.retr, S.SEQUENCE_DEPTH)
         logits = M.rerank_scores(model, q.cls, db.cls[short], dev)
-        cost = S.sequence_costs(M.squared_distances(q, db, short), logits, 2.0)
+        q_edges = M.edge_maps(runner.loader, sp.queries[t], "event", spec)
+        d = M.squared_distances(q, db, short) + edge * shortlist_edge_costs(
+            q_edges, db_edges, short
+        )
+        cost = S.sequence_costs(d, logits, 2.0)
         ranked[t] = np.take_along_axis(short, np.argsort(cost, axis=1, kind="stable"), 1)
         moved += int((ranked[t][:, 0] != short[:, 0]).sum())
     assert moved, "the logits never moved a top candidate: fused and distance rows look alike"

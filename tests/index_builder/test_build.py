@@ -25,6 +25,7 @@ def test_csv_build_contents(toy_models, db_csv, tmp_path):
     out = build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", shard_size=16)
     assert sorted(p.name for p in out.iterdir()) == [
         "cls_features.f16.npy",
+        "edges.u1.npy",
         "index.faiss",
         "manifest.json",
         "metadata.sqlite",

@@ -39,8 +39,9 @@ def _vectors(index_dir: Path) -> np.ndarray:
 
 def _same_index(a: Path, b: Path, exact: bool = True) -> None:
     """The same index: byte for byte (same shards and batches), else equal descriptors up to
-    float rounding (other batch sizes)."""
+    float rounding (other batch sizes); the same edge maps either way."""
     fa, fb = np.load(a / "cls_features.f16.npy"), np.load(b / "cls_features.f16.npy")
+    np.testing.assert_array_equal(np.load(a / "edges.u1.npy"), np.load(b / "edges.u1.npy"))
     if exact:
         assert (a / "index.faiss").read_bytes() == (b / "index.faiss").read_bytes()
         np.testing.assert_array_equal(fa, fb)

@@ -12,11 +12,14 @@ import numpy as np
 import pytest
 
 from evpr.errors import IndexError_
-from evpr.runtime.index_store import IndexStore
+from evpr.events.edges import EdgeConfig, pack_edges
+from evpr.runtime.index_store import EDGES_FILE, EdgeLayout, IndexStore
 from index_builder.assemble import assemble
 from index_builder.sources import ImageRecord
 
 N, DR, F = 200, 16, 6
+# The edge maps' grid: 13 x 10 cells (not a multiple of 8: the last byte is padded)
+LAYOUT = EdgeLayout(13, 10, (26, 21), EdgeConfig())
 
 
 def _data(seed: int = 0):
@@ -31,11 +34,24 @@ def _data(seed: int = 0):
     return retr, cls, recs
 
 
-def write_index(dest: Path, factory: str = "Flat", seed: int = 0, extra=None) -> Path:
+def _edges(seed: int = 0) -> np.ndarray:
+    """bool (N, 10, 13) random edge maps."""
+    return np.random.default_rng(seed).random((N, LAYOUT.height, LAYOUT.width)) < 0.2
+
+
+def write_index(
+    dest: Path, factory: str = "Flat", seed: int = 0, extra=None, with_edges: bool = False
+) -> Path:
+    """An index of ``_data(seed)`` in two parts (with ``_edges(seed)`` when ``with_edges``)."""
     retr, cls, recs = _data(seed)
+    columns = [retr, cls, recs] + ([pack_edges(_edges(seed))] if with_edges else [])
     dest.mkdir(parents=True)
-    parts = lambda: [(retr[:70], cls[:70], recs[:70]), (retr[70:], cls[70:], recs[70:])]  # noqa: E731
-    assemble(dest, parts, N, DR, F, factory, train_sample=retr, extra=extra)
+
+    def parts():
+        return [tuple(c[:70] for c in columns), tuple(c[70:] for c in columns)]
+
+    layout = LAYOUT if with_edges else None
+    assemble(dest, parts, N, DR, F, factory, train_sample=retr, extra=extra, edges=layout)
     return dest
 
 
@@ -245,3 +261,99 @@ def test_memory_mapped_load_of_every_kind(tmp_path, factory):
     mapped = IndexStore.load(d, mmap_index=True).search(q, 5)
     np.testing.assert_array_equal(mapped[1], mem[1])
     np.testing.assert_allclose(mapped[0], mem[0], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def edge_dir(tmp_path_factory) -> Path:
+    return write_index(tmp_path_factory.mktemp("edges") / "idx", with_edges=True)
+
+
+def test_edge_maps(edge_dir):
+    store = IndexStore.load(edge_dir, verify=True)
+    assert store.has_edges and store.edge_layout == LAYOUT
+    assert store.edge_grid == (13, 10) and store.edge_config == EdgeConfig()
+    assert store.manifest["edges"] == LAYOUT.to_manifest()
+    assert store.manifest["edges"]["frame_grid"] == [26, 21]
+    assert isinstance(store._edges, np.memmap) and not store._edges.flags.writeable
+    edges = _edges()
+    ids = np.array([199, 3, 70, 69, 3])
+    got = store.edges(ids)
+    assert got.dtype == bool and got.shape == (5, 10, 13)
+    np.testing.assert_array_equal(got, edges[ids])
+    assert store.edges(ids.reshape(5, 1)).shape == (5, 1, 10, 13)
+    assert store.packed_edges(ids).shape == (5, 10, 2)
+    with pytest.raises(IndexError_, match="out of range"):
+        store.edges([N])
+
+
+def test_index_without_edge_maps(flat_dir):
+    store = IndexStore.load(flat_dir, verify=True)
+    assert not store.has_edges and store.edge_layout is None
+    assert store.edge_config is None and store.edge_grid is None
+    assert "edges" not in store.manifest and not (flat_dir / EDGES_FILE).exists()
+    with pytest.raises(IndexError_, match="no edge maps"):
+        store.edges([0])
+
+
+def test_edge_maps_of_another_shape(edge_dir, tmp_path):
+    d = _copy(edge_dir, tmp_path)
+    packed = pack_edges(_edges())
+    for wrong in (packed[:-1], packed[:, :, :1], packed.astype(np.int16)):
+        np.save(d / EDGES_FILE, wrong)
+        with pytest.raises(IndexError_, match=r"edges.u1.npy: expected uint8 \(200, 10, 2\)"):
+            IndexStore.load(d)
+    with (d / EDGES_FILE).open("wb") as f:  # a header promising more rows than the file has
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "|u1", "fortran_order": False, "shape": (N, 10, 2)}
+        )
+        f.write(packed[:10].tobytes())
+    with pytest.raises(IndexError_, match="edges.u1.npy: unreadable"):
+        IndexStore.load(d)
+
+
+def test_corrupt_edge_maps_on_verify(edge_dir, tmp_path):
+    d = _copy(edge_dir, tmp_path)
+    with (d / EDGES_FILE).open("r+b") as f:
+        f.seek(-1, 2)
+        f.write(b"\xff")
+    IndexStore.load(d)  # structurally fine: only the checksum tells
+    with pytest.raises(IndexError_, match="edges.u1.npy sha256"):
+        IndexStore.load(d, verify=True)
+    m = json.loads((d / "manifest.json").read_text())
+    del m["checksums"][EDGES_FILE]
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(IndexError_, match="no checksum for edges.u1.npy"):
+        IndexStore.load(d, verify=True)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"width": 12}, "not the check's grid"),
+        ({"file": "other.npy"}, "file is 'other.npy'"),
+        ({"config": {"downsample": 0}}, "bad 'edges' block.*downsample"),
+        ({"config": {"colour": 1}}, "unknown edge-check parameters"),
+        ({"frame_grid": [26]}, "bad 'edges' block"),
+    ],
+)
+def test_bad_edges_block(edge_dir, tmp_path, change, message):
+    d = _copy(edge_dir, tmp_path)
+    m = json.loads((d / "manifest.json").read_text())
+    m["edges"].update(change)
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(IndexError_, match=message):
+        IndexStore.load(d)
+
+
+def test_parts_must_match_the_edge_layout(tmp_path):
+    retr, cls, recs = _data()
+    packed = pack_edges(_edges())
+    cases = [
+        ([(retr, cls, recs)], LAYOUT, "expected \\(retr, cls, records, edges\\)"),
+        ([(retr, cls, recs, packed)], None, "expected \\(retr, cls, records\\)"),
+        ([(retr, cls, recs, packed[:, :9])], LAYOUT, "edge maps uint8 \\(200, 9, 2\\)"),
+    ]
+    for i, (parts, layout, message) in enumerate(cases):
+        (tmp_path / str(i)).mkdir()
+        with pytest.raises(IndexError_, match=message):
+            assemble(tmp_path / str(i), lambda p=parts: p, N, DR, F, "Flat", edges=layout)

@@ -99,6 +99,14 @@ def served_distance_weight(res) -> float:
     return rerank_distance_weight(Settings(), res)
 
 
+def served_edge_weight(res) -> float:
+    """The edge check's weight the service re-ranks with by default with these resources."""
+    from service.app import rerank_edge_weight
+    from service.settings import Settings
+
+    return rerank_edge_weight(Settings(), res)
+
+
 def reference_ranking(
     res,
     stream: EventStream,
@@ -107,11 +115,14 @@ def reference_ranking(
     rerank: bool = True,
     t_end_us: int | None = None,
     distance_weight: float | None = None,
+    edge_weight: float | None = None,
 ) -> tuple[list[str], np.ndarray]:
     """(image ids best first, scores or distances) computed in-process from the runtime API.
 
-    Re-ranked candidates are ordered by ``logit - distance_weight * squared distance``
-    (:func:`evpr.scoring.rerank_order`), by default with the service's default weight."""
+    Re-ranked candidates are ordered by ``logit - distance_weight * (squared distance +
+    edge_weight * edge cost)`` (:func:`evpr.scoring.rerank_order`), by default with the
+    service's default weights."""
+    from evpr.events.edges import edge_costs, frame_edges
     from evpr.scoring import rerank_order
 
     frame = reference_frame(res, stream, t_end_us)
@@ -123,7 +134,12 @@ def reference_ranking(
     if rerank:
         w = served_distance_weight(res) if distance_weight is None else distance_weight
         logits = res.models.rerank(cls[0], res.index.cls_features(ids)).astype(np.float64)
-        order = rerank_order(logits, dist, w)
+        e = served_edge_weight(res) if edge_weight is None else edge_weight
+        edge = None
+        if e and w:
+            cfg = res.models.edge_config
+            edge = edge_costs(frame_edges(frame, cfg), res.index.edges(ids), cfg)
+        order = rerank_order(logits, dist, w, edge, e)
         ids, values = ids[order], 1.0 / (1.0 + np.exp(-logits[order]))
     meta = res.index.metadata(ids[:top_k])
     return [str(m["id"]) for m in meta], values[:top_k]
@@ -158,3 +174,19 @@ class FakeClock:
 
     def __call__(self) -> float:
         return self.t
+
+
+def edgeless_copy(index_dir: Path, out: Path) -> Path:
+    """A copy of ``index_dir`` as an index built before the edge maps (no edges file, block
+    or checksum)."""
+    from evpr.runtime.index_store import EDGES_FILE
+
+    shutil.copytree(index_dir, out)
+    (out / EDGES_FILE).unlink()
+    path = out / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest.pop("edges")
+    for key in ("checksums", "sizes"):
+        manifest.get(key, {}).pop(EDGES_FILE, None)
+    path.write_text(json.dumps(manifest))
+    return out

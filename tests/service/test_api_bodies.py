@@ -15,10 +15,13 @@ from svc_helpers import (
     reference_frame,
     reference_ranking,
     served_depth,
+    served_distance_weight,
+    served_edge_weight,
 )
 
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
+from evpr.scoring import fused_scores
 
 
 @pytest.fixture(scope="module")
@@ -56,8 +59,14 @@ def test_matches_carry_the_index_metadata(client, window, resources):
         assert m["lon"] == pytest.approx(rows[m["id"]]["lon"])
         assert m["retrieval_distance"] >= 0
         assert 0.0 <= m["rerank_score"] <= 1.0
-    scores = [m["rerank_score"] for m in out["matches"]]
-    assert scores == sorted(scores, reverse=True)
+    # best first by the served order: logit - w * (distance + edge weight * edge cost)
+    w, e = served_distance_weight(resources), served_edge_weight(resources)
+    p = np.clip([m["rerank_score"] for m in out["matches"]], 1e-12, 1 - 1e-12)
+    edge = [m["edge_cost"] for m in out["matches"]]
+    assert all((c is not None) == bool(w and e) for c in edge)
+    d = [m["retrieval_distance"] for m in out["matches"]]
+    fused = fused_scores(np.log(p / (1 - p)), d, w, None if edge[0] is None else edge, e)
+    assert np.all(np.diff(fused) <= 1e-5)
     loc = out["location"]
     assert 0.0 <= loc["confidence"] <= 1.0 and 1 <= loc["support"] <= 3
 

@@ -446,3 +446,77 @@ def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
         time.sleep(1.3)  # the abandoned computation finishes in its thread
         assert c.post("/localize", **octet(window)).status_code == 200
         assert "evpr_request_timeouts_total 1.0" in c.get("/metrics").text
+
+
+def test_rerank_order_follows_the_edge_check(make_app, resources, window, monkeypatch):
+    """With model.json's ``rerank_edge_weight`` (chosen on val) and an index with edge maps,
+    re-ranked matches are in the order of ``logit - w * (distance + edge_weight * edge cost)``;
+    each match's ``edge_cost`` is the check computed independently from the query's event frame
+    and the index's edge map; EVPR_RERANK_EDGE_WEIGHT=0 turns it off."""
+    from svc_helpers import reference_frame
+
+    from evpr.events.edges import edge_costs, frame_edges
+    from evpr.scoring import fused_scores
+
+    assert resources.edges and resources.index.has_edges  # a fresh index has edge maps
+
+    def matches(c):
+        return c.post("/localize", **octet(window, rerank="true", top_k="5")).json()["matches"]
+
+    monkeypatch.setitem(resources.models.meta, "rerank_distance_weight", 2.0)
+    monkeypatch.setitem(resources.models.meta, "rerank_edge_weight", 0.5)
+    cfg = resources.models.edge_config
+    frame = reference_frame(resources, window)
+    q = frame_edges(frame, cfg)
+    retr, _ = resources.models.embed_event_frames(frame[None])
+    _, found = resources.index.search(retr, min(50, len(resources.index)))
+    meta = resources.index.metadata(found[0])
+    row_of = {str(m["id"]): int(r) for r, m in zip(found[0], meta, strict=True)}
+    with TestClient(make_app()) as c:
+        defaults = c.get("/info").json()["defaults"]
+        assert defaults["rerank_edge_weight"] == 0.5 and defaults["edge_check"] is True
+        ms = matches(c)
+        rows = [row_of[m["id"]] for m in ms]
+        want = edge_costs(q, resources.index.edges(np.array(rows)), cfg)
+        np.testing.assert_allclose([m["edge_cost"] for m in ms], want, rtol=1e-5, atol=1e-5)
+        p = np.clip([m["rerank_score"] for m in ms], 1e-12, 1 - 1e-12)
+        d = np.array([m["retrieval_distance"] for m in ms])
+        f = fused_scores(np.log(p / (1 - p)), d, 2.0, want, 0.5)
+        assert np.all(np.diff(f) <= 1e-5)  # best fused score first
+    with TestClient(make_app(rerank_edge_weight=0.0)) as c:  # the operator's setting wins
+        assert c.get("/info").json()["defaults"]["rerank_edge_weight"] == 0.0
+        assert all(m["edge_cost"] is None for m in matches(c))
+        plain = c.post("/localize", **octet(window, rerank="false")).json()["matches"]
+        assert all(m["edge_cost"] is None for m in plain)
+
+
+def test_an_index_without_edge_maps_serves_without_the_edge_check(
+    models_dir, index_dir, window, tmp_path, caplog, monkeypatch
+):
+    """An index built before the edge maps loads and serves; the check is off (logged at
+    start-up, ``defaults.edge_check`` false, no ``edge_cost``), whatever model.json asks."""
+    from svc_helpers import edgeless_copy
+
+    from service.resources import load_resources
+
+    old = edgeless_copy(index_dir, tmp_path / "old")
+    with caplog.at_level("WARNING", logger="service.resources"):
+        res = load_resources(models_dir, old, ort_threads=1)
+    monkeypatch.setitem(res.models.meta, "rerank_distance_weight", 2.0)
+    monkeypatch.setitem(res.models.meta, "rerank_edge_weight", 0.5)
+    assert not res.edges and not res.index.has_edges
+    settings = Settings(models_dir=models_dir, index_dir=old, ort_threads=1, default_rerank=True)
+    with TestClient(create_app(settings, resources=res)) as c:
+        defaults = c.get("/info").json()["defaults"]
+        assert defaults["edge_check"] is False and defaults["rerank_edge_weight"] == 0.0
+        r = c.post("/localize", **octet(window, rerank="true", top_k="3"))
+        assert r.status_code == 200, r.text
+        assert all(
+            m["edge_cost"] is None and m["rerank_score"] is not None for m in r.json()["matches"]
+        )
+    # model.json of the tiny run may not ask for the check; the log says why it is off when it does
+    from service.resources import edge_check_usable
+
+    with caplog.at_level("WARNING", logger="service.resources"):
+        assert edge_check_usable(res.models, res.index, res.frame_grid) is False
+    assert "no edge maps" in caplog.text

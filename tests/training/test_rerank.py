@@ -11,6 +11,7 @@ import torch
 
 from evpr.datasets.format import Dataset
 from evpr.errors import EvprError
+from evpr.events.edges import EdgeConfig
 from evpr.model import load_checkpoint
 from evpr.training.rerank.shortlists import mine_shortlists, near_far_auc
 from evpr.training.train import main as train_main
@@ -257,6 +258,8 @@ def test_model_json_follows_val(tiny_checkpoint, tiny_dataset, tmp_path):
         ck = torch.load(tiny_checkpoint, weights_only=False)
         ck["metrics"].update(rerank_helps=helps, rerank_gain=0.1 if helps else -0.1)
         ck["metrics"]["rerank_distance_weight"] = 4.0
+        ck["metrics"]["rerank_edge_weight"] = 0.32
+        ck["metrics"]["edge_check"] = EdgeConfig(cap_px=6.0).to_dict()
         path = tmp_path / f"ck-{helps}.pt"
         torch.save(ck, path)
         out = export_main(checkpoint=path, out=tmp_path / f"models-{helps}")
@@ -264,6 +267,8 @@ def test_model_json_follows_val(tiny_checkpoint, tiny_dataset, tmp_path):
         assert mj["rerank"] is helps
         assert mj["rerank_depth"] == m["best_rerank_k"]
         assert mj["rerank_distance_weight"] == 4.0
+        assert mj["rerank_edge_weight"] == 0.32
+        assert EdgeConfig.from_dict(mj["edge_check"]) == EdgeConfig(cap_px=6.0)
     shutil.rmtree(tmp_path / "models-True")
 
 
@@ -442,3 +447,24 @@ def test_stage_starts_from_a_carried_reranker(tiny_checkpoint, tiny_dataset, tmp
     conf = json.loads((whole.parent / "config.json").read_text())["init"]
     assert conf["tensors"] > 0 and conf["classification_heads"] is False
     assert json.loads((whole.parent / "rerank" / "config.json").read_text())["init"]["tensors"]
+
+
+def test_val_chooses_the_edge_weight_with_the_fused_weight(tiny_checkpoint, tiny_dataset, tmp_path):
+    """Every validation scores the edge check's weights with each fused weight > 0; the chosen
+    one and the check's parameters go into the metrics (and so model.json);
+    ``rerank_edge_weights=[0]`` turns the check off."""
+    _stage(tiny_checkpoint, tiny_dataset, tmp_path / "on", rerank_epochs=1)
+    m = _metrics(tmp_path / "on" / "metrics.jsonl")[-1]
+    assert set(m["fusion"]["edge_table"]) == {"0.16", "0.32", "0.64", "1.28"}
+    assert "0.0" not in m["fusion"]["edge_table"]["0.32"]  # not with the classifier's order
+    assert m["rerank_edge_weight"] in (0.0, 0.16, 0.32, 0.64, 1.28)
+    assert EdgeConfig.from_dict(m["edge_check"]) == EdgeConfig()
+    if m["rerank_edge_weight"]:
+        assert m["rerank_distance_weight"] > 0
+    _stage(
+        tiny_checkpoint, tiny_dataset, tmp_path / "off", rerank_epochs=1, rerank_edge_weights=[0]
+    )
+    off = _metrics(tmp_path / "off" / "metrics.jsonl")[-1]
+    assert off["rerank_edge_weight"] == 0.0 and "edge_table" not in off["fusion"]
+    with pytest.raises(EvprError, match="edge_weights"):
+        _stage(tiny_checkpoint, tiny_dataset, tmp_path / "x", rerank_edge_weights=[-1])

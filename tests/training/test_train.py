@@ -76,7 +76,9 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
         fm["rerank_distance_weight"],
     )
     assert fm["rerank_gain"] == pytest.approx(fu["r1"] - fm["mean_r1"])
-    assert fu["r1"] == max(v for row in fu["table"].values() for v in row.values())
+    assert fu["edge_weight"] == fm["rerank_edge_weight"]
+    tables = [fu["table"], *(fu.get("edge_table") or {}).values()]  # without and with edges
+    assert fu["r1"] == max(v for t in tables for row in t.values() for v in row.values())
     assert fm["rerank_helps"] is (fm["rerank_gain"] > 0)
     assert fm["mean_r1"] == pytest.approx(meta["metrics"]["mean_r1"])  # retrieval is frozen
     cfg = json.loads((run / "config.json").read_text())

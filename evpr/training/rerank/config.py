@@ -8,6 +8,7 @@ from typing import Any
 
 from evpr.errors import EvprError
 from evpr.model.config import RERANKER_FIELDS
+from evpr.scoring import EDGE_WEIGHTS
 
 #: ``evpr train --set rerank_<field>=...`` sets a field of :class:`RerankConfig`.
 PREFIX = "rerank_"
@@ -54,6 +55,10 @@ class RerankConfig:
             reliable than on the rest of a route: on 11 of 12 networks scored, test's best
             weight was at or above val's, and val's choices below 4x lost up to 0.04 on test
             (docs/training.md, "The fused weight").
+        edge_weights: the edge check's weights offered on val with the fused weight
+            (:data:`evpr.scoring.EDGE_WEIGHTS`, descriptor-distance units per pixel of edge
+            cost; 0 always offered; ``[0]`` turns the check off). Only an event-to-image
+            model has it (:mod:`evpr.events.edges`; docs/training.md, "The edge check").
         val_every: validate every this many epochs (and after the last).
         select: which epoch the stage keeps: ``"last"`` (default), the final one, with the
             depth and weight chosen on val for it; or ``"val"``, the one whose val gain
@@ -98,6 +103,7 @@ class RerankConfig:
     final_lr: float = 0.02
     fusion: bool = True
     min_weight_factor: float = 4.0
+    edge_weights: tuple[float, ...] = EDGE_WEIGHTS
     val_every: int = 1
     val_split: str = "val"
     select: str = "last"
@@ -146,11 +152,21 @@ class RerankConfig:
             raise EvprError(
                 f"rerank feature_dropout must be in [0, 1), got {self.feature_dropout!r}"
             )
+        ew = self.edge_weights
+        if isinstance(ew, (int, float)) and not isinstance(ew, bool):
+            ew = (ew,)
+        if not isinstance(ew, (list, tuple)) or not ew:
+            raise EvprError(f"rerank edge_weights must be a list of numbers >= 0, got {ew!r}")
+        if not all(isinstance(e, (int, float)) and not isinstance(e, bool) and e >= 0 for e in ew):
+            raise EvprError(f"rerank edge_weights must be numbers >= 0, got {ew!r}")
+        self.edge_weights = tuple(sorted({0.0, *(float(e) for e in ew)}))
         if not 0.1 <= self.min_crop <= 1.0:
             raise EvprError(f"rerank min_crop must be in [0.1, 1], got {self.min_crop!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["edge_weights"] = list(self.edge_weights)
+        return d
 
     @classmethod
     def fields(cls) -> set[str]:

@@ -2,9 +2,10 @@
 
 The retrieval side is frozen, so the val ranking (database = val images of the database
 traverse, queries = val inputs of every traverse; Ji et al., Sec. IV-B, on val) is computed
-once; each validation only re-embeds the classification features from the cached head inputs
-and re-scores the top ``max(depths)`` candidates. Every (depth, distance weight) pair is scored
-(:func:`evpr.scoring.choose_fusion`): weight 0 is the paper's classifier order.
+once, and so are the edge check's costs of its candidates (:mod:`evpr.events.edges`); each
+validation only re-embeds the classification features from the cached head inputs and
+re-scores the top ``max(depths)`` candidates. Every (depth, distance weight, edge weight) is
+scored (:func:`evpr.scoring.choose_fusion`): weight 0 is the paper's classifier order.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 
 from evpr.datasets.geo import pairwise_m
+from evpr.events.edges import EdgeConfig, shortlist_edge_costs
 from evpr.scoring import candidate_sq_distances, choose_fusion, reorder_top, rerank_order
 from evpr.training.data import latlon
 from evpr.training.recall import DEFAULT_NS, rank_by_distance, recall_at_n
@@ -35,9 +37,19 @@ class ValSet:
     sq_dist: dict[str, np.ndarray]  # traverse -> float32 (Q_t, L)
     gt: dict[str, np.ndarray]  # traverse -> bool (Q_t, M) within the radius
     radius_m: float
+    edge: dict[str, np.ndarray] | None = None  # traverse -> float32 (Q_t, L) edge costs (px)
 
     @classmethod
-    def build(cls, db: FeatureCache, queries: FeatureCache, radius_m: float) -> ValSet:
+    def build(
+        cls,
+        db: FeatureCache,
+        queries: FeatureCache,
+        radius_m: float,
+        edges: tuple[np.ndarray, np.ndarray] | None = None,
+        edge_config: EdgeConfig = EdgeConfig(),
+    ) -> ValSet:
+        """``edges``: the edge-check maps (queries bool (Q, h, w), database bool (M, h, w)), in
+        the caches' sample order, or None (no edge check: an event-to-image model only)."""
         L = min(max(DEFAULT_NS), len(db))
         trav = np.array([s.traverse for s in queries.samples])
         rows, ranked, sq, gt = {}, {}, {}, {}
@@ -48,7 +60,14 @@ class ValSet:
             rows[t], ranked[t] = r, rk
             sq[t] = candidate_sq_distances(queries.desc[r], db.desc, rk)
             gt[t] = pairwise_m(latlon([queries.samples[i] for i in r]), db_ll) <= radius_m
-        return cls(db, queries, rows, ranked, sq, gt, radius_m)
+        edge = None
+        if edges is not None:
+            q_edges, db_edges = edges
+            edge = {
+                t: shortlist_edge_costs(q_edges[r], db_edges, ranked[t], edge_config)
+                for t, r in rows.items()
+            }
+        return cls(db, queries, rows, ranked, sq, gt, radius_m, edge)
 
 
 @torch.no_grad()
@@ -98,14 +117,19 @@ def validate_rerank(
     device: torch.device,
     depths: Sequence[int],
     weights: Sequence[float],
+    edge_weights: Sequence[float] = (0.0,),
 ) -> dict[str, Any]:
-    """Recall@1 of retrieval and of every (depth, weight) re-ranking on val, and the choice.
+    """Recall@1 of retrieval and of every (depth, weight, edge weight) re-ranking on val, and
+    the choice (edge weights > 0 only where ``val`` has edge costs).
 
     Returns ``{"mean_r1" (retrieval), "hybrid_r1_by_k" (classifier order, weight 0),
-    "fusion" (:func:`choose_fusion`: depth, distance_weight, r1, gain, table), "best_rerank_k",
-    "rerank_distance_weight", "rerank_gain", "rerank_helps", "val_auc", "retrieval" /
-    "hybrid" (per traverse Recall@N at the chosen depth and weight), "chance"}``.
+    "fusion" (:func:`choose_fusion`: depth, distance_weight, edge_weight, r1, gain, table),
+    "best_rerank_k", "rerank_distance_weight", "rerank_edge_weight", "rerank_gain",
+    "rerank_helps", "val_auc", "retrieval" / "hybrid" (per traverse Recall@N at the chosen
+    depth and weights), "chance"}``.
     """
+    if val.edge is None:
+        edge_weights = (0.0,)
     q_cls = head_features(q_head, val.queries, device)
     d_cls = head_features(d_head, val.db, device)
     db_ll = latlon(val.db.samples)
@@ -117,22 +141,25 @@ def validate_rerank(
         logits[t] = shortlist_logits(reranker, q_cls[torch.from_numpy(rows).to(device)], d_cls, rk)
         labels.append((logits[t], np.take_along_axis(val.gt[t], rk, axis=1)))
 
-    def r1(k: int, w: float) -> float:
+    def edge(t: str, k: int) -> np.ndarray | None:
+        return None if val.edge is None else val.edge[t][:, :k]
+
+    def r1(k: int, w: float, e: float) -> float:
         v = []
         for t in val.rows:
-            o = rerank_order(logits[t][:, :k], val.sq_dist[t][:, :k], w)
+            o = rerank_order(logits[t][:, :k], val.sq_dist[t][:, :k], w, edge(t, k), e)
             v.append(_r1(val.ranked[t], o, val.gt[t]))
         return float(np.nanmean(v))
 
     first = {t: np.zeros((len(r), 1), np.int64) for t, r in val.rows.items()}
     base = float(np.nanmean([_r1(val.ranked[t], first[t], val.gt[t]) for t in val.rows]))
-    choice = choose_fusion(r1, depths, weights, baseline=base)
+    choice = choose_fusion(r1, depths, weights, baseline=base, edge_weights=edge_weights)
     res: dict[str, Any] = {"retrieval": {}, "hybrid": {}}
-    k, w = choice["depth"], choice["distance_weight"]
+    k, w, e = choice["depth"], choice["distance_weight"], choice["edge_weight"]
     for t, rows in val.rows.items():
         q_ll = latlon([val.queries.samples[i] for i in rows])
         rk = val.ranked[t]
-        hy = reorder_top(rk, logits[t][:, :k], val.sq_dist[t], w)
+        hy = reorder_top(rk, logits[t][:, :k], val.sq_dist[t], w, edge(t, k), e)
         for name, ranking in (("retrieval", rk), ("hybrid", hy)):
             r = recall_at_n(ranking, q_ll, db_ll, DEFAULT_NS, val.radius_m)
             r["recall"] = {str(n): v for n, v in r["recall"].items()}
@@ -149,6 +176,7 @@ def validate_rerank(
             "fusion": choice,
             "best_rerank_k": int(k),
             "rerank_distance_weight": float(w),
+            "rerank_edge_weight": float(e),
             "rerank_gain": float(choice["gain"]),
             "rerank_helps": bool(choice["gain"] > 0),
             "val_auc": near_far_auc(s, y),

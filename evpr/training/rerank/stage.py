@@ -135,11 +135,13 @@ class RerankStage:
         vq = [s for t in ds.traverses for s in store.load(ds.samples(t, vs), qmod)]
         if not vdb or not vq:
             raise EvprError(f"{ds.root}: the {vs} split has no database images or no queries")
-        self.val = ValSet.build(
-            cache(model.image_branch, vdb, dmod, 1, "val database"),
-            cache(model.event_branch, vq, qmod, 1, "val queries"),
-            cfg.radius_m,
-        )
+        vdb_cache = cache(model.image_branch, vdb, dmod, 1, "val database")
+        vq_cache = cache(model.event_branch, vq, qmod, 1, "val queries")
+        edges = None  # the edge check: events against images only (evpr.events.edges)
+        if qmod == "event" and dmod in ("rgb", "aps"):
+            edges = (store.edges(vq_cache.samples, qmod), store.edges(vdb_cache.samples, dmod))
+        self.val = ValSet.build(vdb_cache, vq_cache, cfg.radius_m, edges, store.edge_config)
+        self.store_edge_config = store.edge_config
         self.epoch, self.step = 0, 0
         self.history: list[dict[str, Any]] = []
         self.best_key: list | None = None
@@ -249,9 +251,13 @@ class RerankStage:
             own = {learnt} if factor == 1.0 else set()
             above = [w for w in weights if w >= floor] or [max(weights)]
             weights = tuple(sorted({0.0, *own, *above}))
+        edge_weights = self.cfg.edge_weights if self.cfg.fusion else (0.0,)
         m = validate_rerank(
-            self.q_head, self.d_head, self.model.reranker, self.val, self.device, RERANK_KS, weights
-        )
+            self.q_head, self.d_head, self.model.reranker, self.val, self.device, RERANK_KS,
+            weights, edge_weights,
+        )  # fmt: skip
+        if self.val.edge is not None:
+            m["edge_check"] = self.store_edge_config.to_dict()
         m["train_auc"] = self.train_auc()
         if self.cfg.residual_weight:
             m["learnt_distance_weight"] = float(F.softplus(self.rho.detach()))
@@ -400,11 +406,11 @@ def main(
             f.write(json.dumps(m) + "\n")
         log.info(
             "rerank epoch %d: val R@1 retrieval %.3f, classifier@%s %.3f, chosen k=%d w=%g "
-            "%.3f (gain %+.3f); AUC train %.3f val %.3f",
+            "edge=%g %.3f (gain %+.3f); AUC train %.3f val %.3f",
             stage.epoch, m["mean_r1"], min(m["hybrid_r1_by_k"], key=int),
             m["hybrid_r1_by_k"][min(m["hybrid_r1_by_k"], key=int)], m["best_rerank_k"],
-            m["rerank_distance_weight"], m["fusion"]["r1"], m["rerank_gain"], m["train_auc"],
-            m["val_auc"],
+            m["rerank_distance_weight"], m["rerank_edge_weight"], m["fusion"]["r1"],
+            m["rerank_gain"], m["train_auc"], m["val_auc"],
         )  # fmt: skip
         key = [m["smoothed_gain"], m["rerank_gain"], m["val_auc"]]
         if cfg.select == "last":  # the latest epoch, with the depth and weight val chose for it
@@ -440,13 +446,15 @@ def main(
             {"epochs": stage.epoch, "steps": stage.step, "best_epoch": best["epoch"],
              "rerank_gain": best["rerank_gain"], "best_rerank_k": best["best_rerank_k"],
              "rerank_distance_weight": best["rerank_distance_weight"],
+             "rerank_edge_weight": best.get("rerank_edge_weight", 0.0),
              "minutes": (time.monotonic() - t0) / 60},
             indent=2,
         ) + "\n"
     )  # fmt: skip
     log.info(
-        "re-ranker stage done: best epoch %d, val gain %+.3f (k=%d, w=%g), %.1f min",
+        "re-ranker stage done: best epoch %d, val gain %+.3f (k=%d, w=%g, edge %g), %.1f min",
         best["epoch"], best["rerank_gain"], best["best_rerank_k"],
-        best["rerank_distance_weight"], (time.monotonic() - t0) / 60,
+        best["rerank_distance_weight"], best.get("rerank_edge_weight", 0.0),
+        (time.monotonic() - t0) / 60,
     )  # fmt: skip
     return out / "best.pt"
