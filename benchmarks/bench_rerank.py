@@ -5,7 +5,10 @@ without re-ranking and re-ranking the top K (K = 5, 10, 20, 30 by default), so t
 machine's drift hits every row alike. The table gives the median request time of each, the
 median added time against the retrieval-only requests measured beside them (pair by pair), and
 the median of the pipeline's own ``rerank`` stage (candidate features from the memory-mapped
-index, the reranker graph, the fused order).
+index, the reranker graph, the fused order). With a fused weight and an edge weight (model.json's,
+or ``--distance-weight/--edge-weight``) and an index with edge maps, every depth is measured
+twice, without and with the edge check (its edge maps read from the index and unpacked, the
+query's edges and distance transform, the costs).
 
 Goal (issue 11): re-ranking adds < 2 ms to a ``lite`` request at depth 10.
 
@@ -74,41 +77,45 @@ def main(argv: list[str] | None = None) -> int:
     off = LocalizeOptions(rerank=False)
     on = LocalizeOptions(rerank=True)
 
-    def run(opts, depth: int, i: int) -> tuple[float, float]:
+    def run(opts, depth: int, i: int, edge: float) -> tuple[float, float]:
         t0 = time.perf_counter()
         out = localize(
             res, windows[i % len(windows)], opts, top_k=args.top_k, rerank_depth=depth,
-            distance_weight=w, edge_weight=ew,
+            distance_weight=w, edge_weight=edge,
         )  # fmt: skip
         return (time.perf_counter() - t0) * 1e3, out["timings_ms"]["rerank"]
 
+    # the edge check's rows only where it runs (a fused weight, an edge weight, edge maps)
+    variants = {"": 0.0, " + edge check": ew} if ew and w else {"": 0.0}
     for d in depths:  # warm-up: every graph shape once
-        run(on, d, 0)
-    run(off, depths[0], 0)
+        for e in variants.values():
+            run(on, d, 0, e)
+    run(off, depths[0], 0, 0.0)
     base: list[float] = []
-    rows = {d: {"lat": [], "added": [], "stage": []} for d in depths}
+    rows = {(d, v): {"lat": [], "added": [], "stage": []} for d in depths for v in variants}
     for i in range(args.requests):
-        b, _ = run(off, depths[0], i)
+        b, _ = run(off, depths[0], i, 0.0)
         base.append(b)
         for d in depths:
-            t, st = run(on, d, i)
-            rows[d]["lat"].append(t)
-            rows[d]["added"].append(t - b)
-            rows[d]["stage"].append(st)
+            for v, e in variants.items():
+                t, st = run(on, d, i, e)
+                rows[(d, v)]["lat"].append(t)
+                rows[(d, v)]["added"].append(t - b)
+                rows[(d, v)]["stage"].append(st)
 
     print("\n| request | n | p50 ms | added ms (p50, paired) | rerank stage ms (p50) |")
     print("|---|---:|---:|---:|---:|")
     print(f"| retrieval only | {len(base)} | {statistics.median(base):.2f} | - | - |")
-    for d, r in rows.items():
+    for (d, v), r in rows.items():
         print(
-            f"| re-rank top {d} | {len(r['lat'])} | {statistics.median(r['lat']):.2f} | "
+            f"| re-rank top {d}{v} | {len(r['lat'])} | {statistics.median(r['lat']):.2f} | "
             f"{statistics.median(r['added']):+.2f} | {statistics.median(r['stage']):.2f} |"
         )
-    if 10 in rows:
-        added = statistics.median(rows[10]["added"])
-        print(
-            f"\nre-ranking the top 10 adds {added:.2f} ms -> {'PASS' if added < 2 else 'FAIL'} (< 2 ms)"
-        )
+    for v in variants:
+        if (10, v) in rows:
+            added = statistics.median(rows[(10, v)]["added"])
+            verdict = "PASS" if added < 2 else "FAIL"
+            print(f"\nre-ranking the top 10{v} adds {added:.2f} ms -> {verdict} (< 2 ms)")
     if scratch:
         scratch.cleanup()
     return 0

@@ -193,7 +193,10 @@ def edge_costs(
     count = flat.sum(axis=1)
     out = np.zeros(k, np.float64)
     for q in qs:
-        sums = flat @ _shifted_maps(distance_map(q, config), config).T  # (K, S)
+        maps = _shifted_maps(distance_map(q, config), config)  # (S, h*w)
+        # one matrix-vector product a candidate: faster here than the skinny (K, S) product,
+        # which BLAS also spreads over threads the inference threads are still spinning on
+        sums = np.stack([maps @ e for e in flat])  # (K, S)
         mean = sums / np.maximum(count, 1.0)[:, None]
         out += np.where(count > 0, mean.min(axis=1), config.cap_px)
     return (out / len(qs)).astype(np.float32)
