@@ -34,7 +34,7 @@ from tqdm import tqdm
 from evpr.datasets.format import Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.errors import EmptyWindowError, EvprError
-from evpr.events.edges import EdgeConfig, frame_edges, image_edges
+from evpr.events.edges import EdgeConfig, frame_edges, image_edges, pack_edges, unpack_edges
 from evpr.events.frame import FrameConfig, event_frame
 from evpr.preprocess import preprocess_event_frames, preprocess_images, resize_to_input
 
@@ -94,10 +94,13 @@ class InputStore:
         part = self.spec["event" if key[2] == "event" else "image"]
         self._mem[key] = self._shrink(raw)
         self._view[key] = np.ascontiguousarray(resize_to_input(raw, part))
-        if key[2] == "event":  # the edge check's maps (evpr.events.edges), from full resolution
-            self._edges[key] = frame_edges(raw, self.edge_config)
+        # the edge check's maps (evpr.events.edges), from full resolution, packed 8 cells a
+        # byte (2.8 KB an input for the DAVIS346, against 22 KB for its evaluation view)
+        if key[2] == "event":
+            edges = frame_edges(raw, self.edge_config)
         else:
-            self._edges[key] = image_edges(raw, self.ds.sensor, self.edge_config)
+            edges = image_edges(raw, self.ds.sensor, self.edge_config)
+        self._edges[key] = pack_edges(edges[None])[0]
 
     def _frames_file(self, traverse: str) -> Path | None:
         if self.cache_dir is None:
@@ -211,9 +214,10 @@ class InputStore:
         if not samples:
             return np.zeros((0, h, w), bool)
         try:
-            return np.stack([self._edges[_key(s, modality)] for s in samples])
+            packed = np.stack([self._edges[_key(s, modality)] for s in samples])
         except KeyError as exc:
             raise EvprError(f"no cached {modality} input for {exc.args[0]}") from None
+        return unpack_edges(packed, w)
 
     def raw(self, s: Sample, modality: str) -> np.ndarray:
         return self._mem[_key(s, modality)]

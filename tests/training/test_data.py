@@ -89,3 +89,29 @@ def test_eval_views_are_the_serving_preprocessing(store, modality):
     assert s
     want = InputLoader(store.ds).batch(s, modality, store.spec)
     np.testing.assert_array_equal(store.batch(s, modality), want)
+
+
+def test_edge_maps_of_cached_inputs(store):
+    """The store keeps every input's edge-check map (packed): an event frame's edges, an
+    image's Canny edges on the sensor grid, the same as computed from the raw input."""
+    import cv2
+
+    from evpr.evaluation.methods import InputLoader
+    from evpr.events.edges import EdgeConfig, frame_edges, image_edges
+
+    ds = store.ds
+    ev = store.load(ds.samples("night", "test")[:4], "event")
+    im = store.load(ds.samples("daytime", "test")[:4], "rgb")
+    w, h = EdgeConfig().grid(*ds.sensor)
+    got = store.edges(ev, "event")
+    assert got.shape == (len(ev), h, w) and got.dtype == bool
+    loader = InputLoader(ds)
+    spec = {"frame_width": ds.sensor[0], "frame_height": ds.sensor[1]}
+    for s, e in zip(ev, got, strict=True):
+        np.testing.assert_array_equal(e, frame_edges(loader._event_frame(s, spec)))
+    for s, e in zip(im, store.edges(im, "rgb"), strict=True):
+        np.testing.assert_array_equal(e, image_edges(cv2.imread(str(s.rgb)), ds.sensor))
+    assert store.edges([], "rgb").shape == (0, h, w)
+    empty = InputStore(ds, store.spec, FrameConfig(), 1.25)  # nothing loaded
+    with pytest.raises(EvprError, match="no cached"):
+        empty.edges(ds.samples("daytime", "train")[:1], "rgb")
