@@ -29,6 +29,12 @@ _INTERP = {
 }
 
 
+def frame_grid(event_spec: dict[str, Any]) -> tuple[int, int]:
+    """``(width, height)`` of the grid the event frames are built on, from a spec's ``event``
+    part (:func:`default_spec`); the DAVIS346's 346 x 260 where an older spec lacks it."""
+    return int(event_spec.get("frame_width") or 346), int(event_spec.get("frame_height") or 260)
+
+
 def default_spec(
     width: int = 346,
     height: int = 260,

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from evpr.errors import DatasetError, EmptyWindowError, ModelError
-from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,7 @@ def _frame_setup(spec: dict[str, Any]):
     from evpr.events.frame import FrameConfig
 
     ev = spec["event"]
-    grid = (int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260))
+    grid = frame_grid(ev)
     known = {f.name for f in fields(FrameConfig)}
     params = {k: v for k, v in (ev.get("frame") or {}).items() if k in known}
     return FrameConfig(**params), grid

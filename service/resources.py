@@ -17,6 +17,7 @@ from typing import Any
 
 from evpr.errors import EvprError
 from evpr.events.frame import FrameConfig
+from evpr.preprocess import frame_grid
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +66,7 @@ class Resources:
 def frame_setup(spec: dict) -> tuple[FrameConfig, tuple[int, int]]:
     """The event-frame parameters and grid recorded in the models' preprocessing spec."""
     ev = spec["event"]
-    grid = (int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260))
+    grid = frame_grid(ev)
     known = {f.name for f in fields(FrameConfig)}
     params = {k: v for k, v in (ev.get("frame") or {}).items() if k in known}
     return FrameConfig(**params), grid
@@ -111,22 +112,25 @@ def load_resources(
     if problem:
         raise EvprError(f"index {index_dir} does not match models {models_dir}: {problem}")
     frame_config, grid = frame_setup(models.spec)
-    edges = edge_check_usable(models, index, grid)
+    edges = edge_check_usable(models, index)
     log.info("loaded models %s and index %s (%d images)", models_dir, index_dir, len(index))
     return Resources(models, index, models_dir, index_dir, frame_config, grid, edges)
 
 
-def edge_check_usable(models: Any, index: Any, grid: tuple[int, int]) -> bool:
-    """Whether the index's edge maps were made as these models' edge check reads them (same
-    parameters, same grid); logs why not when model.json asks for the check."""
+def edge_check_usable(models: Any, index: Any) -> bool:
+    """Whether the index's edge maps were made as these models' edge check reads them (the
+    same :class:`~evpr.runtime.index_store.EdgeLayout`: parameters and grids, as ``evpr index
+    add`` requires); logs why not when model.json asks for the check."""
+    from evpr.runtime.index_store import EdgeLayout
+
     wanted = models.rerank_edge_weight > 0
-    cfg = models.edge_config
+    theirs = EdgeLayout.of_bundle(models)
     if not index.has_edges:
         why = "the index has no edge maps (built before they existed: rebuild it)"
-    elif index.edge_config != cfg or tuple(index.edge_grid) != cfg.grid(*grid):
+    elif index.edge_layout != theirs:
         why = (
-            f"the index's edge maps ({index.edge_grid}, {index.edge_config}) differ from the "
-            f"models' ({cfg.grid(*grid)}, {cfg})"
+            f"the index's edge maps ({index.edge_layout.to_manifest()}) differ from the "
+            f"models' ({theirs.to_manifest()})"
         )
     else:
         return True

@@ -156,27 +156,6 @@ def _window_spec(ckpt: dict, window_ms: float) -> dict:
     return spec
 
 
-def _sequence_edge_costs(
-    runner: _Runner, ckpt: dict, sp: _Split, short: dict[str, np.ndarray], windows_ms
-) -> dict[str, np.ndarray]:
-    """Per traverse: float32 (Q, S) edge costs of the sequence shortlists, averaged over the
-    windows' frames of an ensemble (as the service averages them), else of the model's one."""
-    cfg = _edge_config(ckpt)
-    q_mod, d_mod = M.checkpoint_modalities(ckpt)
-    specs = [_window_spec(ckpt, w) for w in windows_ms] if windows_ms else [ckpt["preprocess"]]
-    db = M.edge_maps(runner.loader, sp.db, d_mod, specs[0], cfg)
-    out = {}
-    for t, r in short.items():
-        costs = [
-            shortlist_edge_costs(
-                M.edge_maps(runner.loader, sp.queries[t], q_mod, sc, cfg), db, r, cfg
-            )
-            for sc in specs
-        ]
-        out[t] = np.mean(costs, axis=0).astype(np.float32)
-    return out
-
-
 def _sequence_methods(
     runner: _Runner,
     model,
@@ -237,7 +216,7 @@ def _sequence_methods(
             for t, r in short.items()
         }
         if edge_weight > 0:
-            edge = _sequence_edge_costs(runner, ckpt, sp, short, windows_ms)
+            edge = _edge_costs(runner, ckpt, sp, short, windows_ms)
     for length in lengths:
         ranked = S.sequence_rankings(
             sp.queries, q_retr, short, sp.db, db.retr, int(length), method, params, spread,
@@ -270,18 +249,25 @@ def _edge_config(ckpt: dict) -> EdgeConfig:
 
 
 def _edge_costs(
-    runner: _Runner, ckpt: dict, sp: _Split, retrieved: dict[str, np.ndarray], depth: int
+    runner: _Runner, ckpt: dict, sp: _Split, ranked: dict[str, np.ndarray], windows_ms=None
 ) -> dict[str, np.ndarray]:
-    """Per traverse: float32 (Q, depth) edge costs of the first ``depth`` retrieved."""
-    spec, cfg = ckpt["preprocess"], _edge_config(ckpt)
+    """Per traverse: float32 (Q, L) edge costs of the ``ranked`` candidates; with
+    ``windows_ms``, averaged over the windows' frames of an ensemble (as the service averages
+    them), else of the model's one window."""
+    cfg = _edge_config(ckpt)
     q_mod, d_mod = M.checkpoint_modalities(ckpt)
-    db = M.edge_maps(runner.loader, sp.db, d_mod, spec, cfg)
-    return {
-        t: shortlist_edge_costs(
-            M.edge_maps(runner.loader, sp.queries[t], q_mod, spec, cfg), db, r[:, :depth], cfg
-        )
-        for t, r in retrieved.items()
-    }
+    specs = [_window_spec(ckpt, w) for w in windows_ms] if windows_ms else [ckpt["preprocess"]]
+    db = M.edge_maps(runner.loader, sp.db, d_mod, specs[0], cfg)
+    out = {}
+    for t, r in ranked.items():
+        costs = [
+            shortlist_edge_costs(
+                M.edge_maps(runner.loader, sp.queries[t], q_mod, spec, cfg), db, r, cfg
+            )
+            for spec in specs
+        ]
+        out[t] = np.mean(costs, axis=0).astype(np.float32)
+    return out
 
 
 def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dict, dict, dict]:
@@ -297,7 +283,7 @@ def _choose_k(runner: _Runner, model, ckpt: dict, val: _Split) -> tuple[int, dic
         t: M.rerank_scores(model, qs[t].cls, db.cls[r], runner.device) for t, r in retrieved.items()
     }
     sq = {t: M.squared_distances(qs[t], db, r) for t, r in retrieved.items()}
-    edge = _edge_costs(runner, ckpt, val, retrieved, max(cands))
+    edge = _edge_costs(runner, ckpt, val, retrieved)
 
     def r1(k: int, w: float, e: float) -> float:
         ranked = {
@@ -477,7 +463,9 @@ def main(
         retrieved = {t: M.retrieve(q.retr, db.retr, depth) for t, q in qs.items()}
         edge = None
         if role == "cross_modal" and (fe or (served or {}).get("edge_weight")):
-            edge = _edge_costs(runner, ckpt, sp, retrieved, max(depths))
+            edge = _edge_costs(
+                runner, ckpt, sp, {t: r[:, : max(depths)] for t, r in retrieved.items()}
+            )
         keys = {"cross_modal": "retrieval"}.get(role, role)
         results["methods"][keys] = {"label": T.METHOD_LABELS[keys], **_score(sp, retrieved)}
         if role == "cross_modal":

@@ -29,7 +29,7 @@ import numpy as np
 
 from evpr.datasets.format import Dataset, Sample
 from evpr.errors import DatasetError, EmptyWindowError, ModelError
-from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 from evpr.scoring import candidate_sq_distances, reorder_top
 
 log = logging.getLogger(__name__)
@@ -243,7 +243,7 @@ def edge_maps(
 
     cfg = cfg or EdgeConfig()
     ev = spec["event"]
-    grid = (int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260))
+    grid = frame_grid(ev)
     if modality == "event":
         maps = [frame_edges(loader._event_frame(s, ev), cfg) for s in samples]
     else:

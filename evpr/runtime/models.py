@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ import onnxruntime as ort
 
 from evpr.errors import EvprError, ModelError
 from evpr.events.edges import EdgeConfig, image_edges
-from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 from evpr.runtime.backends import (  # noqa: F401  (the graph files, re-exported)
     FP32_FILES,
     INT8_FILES,
@@ -224,9 +225,10 @@ class ModelBundle:
         v = self.meta.get("rerank_edge_weight")
         return float(v) if isinstance(v, (int, float)) and v >= 0 else 0.0
 
-    @property
+    @cached_property
     def edge_config(self) -> EdgeConfig:
-        """The edge check's parameters (model.json ``edge_check``; the defaults when absent)."""
+        """The edge check's parameters (model.json ``edge_check``; the defaults when absent),
+        parsed once: every re-ranked request reads them."""
         d = self.meta.get("edge_check")
         if not isinstance(d, dict):
             return EdgeConfig()
@@ -238,8 +240,7 @@ class ModelBundle:
     @property
     def frame_grid(self) -> tuple[int, int]:
         """``(width, height)`` of the grid the query event frames are built on."""
-        ev = self.spec["event"]
-        return int(ev.get("frame_width") or 346), int(ev.get("frame_height") or 260)
+        return frame_grid(self.spec["event"])
 
     def image_edges(self, images: Sequence[np.ndarray]) -> np.ndarray:
         """bool (B, h, w) edge maps of BGR database images for the edge check

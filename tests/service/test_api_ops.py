@@ -518,5 +518,5 @@ def test_an_index_without_edge_maps_serves_without_the_edge_check(
     from service.resources import edge_check_usable
 
     with caplog.at_level("WARNING", logger="service.resources"):
-        assert edge_check_usable(res.models, res.index, res.frame_grid) is False
+        assert edge_check_usable(res.models, res.index) is False
     assert "no edge maps" in caplog.text
