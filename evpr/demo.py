@@ -91,6 +91,7 @@ def replay(
             archive = ds.events(trav)
             hits = np.zeros(len(RECALL_N))
             latency, server_ms, errors = [], [], 0
+            answers: list[dict] = []
             session = f"demo-{trav}-{time.time_ns()}" if sequence else None
             seq = {"session": session, "sequence": sequence} if sequence else {}
             seq.update(options)
@@ -114,6 +115,7 @@ def replay(
                 d = np.array([distance_m(s.lat, s.lon, m.lat, m.lon) for m in ranked])
                 for i, n in enumerate(RECALL_N):
                     hits[i] += bool((d[:n] <= RADIUS_M).any())
+                answers.append(_answer(res, s, bool(sequence)))
             report["traverses"][trav] = {
                 "queries": len(samples),
                 "errors": errors,
@@ -125,6 +127,7 @@ def replay(
                 "latency_ms_p95": float(np.percentile(latency, 95)) if latency else None,
                 "server_ms_p50": float(np.nanpercentile(server_ms, 50)) if server_ms else None,
                 "answered": len(latency),
+                "answers": answers,
             }
             all_latency += latency
     if sequence:
@@ -134,6 +137,24 @@ def replay(
     report["latency_ms_p50"] = float(np.percentile(all_latency, 50)) if all_latency else None
     report["latency_ms_p95"] = float(np.percentile(all_latency, 95)) if all_latency else None
     return report
+
+
+def _answer(res, sample, sequence: bool) -> dict:
+    """One answer's ``p_correct``, fix and whether its estimate lies within the radius."""
+    if sequence:
+        lat, lon, p, fix = (
+            res.sequence.lat,
+            res.sequence.lon,
+            res.sequence.p_correct,
+            res.sequence.fix,
+        )
+    else:
+        lat, lon, p, fix = res.location.lat, res.location.lon, res.location.p_correct, res.fix
+    return {
+        "p_correct": p,
+        "fix": bool(fix.fix),
+        "right": bool(distance_m(sample.lat, sample.lon, lat, lon) <= RADIUS_M),
+    }
 
 
 def chance_r1(dataset: Path) -> float:
@@ -160,14 +181,19 @@ def format_report(report: dict) -> str:
     if seq:
         groups.append((f"sequence {seq.get('length')}", seq))
     head = " | ".join(f"{name} {' | '.join(cols)}" for name, _ in groups)
+    cal = (report.get("calibration") or {}).get("methods", {}).get("hybrid") or {}
+    p99 = cal.get("per_traverse_recall_at_p99")
     lines = [
-        f"| traverse | queries | {head} | p50 ms | p95 ms |",
-        "|---|---:|" + "---:|" * (len(groups) * len(cols)) + "---:|---:|",
-    ]
+        f"| traverse | queries | {head} |" + (" hybrid R@P99 |" if p99 else "")
+        + " p50 ms | p95 ms |",
+        "|---|---:|" + "---:|" * (len(groups) * len(cols) + bool(p99)) + "---:|---:|",
+    ]  # fmt: skip
     for trav, h in hyb["traverses"].items():
         cells = " | ".join(
             f"{rep['traverses'][trav][f'recall@{n}']:.2f}" for _, rep in groups for n in RECALL_N
         )
+        if p99:
+            cells += f" | {p99.get(trav, float('nan')):.2f}"
         lines.append(
             f"| {trav} | {h['queries']} | {cells} | {h['latency_ms_p50'] or float('nan'):.1f} "
             f"| {h['latency_ms_p95'] or float('nan'):.1f} |"
@@ -207,6 +233,10 @@ def format_report(report: dict) -> str:
             + ("hybrid" if default else "retrieval order")
             + (f": {why}" if why else "")
         )
+    if report.get("calibration"):
+        from evpr.demo_calibration import format_calibration
+
+        lines.append(format_calibration(report["calibration"]))
     rt = report.get("runtime")
     if rt:
         lines.append(f"inference: {rt['backend']}/{rt['precision']} ({rt['how']}; docs/runtime.md)")
@@ -236,6 +266,7 @@ def main(
     """
     from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
+    from evpr.demo_calibration import calibration_block, replay_kidnap, replay_off_map
     from evpr.training.train import main as train_main
     from index_builder.build import main as build_main
     from model_export.export import main as export_main
@@ -316,6 +347,13 @@ def main(
                 "how": (info["model"].get("runtime") or {}).get("how"),
             },
         }
+        log.info("[replay] off the map (train-stretch queries) and kidnapped sessions")
+        off_map = {
+            "retrieval": replay_off_map(data, server.url, rerank=False),
+            "hybrid": replay_off_map(data, server.url, rerank=True),
+        }
+        kidnap = replay_kidnap(data, server.url, sequence, bool(defaults["rerank"]))
+        report["calibration"] = calibration_block(report, off_map, kidnap)
         timings["replay_s"] = time.perf_counter() - t
         report["stage_seconds"] = timings
         report["url"] = server.url

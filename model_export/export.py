@@ -125,6 +125,9 @@ def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str,
         # parameters, which the index builder's edge maps follow
         "rerank_edge_weight": float((ckpt.get("metrics") or {}).get("rerank_edge_weight") or 0.0),
         "edge_check": (ckpt.get("metrics") or {}).get("edge_check") or EdgeConfig().to_dict(),
+        # the calibrators of p_correct and their fix thresholds, fitted on val by the re-ranker
+        # stage (None: an older checkpoint; the service then serves without p_correct)
+        "calibration": (ckpt.get("metrics") or {}).get("calibration"),
         "retrieval_dim": int(cfg["num_clusters"]) * int(cfg["vlad_dim"]),
         "cls_dim": int(cfg["cls_dim"]),
         "opset": None,

@@ -211,6 +211,8 @@ def _options(
         )
     if opts.rerank is None:
         opts = opts.model_copy(update={"rerank": default_rerank(s, res)})
+    if opts.fix_threshold is None and s.fix_threshold is not None:
+        opts = opts.model_copy(update={"fix_threshold": s.fix_threshold})
     return opts, opts.top_k or s.default_top_k, opts.rerank_depth or default_rerank_depth(s, res)
 
 
@@ -449,6 +451,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                         method=method,
                         params=sequence_params,
                         top_k=top_k,
+                        costs="fused" if fused else "distance",
+                        fix_threshold=opts.fix_threshold,
                     )
                     out["sequence"]["costs"] = "fused" if fused else "distance"
                     out["timings_ms"]["sequence"] = (time.perf_counter() - t_seq) * 1e3

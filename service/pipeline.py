@@ -9,11 +9,21 @@ from __future__ import annotations
 
 import base64
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from evpr.confidence import (
+    burst_features,
+    competitor,
+    estimate_location,
+    match_weights,
+    served_answer,
+)
+from evpr.confidence.calibrator import sigmoid
+from evpr.confidence.served import fix_decision
+from evpr.datasets.geo import MATCH_RADIUS_M
 from evpr.errors import EvprError, IndexError_
 from evpr.events.edges import edge_costs, frame_edges
 from evpr.events.frame import event_frame
@@ -23,51 +33,10 @@ from evpr.scoring import rerank_order
 from service.resources import Resources
 from service.schemas import LocalizeOptions
 
-#: A retrieved image is a correct match within this distance (paper, Sec. IV-C); the location
-#: estimate pools the matches within it of the best one.
-RADIUS_M = 35.0
-
-
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 1.0 / (1.0 + np.exp(-np.clip(x, -60.0, 60.0)))
-
-
-def _haversine_m(lat1, lon1, lat2, lon2) -> np.ndarray:
-    r = 6_371_008.8
-    p1, p2 = np.radians(lat1), np.radians(lat2)
-    dp, dl = p2 - p1, np.radians(np.asarray(lon2) - np.asarray(lon1))
-    a = np.sin(dp / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
-    return 2 * r * np.arcsin(np.sqrt(np.clip(a, 0.0, 1.0)))
-
-
-def estimate_location(
-    lat: np.ndarray, lon: np.ndarray, weights: np.ndarray, evidence: float = 1.0
-) -> dict:
-    """Weighted centroid of the matches within :data:`RADIUS_M` of the best-ranked match.
-
-    Args:
-        lat, lon: (K,) positions of the ranked matches (best first), degrees; K >= 1.
-        weights: (K,) non-negative evidence per match (re-rank probabilities, or
-            ``exp(-(d_i - d_1) / 0.05)`` of the squared retrieval distances).
-        evidence: how much the best match itself is believed, in [0, 1] (its re-rank
-            probability, or ``max(0, cos)`` of its retrieval descriptor without re-ranking).
-
-    Returns:
-        ``{"lat", "lon", "confidence", "support"}``: confidence = (weight share of the matches
-        within 35 m of the best one) x ``evidence``; support = how many matches those are
-        (the best one included).
-    """
-    w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
-    near = _haversine_m(lat[0], lon[0], lat, lon) <= RADIUS_M
-    wn = w[near]
-    if wn.sum() > 0:
-        c_lat = float(np.average(lat[near], weights=wn))
-        c_lon = float(np.average(lon[near], weights=wn))
-    else:
-        c_lat, c_lon = float(lat[0]), float(lon[0])
-    share = float(wn.sum() / w.sum()) if w.sum() > 0 else 0.0
-    conf = share * float(np.clip(evidence, 0.0, 1.0))
-    return {"lat": c_lat, "lon": c_lon, "confidence": round(conf, 4), "support": int(near.sum())}
+#: Retrieval candidates always searched, whatever ``top_k``: the distance-ratio test of
+#: ``p_correct`` compares the answer with the best candidate two radii away
+#: (:mod:`evpr.confidence.features`).
+CALIBRATION_DEPTH = 20
 
 
 def localize(
@@ -140,6 +109,110 @@ def _frames(
     return np.stack(frames), t_end, lengths, int(len(events))
 
 
+@dataclass
+class _Scored:
+    """Re-rank scores of a shortlist (S candidates, retrieval order): logits and edge costs
+    of the first ``n`` (NaN beyond), the classification features of the windows and their
+    edge maps (to score more on demand)."""
+
+    logits: np.ndarray  # float64 (S,)
+    edge: np.ndarray | None  # float64 (S,) or None: no edge check
+    cls: np.ndarray  # (W, F)
+    q_edges: np.ndarray | None  # bool (W, h, w)
+    n: int
+
+
+def _score(res: Resources, sc: _Scored, ids: np.ndarray, rows: slice) -> None:
+    """Fill ``sc``'s logits (the mean over the windows) and edge costs at ``rows``."""
+    cand = res.index.cls_features(ids[rows])
+    sc.logits[rows] = np.mean(
+        [np.asarray(res.models.rerank(c, cand), dtype=np.float64) for c in sc.cls], axis=0
+    )
+    if sc.edge is not None:
+        cfg = res.models.edge_config
+        sc.edge[rows] = edge_costs(sc.q_edges, res.index.edges(ids[rows]), cfg)
+
+
+def _score_shortlist(
+    res: Resources,
+    frames: np.ndarray,
+    cls: np.ndarray,
+    ids: np.ndarray,
+    n: int,
+    distance_weight: float,
+    edge_weight: float,
+) -> _Scored:
+    """The classifier's logits and (with an edge weight, a fused weight and an index whose
+    edge maps fit) the edge costs of the first ``n`` of the shortlist ``ids``."""
+    s = len(ids)
+    with_edges = edge_weight > 0 and distance_weight > 0 and res.edges
+    q_edges = None
+    if with_edges:
+        cfg = res.models.edge_config
+        q_edges = np.stack([frame_edges(f, cfg) for f in frames])  # one per window
+    sc = _Scored(np.full(s, np.nan), np.full(s, np.nan) if with_edges else None, cls, q_edges, n)
+    if n:
+        _score(res, sc, ids, slice(0, n))
+    return sc
+
+
+def _matches(
+    res: Resources, ids: np.ndarray, dist: np.ndarray, sc: _Scored, rows: np.ndarray, rerank: bool
+) -> list[dict]:
+    """The answer's ``matches``: ``ids`` and ``dist`` of the shortlist ``rows`` (served order)."""
+    scores = sigmoid(sc.logits[rows]) if rerank else None
+    edge = sc.edge[rows] if rerank and sc.edge is not None else None
+    out = []
+    for rank, (d, m) in enumerate(zip(dist, res.index.metadata(ids), strict=True), start=1):
+        out.append(
+            {
+                "rank": rank,
+                "id": str(m["id"]),
+                "lat": float(m["lat"]),
+                "lon": float(m["lon"]),
+                "timestamp": m.get("timestamp"),
+                "path": m.get("path"),
+                "retrieval_distance": float(d),
+                "rerank_score": float(scores[rank - 1]) if scores is not None else None,
+                "edge_cost": float(edge[rank - 1]) if edge is not None else None,
+            }
+        )
+    return out
+
+
+def _p_correct(
+    res: Resources,
+    sc: _Scored,
+    dist: np.ndarray,
+    ids: np.ndarray,
+    k: int,
+    distance_weight: float,
+    edge_weight: float,
+    opts: LocalizeOptions,
+) -> dict:
+    """:func:`fix_decision` of the answer, its ``p_correct`` from the model's calibrator of
+    the order served (:mod:`evpr.confidence`), scoring the far competitor of the
+    distance-ratio test when the re-ranked candidates hold none."""
+    ew = edge_weight if sc.edge is not None else 0.0
+    cal, why = res.models.calibration.burst(bool(opts.rerank), k, distance_weight, ew)
+    if cal is None:
+        return fix_decision(None, None, why)
+    latlon = res.index.locations()[ids]
+    logits = edge = None
+    if opts.rerank:
+        ans = served_answer(dist, sc.logits, k, distance_weight, sc.edge, ew)
+        j = competitor(latlon, ans, k, MATCH_RADIUS_M)
+        if j is not None and not np.isfinite(sc.logits[j]):
+            _score(res, sc, ids, slice(j, j + 1))
+        logits, edge = sc.logits, sc.edge
+    x = burst_features(
+        latlon, dist, logits, depth=k, distance_weight=distance_weight, edge=edge, edge_weight=ew,
+        db_size=len(res.index),
+    )  # fmt: skip
+    threshold = opts.fix_threshold if opts.fix_threshold is not None else cal.threshold
+    return fix_decision(cal.predict(x), threshold, None)
+
+
 def localize_with_shortlist(
     res: Resources,
     stream: EventStream,
@@ -175,7 +248,7 @@ def localize_with_shortlist(
 
     Returns:
         ``(response dict, costs float64 (S,), ids int64 (S,))``: the shortlist in retrieval
-        order, before re-ranking (S = the candidates retrieved), with its squared retrieval
+        order, before re-ranking (S = the candidates ranking and a session need), with its squared retrieval
         distances, or the fused costs (``rerank_shortlist``).
     """
     if opts.rerank is None:  # service.app._options resolves it (request, settings, model.json)
@@ -196,71 +269,50 @@ def localize_with_shortlist(
     if n == 0:
         raise IndexError_(f"the index {res.index_dir} is empty")
     depth = min(max(top_k, rerank_depth) if opts.rerank else top_k, n)
-    depth = min(max(depth, shortlist), n)
-    dist, ids = res.index.search(np.ascontiguousarray(query, dtype=np.float32), depth)
+    depth = min(max(depth, shortlist), n)  # what ranking and a session need
+    searched = min(max(depth, CALIBRATION_DEPTH), n)  # and p_correct's far candidate
+    dist, ids = res.index.search(np.ascontiguousarray(query, dtype=np.float32), searched)
     dist, ids = dist[0] + np.float32(spread), ids[0]
     keep = ids >= 0
     dist, ids = dist[keep], ids[keep]
     if len(ids) == 0:
         raise IndexError_(f"the index {res.index_dir} returned no candidates")
-    short_dist, short_ids = dist, ids
+    short_dist, short_ids = dist.astype(np.float64), ids
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3
 
-    scores = edge = None
-    short_cost = short_dist.astype(np.float64)
-    if opts.rerank and len(ids):
-        k = min(len(ids), max(top_k, rerank_depth))
-        fuse = rerank_shortlist and distance_weight > 0
-        scored = len(short_ids) if fuse else k  # the shortlist starts with the k re-ranked
-        cand = res.index.cls_features(short_ids[:scored])
-        all_logits = np.mean(
-            [np.asarray(res.models.rerank(c, cand), dtype=np.float64) for c in cls], axis=0
-        )
-        all_edge = None
-        if edge_weight > 0 and distance_weight > 0 and res.edges:
-            cfg = res.models.edge_config
-            q_edges = np.stack([frame_edges(f, cfg) for f in frames])  # one per window
-            all_edge = edge_costs(q_edges, res.index.edges(short_ids[:scored]), cfg)
-        if fuse:
-            extra = 0.0 if all_edge is None else float(edge_weight) * all_edge[: len(short_ids)]
-            short_cost = short_cost + extra - all_logits[: len(short_ids)] / float(distance_weight)
-        dist, ids, logits = dist[:k], ids[:k], all_logits[:k]
-        edge = None if all_edge is None else all_edge[:k]
-        scores = _sigmoid(logits)
-        order = rerank_order(logits, dist, distance_weight, edge, edge_weight)
-        dist, ids, scores = dist[order], ids[order], scores[order]
-        edge = None if edge is None else edge[order]
+    k = min(len(ids), max(top_k, rerank_depth)) if opts.rerank else 0
+    fuse = bool(opts.rerank and rerank_shortlist and distance_weight > 0)
+    session_n = min(depth, len(short_ids))  # the shortlist a session matches over
+    scored = _score_shortlist(
+        res, frames, cls, short_ids, max(session_n, k) if fuse else k, distance_weight, edge_weight
+    )
+    short_cost = short_dist[:session_n].astype(np.float64)
+    if fuse:
+        extra = 0.0 if scored.edge is None else float(edge_weight) * scored.edge[:session_n]
+        short_cost = short_cost + extra - scored.logits[:session_n] / float(distance_weight)
+    if opts.rerank:
+        order = rerank_order(
+            scored.logits[:k], short_dist[:k], distance_weight,
+            None if scored.edge is None else scored.edge[:k], edge_weight,
+        )  # fmt: skip
+        order = np.concatenate([order, np.arange(k, len(short_ids))])
+    else:
+        order = np.arange(len(short_ids))
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3
 
-    dist, ids = dist[:top_k], ids[:top_k]
-    scores = scores[:top_k] if scores is not None else None
-    edge = edge[:top_k] if edge is not None else None
-    meta = res.index.metadata(ids)
-    matches = []
-    for rank, (d, m) in enumerate(zip(dist, meta, strict=True), start=1):
-        matches.append(
-            {
-                "rank": rank,
-                "id": str(m["id"]),
-                "lat": float(m["lat"]),
-                "lon": float(m["lon"]),
-                "timestamp": m.get("timestamp"),
-                "path": m.get("path"),
-                "retrieval_distance": float(d),
-                "rerank_score": float(scores[rank - 1]) if scores is not None else None,
-                "edge_cost": float(edge[rank - 1]) if edge is not None else None,
-            }
-        )
+    top = order[:top_k]
+    matches = _matches(res, short_ids[top], short_dist[top], scored, top, bool(opts.rerank))
+    prob = sigmoid(scored.logits[top]) if opts.rerank else None
+    weights, evidence = match_weights(short_dist[top], prob)
     lat = np.array([m["lat"] for m in matches])
     lon = np.array([m["lon"] for m in matches])
-    if scores is not None:
-        weights, evidence = scores, float(scores[0])
-    else:  # softmax-like weights over the squared descriptor distances (0..4 for unit vectors)
-        z = -(np.asarray(dist, dtype=np.float64) - float(dist[0])) / 0.05
-        weights, evidence = np.exp(z), max(0.0, 1.0 - float(dist[0]) / 2.0)
     location = estimate_location(lat, lon, weights, evidence)
+    t5 = time.perf_counter()
+    fix = _p_correct(res, scored, short_dist, short_ids, k, distance_weight, edge_weight, opts)
+    location["p_correct"] = fix.pop("p_correct")
+    timings["calibration"] = (time.perf_counter() - t5) * 1e3
     timings["pipeline"] = (time.perf_counter() - t0) * 1e3
 
     window = {
@@ -273,6 +325,7 @@ def localize_with_shortlist(
     out = {
         "matches": matches,
         "location": location,
+        **fix,
         "window": window,
         "timings_ms": timings,
         "model": res.model_info(),
@@ -281,4 +334,4 @@ def localize_with_shortlist(
     if opts.return_frame:  # the frame of the first window length
         ok, png = cv2.imencode(".png", frames[0])
         out["frame_png_base64"] = base64.b64encode(png.tobytes()).decode("ascii") if ok else None
-    return out, short_cost, short_ids
+    return out, short_cost, short_ids[:session_n]

@@ -113,6 +113,8 @@ def load_resources(
         raise EvprError(f"index {index_dir} does not match models {models_dir}: {problem}")
     frame_config, grid = frame_setup(models.spec)
     edges = edge_check_usable(models, index)
+    if models.calibration.reason:  # parsed here: a malformed block refuses the load
+        log.warning("p_correct off: %s", models.calibration.reason)
     log.info("loaded models %s and index %s (%d images)", models_dir, index_dir, len(index))
     return Resources(models, index, models_dir, index_dir, frame_config, grid, edges)
 

@@ -68,6 +68,13 @@ class LocalizeOptions(BaseModel):
         description="hmm (GPS only, any index), seqslam (the index's route order), auto: "
         "seqslam where the index has a route order, else hmm",
     )
+    fix_threshold: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="the answer is a fix when its p_correct is at least this; default "
+        "EVPR_FIX_THRESHOLD, else model.json's (chosen on val for precision 0.99)",
+    )
 
 
 class LocalizeJsonIn(LocalizeOptions):
@@ -96,8 +103,35 @@ class Match(BaseModel):
 class Location(BaseModel):
     lat: float
     lon: float
-    confidence: float = Field(..., ge=0, le=1)
+    confidence: float = Field(
+        ...,
+        ge=0,
+        le=1,
+        description="the re-rank or descriptor evidence of the estimate "
+        "(not a probability of being right: see p_correct)",
+    )
     support: int = Field(..., description="matches that agree with the estimate (within 35 m)")
+    p_correct: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="calibrated probability that the estimate lies within 35 m of the truth "
+        "(null: models without a calibrator, or served at other weights than it was fitted at)",
+    )
+
+
+class FixFields(BaseModel):
+    """Whether an answer is a fix (docs/confidence.md)."""
+
+    fix: bool = Field(
+        True,
+        description="p_correct is at least fix_threshold; without p_correct every answer is "
+        "a fix, as before calibration",
+    )
+    fix_threshold: float | None = Field(None, description="the threshold applied")
+    fix_reason: str | None = Field(
+        None, description="why the answer is no fix, or why it carries no p_correct"
+    )
 
 
 class Window(BaseModel):
@@ -122,9 +156,12 @@ class SequenceLocation(BaseModel):
     lat: float
     lon: float
     confidence: float = Field(..., ge=0, le=1, description="belief within 35 m of the estimate")
+    p_correct: float | None = Field(
+        None, ge=0, le=1, description="calibrated probability that it lies within 35 m"
+    )
 
 
-class SequenceOut(BaseModel):
+class SequenceOut(FixFields):
     session: str
     new: bool = Field(..., description="this request started the session (unknown or expired)")
     method: Literal["hmm", "seqslam"]
@@ -139,7 +176,7 @@ class SequenceOut(BaseModel):
     matches: list[SequenceMatch] = Field(..., description="this query's candidates by belief")
 
 
-class LocalizeOut(BaseModel):
+class LocalizeOut(FixFields):
     matches: list[Match]
     location: Location
     window: Window

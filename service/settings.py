@@ -95,6 +95,13 @@ class Settings(BaseSettings):
         "edge_weight * edge cost)); unset: model.json's rerank_edge_weight (chosen on val), "
         "else 0; 0 turns the check off",
     )
+    fix_threshold: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="an answer (and a sequence estimate) is a fix when its p_correct is at "
+        "least this; unset: model.json's thresholds (chosen on val for precision 0.99)",
+    )
     max_top_k: int = Field(200, ge=1, description="top_k and rerank_depth above this are 422")
 
     max_sessions: int = Field(

@@ -11,9 +11,10 @@ from collections import deque
 
 import numpy as np
 
+from evpr.confidence import estimate_location, sequence_features
+from evpr.confidence.served import fix_decision
 from evpr.errors import EvprError
 from evpr.sequence import Observation, SequenceParams, rank_last
-from service.pipeline import estimate_location
 from service.resources import Resources
 from service.sessions import SessionStore
 
@@ -63,6 +64,8 @@ def sequence_step(
     method: str,
     params: SequenceParams,
     top_k: int,
+    costs: str = "distance",
+    fix_threshold: float | None = None,
 ) -> dict:
     """Add ``obs`` to the session and match its last ``length`` queries; the ``sequence`` block
     of the answer (``service.schemas.SequenceOut``).
@@ -91,6 +94,8 @@ def sequence_step(
         ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
         pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
         loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
+        fix = _sequence_fix(res, obs, prob, len(history), method, costs, fix_threshold)
+        loc["p_correct"] = fix.pop("p_correct")
         if session.trail.maxlen != store.history:
             session.trail = deque(session.trail, maxlen=store.history)
         session.trail.append(
@@ -120,5 +125,26 @@ def sequence_step(
         "length": len(history),
         "queries": queries,
         "location": loc,
+        **fix,
         "matches": matches,
     }
+
+
+def _sequence_fix(
+    res: Resources,
+    obs: Observation,
+    prob: np.ndarray,
+    length: int,
+    method: str,
+    costs: str,
+    fix_threshold: float | None,
+) -> dict:
+    """:func:`~evpr.confidence.served.fix_decision` of a sequence estimate, its ``p_correct``
+    from the model's sequence calibrator of ``method`` on ``costs``."""
+    cal, why = res.models.calibration.session(method, costs)
+    if cal is None:
+        return fix_decision(None, None, why)
+    x = sequence_features(obs.latlon, prob, length, obs.cost, len(res.index))
+    return fix_decision(
+        cal.predict(x), fix_threshold if fix_threshold is not None else cal.threshold, None
+    )

@@ -28,6 +28,17 @@ FORBIDDEN = {
     "service.app": ["torch", "evpr.model", "evpr.training", "model_export", "index_builder"],
     "evpr.client": ["torch", "onnxruntime", "faiss", "fastapi"],
     "evpr.sequence": ["torch", "onnxruntime", "faiss", "fastapi", "cv2", "evpr.runtime"],
+    "evpr.confidence.fitting": [
+        "torch",
+        "onnxruntime",
+        "faiss",
+        "fastapi",
+        "cv2",
+        "evpr.runtime",
+        "evpr.model",
+        "evpr.training",
+        "service",
+    ],  # fmt: skip
 }
 
 

@@ -85,6 +85,12 @@ def register(subparsers) -> None:
         type=Path,
         help="track: write OUT.csv and OUT.geojson (default: FILE's name + .track, here)",
     )
+    p.add_argument(
+        "--fix-threshold",
+        type=float,
+        help="an answer is a fix when its p_correct is at least this (0..1; default: the "
+        "service's, EVPR_FIX_THRESHOLD or model.json's)",
+    )
     p.add_argument("--session", help="track: session id (default: a fresh random one)")
     p.add_argument("--api-key", help="Bearer key (default: env EVPR_API_KEY)")
     p.add_argument("--json", action="store_true", help="print the whole response as JSON")
@@ -103,6 +109,8 @@ def _run(args: argparse.Namespace) -> int:
         raise EvprError(f"--window-ms must be positive, got {args.window_ms}")
     if args.top_k < 1:
         raise EvprError(f"--top-k must be at least 1, got {args.top_k}")
+    if args.fix_threshold is not None and not 0.0 <= args.fix_threshold <= 1.0:
+        raise EvprError(f"--fix-threshold must be in [0, 1], got {args.fix_threshold}")
     if args.every_ms is not None or args.sequence is not None:
         return _track(args)
     # streamed: memory holds a chunk of the file and the window, whatever the file's size
@@ -126,15 +134,20 @@ def _run(args: argparse.Namespace) -> int:
             t_end_us=t_end,
             window_ms=None if args.windows_ms else args.window_ms,
             windows_ms=args.windows_ms,
+            fix_threshold=args.fix_threshold,
         )
     if args.json:
         print(json.dumps(dataclasses.asdict(res), default=str, indent=2))
         return 0
     loc_ = res.location
+    p = f"{loc_.p_correct:.3f}" if loc_.p_correct is not None else "-"
     print(
-        f"location  lat {loc_.lat:.6f}  lon {loc_.lon:.6f}  confidence {loc_.confidence:.2f}"
+        f"location  lat {loc_.lat:.6f}  lon {loc_.lon:.6f}  p_correct {p}  "
+        f"{'fix' if res.fix.fix else 'NO FIX'}  confidence {loc_.confidence:.2f}"
         f"  ({res.window['events']} events, {res.timings_ms.get('total', 0):.1f} ms)"
     )
+    if res.fix.reason:
+        print(f"          {res.fix.reason}")
     print(f"{'rank':>4}  {'id':<24} {'lat':>11} {'lon':>11} {'distance':>9} {'score':>6}")
     for m in res.matches:
         score = f"{m.rerank_score:.3f}" if m.rerank_score is not None else "-"
@@ -174,15 +187,18 @@ def _track(args: argparse.Namespace) -> int:
             top_k=args.top_k,
             rerank=args.rerank,
             sequence_method=args.sequence_method,
+            fix_threshold=args.fix_threshold,
         )
     if not points:
         raise EvprError(f"{args.file}: no window with events every {every:g} ms")
     csv_path = write_csv(points, out.with_name(out.name + ".csv"))
     geo_path = write_geojson(points, out.with_name(out.name + ".geojson"))
     last = points[-1]
+    fixes = sum(pt.fix for pt in points)
     print(
-        f"{len(points)} estimates every {every:g} ms (sequences of up to {sequence}); last: "
-        f"lat {last.lat:.6f} lon {last.lon:.6f} confidence {last.confidence:.2f}"
+        f"{len(points)} estimates every {every:g} ms (sequences of up to {sequence}), {fixes} "
+        f"of them fixes; last: lat {last.lat:.6f} lon {last.lon:.6f} "
+        f"{'fix' if last.fix else 'no fix'} confidence {last.confidence:.2f}"
     )
     print(f"track: {csv_path}, {geo_path}")
     return 0

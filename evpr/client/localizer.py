@@ -30,6 +30,7 @@ _OPTIONS = (
     "session",
     "sequence",
     "sequence_method",
+    "fix_threshold",
 )
 
 
@@ -52,6 +53,26 @@ class Location:
     lon: float
     confidence: float
     support: int
+    #: calibrated probability that the estimate is within 35 m (None: uncalibrated models)
+    p_correct: float | None = None
+
+
+@dataclass(frozen=True)
+class Fix:
+    """Whether an answer is a fix: ``p_correct >= threshold`` (docs/confidence.md)."""
+
+    fix: bool = True
+    threshold: float | None = None
+    reason: str | None = None
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Fix:
+        """A service older than the fields answered without them: every answer a fix."""
+        return cls(
+            fix=bool(data.get("fix", True)),
+            threshold=data.get("fix_threshold"),
+            reason=data.get("fix_reason"),
+        )
 
 
 @dataclass(frozen=True)
@@ -79,6 +100,8 @@ class SequenceEstimate:
     #: ``distance`` or ``fused``: what this query's candidates cost (a service older than the
     #: field matched on distances)
     costs: str = "distance"
+    p_correct: float | None = None
+    fix: Fix = field(default_factory=Fix)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SequenceEstimate:
@@ -94,6 +117,8 @@ class SequenceEstimate:
             confidence=float(loc["confidence"]),
             matches=[_known(SequenceMatch, m) for m in data["matches"]],
             costs=str(data.get("costs", "distance")),
+            p_correct=loc.get("p_correct"),
+            fix=Fix.from_json(data),
         )
 
 
@@ -107,6 +132,7 @@ class LocalizeResult:
     index: dict[str, Any] = field(default_factory=dict)
     frame_png: bytes | None = None
     sequence: SequenceEstimate | None = None
+    fix: Fix = field(default_factory=Fix)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> LocalizeResult:
@@ -121,6 +147,7 @@ class LocalizeResult:
             index=data.get("index", {}),
             frame_png=base64.b64decode(png) if png else None,
             sequence=SequenceEstimate.from_json(data["sequence"]) if data.get("sequence") else None,
+            fix=Fix.from_json(data),
         )
 
 

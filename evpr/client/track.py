@@ -41,6 +41,9 @@ class TrackPoint:
         top_id, top_lat, top_lon: the sequence's best database image.
         single_lat, single_lon, single_confidence: this window's own (single-burst) estimate.
         events: events in the window.
+        p_correct, fix: the sequence estimate's calibrated probability of lying within 35 m
+            (empty: uncalibrated models) and whether it is a fix (docs/confidence.md).
+        single_p_correct, single_fix: the same of the window's own estimate.
     """
 
     t_us: int
@@ -55,6 +58,10 @@ class TrackPoint:
     single_lon: float
     single_confidence: float
     events: int
+    p_correct: float | None = None
+    fix: bool = True
+    single_p_correct: float | None = None
+    single_fix: bool = True
 
 
 def window_ends(stream: EventStream, every_ms: float, longest_ms: float) -> np.ndarray:
@@ -172,6 +179,10 @@ def track_windows(
                 single_lon=res.location.lon,
                 single_confidence=res.location.confidence,
                 events=int(res.window["events"]),
+                p_correct=seq.p_correct,
+                fix=seq.fix.fix,
+                single_p_correct=res.location.p_correct,
+                single_fix=res.fix.fix,
             )
         )
     return points

@@ -1,7 +1,7 @@
 """Geodesy on GPS fixes: haversine distances and distances along a route.
 
 All positions are WGS84 latitude / longitude in degrees; all distances are metres. The paper
-(Ji et al., Sec. IV-B) counts a retrieval as correct when the retrieved database image lies
+(Ji et al., Sec. IV-C) counts a retrieval as correct when the retrieved database image lies
 within 35 m of the query (:data:`MATCH_RADIUS_M`).
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 #: Mean Earth radius (IUGG), metres.
 EARTH_RADIUS_M = 6_371_008.8
 
-#: A retrieval is correct within this distance of the query (paper, Sec. IV-B).
+#: A retrieval is correct within this distance of the query (Ji et al., Sec. IV-C, "Metrics").
 MATCH_RADIUS_M = 35.0
 
 

@@ -524,12 +524,53 @@ def main(
                 )
                 results["methods"].update(extra)
                 results["sequence"] = info
+            results["confidence"] = _confidence(
+                runner, model, ckpt, sp, db, qs, retrieved, list(sequence or CONFIDENCE_LENGTHS)
+            )
         results["timing_s"][role] = round(time.perf_counter() - t0, 2)
         log.info("%s evaluated in %.1f s", role, results["timing_s"][role])
     results["empty_event_windows"] = runner.loader.n_empty
     # keep the method order of the tables regardless of the order checkpoints were given
     results["methods"] = {k: results["methods"][k] for k in T.method_order(results["methods"])}
     return _write(results, out)
+
+
+#: Sequence lengths whose p_correct is judged when ``--sequence`` names none.
+CONFIDENCE_LENGTHS = (5, 10)
+
+
+def _confidence(
+    runner: _Runner, model, ckpt: dict, sp: _Split, db, qs, retrieved, lengths: list[int]
+) -> dict:
+    """The ``confidence`` block (:mod:`evpr.evaluation.confidence`): the checkpoint's
+    calibrators judged on this split's shortlists, the classifier scoring all of them."""
+    from evpr.confidence.fitting import Database, RankedSplit
+    from evpr.evaluation.confidence import confidence_results
+
+    calibration = (ckpt.get("metrics") or {}).get("calibration")
+    if calibration is None:
+        return confidence_results(None, {}, Database.of_stretch(np.zeros((0, 2))), {}, [], [])
+    served = _served(ckpt) or {}
+    depth = min(S.SEQUENCE_DEPTH, len(sp.db))
+    short = {t: r[:, :depth] for t, r in retrieved.items()}
+    edge = _edge_costs(runner, ckpt, sp, short) if served.get("edge_weight") else None
+    splits = {
+        t: RankedSplit(
+            query_latlon=sp.latlon[t],
+            query_t_s=np.array([s.t_us / 1e6 for s in sp.queries[t]]),
+            ranked=r,
+            sq_dist=M.squared_distances(qs[t], db, r).astype(np.float64),
+            logits=M.rerank_scores(model, qs[t].cls, db.cls[r], runner.device).astype(np.float64),
+            edge=None if edge is None else edge[t].astype(np.float64),
+        )
+        for t, r in short.items()
+    }
+    fused = bool(served.get("helps")) and float(served.get("distance_weight") or 0.0) > 0
+    db_order = np.array([s.index for s in sp.db], dtype=np.float64)  # the route order
+    database = Database.of_stretch(_latlon(sp.db), db_order)
+    return confidence_results(
+        calibration, splits, database, sp.scenario, sp.scenarios, lengths, fused=fused
+    )
 
 
 def _served(ckpt: dict) -> dict | None:

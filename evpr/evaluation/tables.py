@@ -179,6 +179,40 @@ def error_table(results: dict[str, Any], level: str = "traverses") -> str | None
     return "\n".join(lines)
 
 
+CONFIDENCE_LABELS = {"retrieval": "Ours (retrieval)", "served": "Ours (as served)"}
+
+
+def confidence_table(results: dict[str, Any]) -> str | None:
+    """Per method and scenario: how well ``p_correct`` tells right from wrong (the
+    ``confidence`` block; None without one)."""
+    block = (results.get("confidence") or {}).get("methods")
+    if not block:
+        return None
+    lines = [
+        "| Methods | scenario | queries | right | PR-AUC | R@P99 | R@P100 | ECE | Brier | "
+        "AUROC (+ off-map) | off-map fixes (wrong) | kidnap: queries to fix (median, p90) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key, m in block.items():
+        label = CONFIDENCE_LABELS.get(key, f"Ours (sequence {key.rsplit('_', 1)[-1]})")
+        k = m.get("kidnap") or {}
+        kid = (
+            f"{k['queries_to_fix_median']:g}, {k['queries_to_fix_p90']:g}"
+            if k.get("sessions")
+            else "-"
+        )
+        for sc, r in m["scenarios"].items():
+            off = r["off_map"]
+            lines.append(
+                f"| {label} | {sc} | {r['queries']} | {r['right']} | {_fmt(r['pr_auc'])} | "
+                f"{_fmt(r['recall_at_p99'])} | {_fmt(r['recall_at_p100'])} | {_fmt(r['ece'])} | "
+                f"{_fmt(r['brier'])} | {_fmt(r['auroc_with_off_map'])} | "
+                f"{off['fixes']}/{off['queries']} ({off['false_fixes']}) | "
+                f"{kid if sc == 'all' else ''} |"
+            )
+    return "\n".join(lines)
+
+
 def markdown_report(results: dict[str, Any]) -> str:
     """Table II, Table III and the per-traverse table with their captions, as markdown."""
     p = results["protocol"]
@@ -232,6 +266,21 @@ def markdown_report(results: dict[str, Any]) -> str:
             "candidates (docs/sequences.md).",
             "",
             recall_table(results, seq),
+            "",
+        ]
+    conf = confidence_table(results)
+    if conf:
+        parts += [
+            "### Confidence: p_correct and fixes",
+            "",
+            "The checkpoint's calibrators (fitted on val) on this split: PR-AUC, recall at 99 % "
+            "and 100 % precision (of all queries), ECE and Brier of p_correct on the queries "
+            "on the map; AUROC of right answers against wrong or off-map ones (each query "
+            "against the database without its half of the stretch); the off-map queries that "
+            "get a fix at the served threshold (of them wrong); kidnapped sessions' queries "
+            "until the sequence fix is right again (docs/confidence.md).",
+            "",
+            conf,
             "",
         ]
     parts += ["### Per traverse", "", per_traverse_table(results), ""]

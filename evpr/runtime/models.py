@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from evpr.confidence.served import Calibration
 from evpr.errors import EvprError, ModelError
 from evpr.events.edges import EdgeConfig, image_edges
 from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
@@ -236,6 +237,16 @@ class ModelBundle:
             return EdgeConfig.from_dict(d)
         except (EvprError, TypeError) as exc:
             raise ModelError(f"{self.model_dir / MODEL_JSON}: bad 'edge_check': {exc}") from None
+
+    @cached_property
+    def calibration(self) -> Calibration:
+        """The calibrators of ``p_correct`` (model.json ``calibration``, fitted on val by the
+        re-ranker stage; :mod:`evpr.confidence`), parsed once; without the block, a
+        :class:`~evpr.confidence.served.Calibration` that says why."""
+        try:
+            return Calibration.from_block(self.meta.get("calibration"))
+        except EvprError as exc:
+            raise ModelError(f"{self.model_dir / MODEL_JSON}: {exc}") from None
 
     @property
     def frame_grid(self) -> tuple[int, int]:

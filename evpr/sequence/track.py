@@ -1,5 +1,5 @@
 """From sequence matching to a ranked list (the service pools it into a location with
-``service.pipeline.estimate_location``)."""
+``evpr.confidence.estimate_location``)."""
 
 from __future__ import annotations
 

@@ -86,7 +86,16 @@ function showResult(out, truth, tookMs) {
   $("result").hidden = false;
   if (out.frame_png_base64) $("frame").src = "data:image/png;base64," + out.frame_png_base64;
   const loc = out.location;
-  let text = `estimate ${loc.lat.toFixed(6)}, ${loc.lon.toFixed(6)} · confidence ${loc.confidence.toFixed(2)} · support ${loc.support}`;
+  // a fix when p_correct clears the threshold (docs/confidence.md); an answer without p_correct
+  // comes from uncalibrated models and is a fix as before
+  const fix = out.fix !== false;
+  const p = loc.p_correct == null ? "n/a" : loc.p_correct.toFixed(2);
+  $("fix").textContent = fix ? "fix" : "NO FIX";
+  $("fix").className = fix ? "fix yes" : "fix no";
+  $("fix").title = out.fix_reason || "";
+  $("fix").dataset.fix = String(fix);
+  let text = `estimate ${loc.lat.toFixed(6)}, ${loc.lon.toFixed(6)} · p_correct ${p} · confidence ${loc.confidence.toFixed(2)} · support ${loc.support}`;
+  if (out.fix_reason) text += ` · ${out.fix_reason}`;
   if (truth) {
     const err = evpr.haversine(loc.lat, loc.lon, truth.lat, truth.lon);
     text += ` · ground truth ${truth.lat.toFixed(6)}, ${truth.lon.toFixed(6)} · error ${err.toFixed(1)} m`;
@@ -200,7 +209,8 @@ async function play() {
     const out = await localize({ session, sequence: 10 });
     if (!out) break;
     setStatus(`track ${session}: ${i + 1}/${ends.length} windows · sequence estimate ` +
-      `${out.sequence.location.lat.toFixed(6)}, ${out.sequence.location.lon.toFixed(6)} (${out.sequence.method})`);
+      `${out.sequence.location.lat.toFixed(6)}, ${out.sequence.location.lon.toFixed(6)} (${out.sequence.method})` +
+      (out.sequence.fix === false ? " · no fix" : ""));
   }
   document.body.dataset.trail = String(state.trail.length);
   document.body.dataset.state = "track-done";

@@ -46,6 +46,8 @@ def test_sync_localize_returns_typed_results(loc, app, query):
     assert [m.rank for m in res.matches] == [1, 2, 3, 4]
     assert res.matches[0].lat == raw["matches"][0]["lat"]
     assert res.location.lat == pytest.approx(raw["location"]["lat"])
+    assert res.location.p_correct == pytest.approx(raw["location"]["p_correct"])
+    assert (res.fix.fix, res.fix.threshold) == (raw["fix"], raw["fix_threshold"])
     assert res.window["events"] == len(query)
     assert res.model["files"] == raw["model"]["files"] and res.index["count"] >= 4
     assert res.frame_png is None
@@ -117,7 +119,12 @@ def test_unreachable_service_raises_transport_error(query):
 
 
 @pytest.mark.parametrize(
-    "flags, words", [(["--top-k", "0"], "--top-k"), (["--window-ms", "-5"], "--window-ms")]
+    "flags, words",
+    [
+        (["--top-k", "0"], "--top-k"),
+        (["--window-ms", "-5"], "--window-ms"),
+        (["--fix-threshold", "1.5"], "--fix-threshold"),
+    ],
 )
 def test_cli_bad_numbers_are_named(flags, words, tmp_path, capsys):
     """Checked before the file is read or the service is called."""

@@ -32,6 +32,9 @@ def _check_track(csv_path, geo_path, n: int, sequence: int) -> None:
     for r in rows:
         assert -90 <= float(r["lat"]) <= 90 and -180 <= float(r["lon"]) <= 180
         assert 0 <= float(r["confidence"]) <= 1 and r["top_id"]
+        # a column per row: the calibrated probabilities and the fix decisions
+        assert 0 <= float(r["p_correct"]) <= 1 and 0 <= float(r["single_p_correct"]) <= 1
+        assert r["fix"] in ("True", "False") and r["single_fix"] in ("True", "False")
     geo = json.loads(geo_path.read_text())
     assert geo["type"] == "FeatureCollection"
     line, *points = geo["features"]
@@ -67,7 +70,7 @@ def test_localize_cli_streams_a_track(client_artifacts, real_events_dir, tmp_pat
         argv += ["--every-ms", "200", "--sequence", "3", "--out", str(out)]
         assert evpr_main(argv) == 0
     printed = capsys.readouterr().out
-    assert "estimates every 200 ms" in printed
+    assert "estimates every 200 ms" in printed and "of them fixes" in printed
     csv_path, geo_path = out.with_name("track.csv"), out.with_name("track.geojson")
     with csv_path.open() as f:
         n = sum(1 for _ in f) - 1

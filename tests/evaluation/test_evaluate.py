@@ -261,3 +261,22 @@ def test_sequence_costs_fuse_logits_in_distance_units():
     assert got == pytest.approx(np.array([[0.5, 0.2, 1.15]]))
     with pytest.raises(ValueError, match="distance weight"):
         sequence_costs(d, np.zeros((1, 3)), 0.0)
+
+
+def test_the_confidence_block(evaluated):
+    """The checkpoint's calibrators judged on test: per method and scenario, the precision
+    metrics, the off-map queries' fixes, and kidnap recovery for the sequences."""
+    res = json.loads((evaluated / "results.json").read_text())
+    conf = res["confidence"]
+    assert set(conf["methods"]) >= {"retrieval", "served", "sequence_5", "sequence_10"}
+    for key, m in conf["methods"].items():
+        assert 0.5 <= m["threshold"] <= 1.0
+        every = m["scenarios"]["all"]
+        for name in ("pr_auc", "recall_at_p99", "recall_at_p100", "ece", "brier"):
+            assert 0.0 <= every[name] <= 1.0, (key, name)
+        assert every["pr_auc"] <= every["right"] / every["queries"] + 1e-9
+        assert every["off_map"]["queries"] > 0 and "pr_curve" in every
+        assert set(m["scenarios"]) - {"all"} <= set(res["protocol"]["scenarios"])
+    kid = conf["methods"]["sequence_5"]["kidnap"]
+    assert kid["sessions"] > 0 and kid["queries_to_fix_median"] >= 1
+    assert "### Confidence: p_correct and fixes" in (evaluated / "tables.md").read_text()

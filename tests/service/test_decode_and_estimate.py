@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evpr.confidence import estimate_location
+from evpr.datasets.geo import MATCH_RADIUS_M as RADIUS_M
+from evpr.datasets.geo import distance_m
 from evpr.events.readers import encode_evt3, parse_raw_header
 from evpr.events.readers.raw_header import header_geometry
 from evpr.events.types import EVENT_DTYPE, make_events
 from service.decode import DecodeError, decode_body, decode_raw, media_type
-from service.pipeline import RADIUS_M, _haversine_m, estimate_location
 
 
 def _events(n=50, w=64, h=48, seed=0):
@@ -93,7 +95,7 @@ def test_estimate_pools_the_matches_near_the_best():
     assert est["support"] == 3
     assert est["lat"] == pytest.approx(np.average(lat[near], weights=w[near]))
     assert est["confidence"] == pytest.approx(round(w[near].sum() / w.sum() * 0.9, 4))
-    assert _haversine_m(lat0, lon0, est["lat"], est["lon"]) <= RADIUS_M
+    assert distance_m(lat0, lon0, est["lat"], est["lon"]) <= RADIUS_M
     # all matches far apart and no weight: the best match itself, zero confidence
     est = estimate_location(lat0 + np.arange(3) * 1e-2, np.full(3, lon0), np.zeros(3))
     assert (est["lat"], est["support"], est["confidence"]) == (lat0, 1, 0.0)
@@ -101,7 +103,7 @@ def test_estimate_pools_the_matches_near_the_best():
 
 def test_haversine_metres():
     # one degree of latitude is ~111.2 km
-    assert _haversine_m(0.0, 0.0, 1.0, 0.0) == pytest.approx(111_195, rel=1e-3)
+    assert distance_m(0.0, 0.0, 1.0, 0.0) == pytest.approx(111_195, rel=1e-3)
 
 
 def test_a_sequence_belief_is_pooled_near_the_most_probable_place():

@@ -27,7 +27,8 @@ from svc_helpers import reference_ranking, served_depth
 
 from evpr.cli import main as evpr_main
 from evpr.client import Localizer
-from service.pipeline import RADIUS_M, _haversine_m
+from evpr.datasets.geo import MATCH_RADIUS_M as RADIUS_M
+from evpr.datasets.geo import distance_m
 from service.runner import start_server
 
 K = 5
@@ -81,19 +82,19 @@ def test_real_server_answers_correct_places(
         lon = np.array([pos[i][1] for i in ids])
         got = np.array([(m.lat, m.lon) for m in res.matches])
         np.testing.assert_allclose(got, np.stack([lat, lon], axis=1), rtol=0, atol=1e-9)
-        near_top = _haversine_m(lat[0], lon[0], lat, lon) <= RADIUS_M
+        near_top = distance_m(lat[0], lon[0], lat, lon) <= RADIUS_M
         w = np.asarray(scores)[near_top]
         if w.sum() > 0:
             assert res.location.lat == pytest.approx(np.average(lat[near_top], weights=w))
             assert res.location.lon == pytest.approx(np.average(lon[near_top], weights=w))
         assert res.location.support == int(near_top.sum())
-        assert _haversine_m(lat[0], lon[0], res.location.lat, res.location.lon) <= RADIUS_M
-        d_server = [_haversine_m(sample.lat, sample.lon, m.lat, m.lon) for m in res.matches]
-        d_ref = _haversine_m(sample.lat, sample.lon, lat, lon)
+        assert distance_m(lat[0], lon[0], res.location.lat, res.location.lon) <= RADIUS_M
+        d_server = [distance_m(sample.lat, sample.lon, m.lat, m.lon) for m in res.matches]
+        d_ref = distance_m(sample.lat, sample.lon, lat, lon)
         hits += bool(min(d_server) <= RADIUS_M)
         ref_hits += bool(d_ref.min() <= RADIUS_M)
         n_near = int(
-            (_haversine_m(sample.lat, sample.lon, db_ll[:, 0], db_ll[:, 1]) <= RADIUS_M).sum()
+            (distance_m(sample.lat, sample.lon, db_ll[:, 0], db_ll[:, 1]) <= RADIUS_M).sum()
         )
         assert n_near >= 1  # the query's place is in the database (same traverse, same split)
         chance += _chance(len(db), n_near, K)

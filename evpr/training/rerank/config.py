@@ -83,6 +83,8 @@ class RerankConfig:
             checkpoint's heads, trained on.
         train_heads: train the classification heads with the MLP (False: the MLP alone, on
             the checkpoint's classification features).
+        target_precision: the precision the fix thresholds of ``p_correct`` are chosen for on
+            val (:mod:`evpr.confidence`; docs/confidence.md), in (0.5, 1].
     """
 
     epochs: int = 30
@@ -113,8 +115,12 @@ class RerankConfig:
     batch_embed: int = 64
     heads: dict[str, Any] = dataclasses.field(default_factory=dict)
     train_heads: bool = True
+    target_precision: float = 0.99
 
     def __post_init__(self) -> None:
+        tp = self.target_precision
+        if not isinstance(tp, (int, float)) or isinstance(tp, bool) or not 0.5 < tp <= 1:
+            raise EvprError(f"rerank target_precision must be a number in (0.5, 1], got {tp!r}")
         for name in (
             "epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed",
             "select_window",

@@ -46,6 +46,7 @@ from evpr.model.network import CrossModalNet, calibrate_batchnorm
 from evpr.scoring import DISTANCE_WEIGHTS, candidate_sq_distances
 from evpr.training.data import InputStore, latlon
 from evpr.training.loop import warmup_cosine
+from evpr.training.rerank.calibrate import calibrate
 from evpr.training.rerank.config import RerankConfig
 from evpr.training.rerank.evaluate import ValSet, validate_rerank
 from evpr.training.rerank.features import FeatureCache, build_feature_cache
@@ -141,6 +142,7 @@ class RerankStage:
         if qmod == "event" and dmod in ("rgb", "aps"):
             edges = (store.edges(vq_cache.samples, qmod), store.edges(vdb_cache.samples, dmod))
         self.val = ValSet.build(vdb_cache, vq_cache, cfg.radius_m, edges, store.edge_config)
+        self.store = store
         self.store_edge_config = store.edge_config
         self.epoch, self.step = 0, 0
         self.history: list[dict[str, Any]] = []
@@ -262,6 +264,19 @@ class RerankStage:
         if self.cfg.residual_weight:
             m["learnt_distance_weight"] = float(F.softplus(self.rho.detach()))
         return m
+
+    def calibrate(self, metrics: dict[str, Any]) -> dict[str, Any]:
+        """The calibrators of ``p_correct`` for the network as it is, fitted on val
+        (:mod:`.calibrate`) at the depth and weights of ``metrics`` (its BatchNorm
+        statistics are the ones its validation recomputed)."""
+        heads = (self.q_head, self.d_head, self.model.reranker)
+        edge_maps = None
+        if self.val.edge is not None:  # an event-to-image model: the edge check
+            cfg = self.model.config
+            edge_maps = (self.store, cfg.query_modality, cfg.database_modality)
+        return calibrate(
+            heads, self.val, self.db, edge_maps, self.device, metrics, self.cfg.target_precision
+        )
 
     # --- resume -----------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
@@ -438,6 +453,13 @@ def main(
                 evaluate_and_save(loss)
         if not stage.history or stage.history[-1]["epoch"] != stage.epoch:
             evaluate_and_save(None)
+        best_ckpt = read_checkpoint(out / "best.pt")
+        if "calibration" not in best_ckpt["metrics"]:  # fitted once, on the network kept
+            model.load_state_dict(best_ckpt["state_dict"])
+            best = {**best_ckpt["metrics"], "calibration": stage.calibrate(best_ckpt["metrics"])}
+            save_checkpoint(
+                out / "best.pt", model, best_ckpt["epoch"], best, extra=extra, preprocess=spec
+            )
     finally:
         stage.close()
     best = read_checkpoint(out / "best.pt")["metrics"]

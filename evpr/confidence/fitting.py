@@ -1,0 +1,319 @@
+"""Fit the calibrators of ``model.json`` from rankings of one split's queries (numpy only).
+
+The data (docs/confidence.md, "How it is fitted"): a :class:`Database` (in the re-ranker
+stage: the daytime train and val images, the map a robot would hold around the val stretch)
+and every traverse's queries of the val stretch, twice:
+
+- **on the map**: each query against the whole database;
+- **off the map**: each query against the database without the half of the query stretch it
+  lies in (those images left out, the queries not), so the right place is missing and any
+  answer is wrong, except near the border, which GPS labels as it is.
+
+Single bursts are labelled right when the estimate (:func:`~evpr.confidence.features.
+answer_estimate`) lies within 35 m of the query's GPS. Sequences run one session per
+traverse on the whole database, and per half one without it: the off-map queries first, then
+the rest of the stretch (the robot enters the map, or is carried from its end to its start);
+the sequence estimate is labelled the same way. Nothing here looks at the test split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from evpr.confidence.calibrator import TARGET_PRECISION, fit_with_threshold
+from evpr.confidence.features import (
+    BURST_RERANK,
+    BURST_RETRIEVAL,
+    SEQUENCE,
+    answer_estimate,
+    burst_features,
+    sequence_features,
+    served_order,
+)
+from evpr.confidence.location import estimate_location
+from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
+from evpr.sequence import Observation, SequenceParams, rank_last
+
+#: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
+SEQUENCE_LENGTHS = (5, 10)
+#: Matches pooled into a single burst's estimate (the service's default ``top_k``).
+TOP_K = 10
+
+
+@dataclass
+class RankedSplit:
+    """One traverse's queries ranked against a database, all shortlist-shaped (Q, S).
+
+    ``ranked`` holds database rows; ``logits`` and ``edge`` may be NaN beyond what was scored.
+    """
+
+    query_latlon: np.ndarray  # (Q, 2)
+    query_t_s: np.ndarray  # (Q,)
+    ranked: np.ndarray  # int (Q, S)
+    sq_dist: np.ndarray  # (Q, S)
+    logits: np.ndarray | None  # (Q, S)
+    edge: np.ndarray | None  # (Q, S)
+
+
+@dataclass(frozen=True)
+class Database:
+    """The images queries are ranked against: positions, route order, and which images leave
+    together for the off-map examples (``group`` 0 / 1: the two halves of the query stretch;
+    -1: always kept)."""
+
+    latlon: np.ndarray  # float64 (M, 2)
+    route_pos: np.ndarray  # float64 (M,) positions along the route (SeqSLAM)
+    group: np.ndarray  # int (M,)
+
+    def size(self, left_out: int | None = None) -> int:
+        """Images in the database (without the group ``left_out``)."""
+        return int(len(self.group) if left_out is None else (self.group != left_out).sum())
+
+    @classmethod
+    def of_stretch(cls, latlon: np.ndarray, route_pos: np.ndarray | None = None) -> Database:
+        """A database that is the query stretch itself, in route order: its halves leave."""
+        ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
+        m = len(ll)
+        pos = np.arange(m, dtype=np.float64) if route_pos is None else np.asarray(route_pos, float)
+        return cls(ll, pos, (np.arange(m) >= m // 2).astype(np.int64))
+
+    @classmethod
+    def around_stretch(
+        cls, latlon: np.ndarray, route_pos: np.ndarray, in_stretch: np.ndarray
+    ) -> Database:
+        """A database holding the query stretch (``in_stretch``) and more of the route: the
+        stretch's halves (in route order) leave, the rest stays."""
+        pos = np.asarray(route_pos, dtype=np.float64)
+        inside = np.flatnonzero(in_stretch)
+        group = np.full(len(pos), -1, np.int64)
+        ranks = np.argsort(np.argsort(pos[inside], kind="stable"), kind="stable")
+        group[inside] = (ranks >= len(inside) // 2).astype(np.int64)
+        return cls(np.asarray(latlon, dtype=np.float64).reshape(-1, 2), pos, group)
+
+
+@dataclass(frozen=True)
+class Policy:
+    """The served re-ranking the calibrators are fitted for."""
+
+    depth: int
+    distance_weight: float
+    edge_weight: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "depth": int(self.depth),
+            "distance_weight": float(self.distance_weight),
+            "edge_weight": float(self.edge_weight),
+        }
+
+
+def _query_halves(sp: RankedSplit, db: Database) -> np.ndarray:
+    """int (Q,) the half of the query stretch each query lies in (its nearest stretch image's)."""
+    inside = np.flatnonzero(db.group >= 0)
+    ql, dl = sp.query_latlon, db.latlon[inside]
+    d = distance_m(ql[:, None, 0], ql[:, None, 1], dl[None, :, 0], dl[None, :, 1])
+    return db.group[inside][np.argmin(d, axis=1)]
+
+
+def _positions(sp: RankedSplit, i: int, db: Database, left_out: int | None) -> np.ndarray:
+    """Shortlist positions of query ``i`` whose images the database keeps (all, or all but
+    the half ``left_out``)."""
+    if left_out is None:
+        return np.arange(sp.ranked.shape[1])
+    return np.flatnonzero(db.group[sp.ranked[i]] != left_out)
+
+
+#: The databases each query meets: the whole one, then without either half.
+LEFT_OUT = (None, 0, 1)
+
+
+def burst_examples(
+    splits: list[RankedSplit], db: Database, policy: Policy, rerank: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(features (N, F), right (N,) bool, off_map (N,) bool)`` of single bursts, served in
+    the retrieval order or re-ranked by ``policy``: every query on the whole database, and
+    off the map against the database without its own half."""
+    feats, right, off = [], [], []
+    for sp in splits:
+        q_half = _query_halves(sp, db)
+        for i in range(len(sp.ranked)):
+            for left_out in (None, int(q_half[i])):
+                pos = _positions(sp, i, db, left_out)
+                if len(pos) < 2:
+                    continue
+                ids = sp.ranked[i, pos]
+                ll, sq = db.latlon[ids], sp.sq_dist[i, pos]
+                lg = sp.logits[i, pos] if rerank else None
+                e = sp.edge[i, pos] if rerank and sp.edge is not None else None
+                k, w, ew = policy.depth, policy.distance_weight, policy.edge_weight
+                est = answer_estimate(ll, sq, lg, served_order(sq, lg, k, w, e, ew), TOP_K)
+                right.append(
+                    distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M
+                )
+                size = db.size(left_out)
+                feats.append(
+                    burst_features(
+                        ll,
+                        sq,
+                        lg,
+                        depth=k,
+                        distance_weight=w,
+                        edge=e,
+                        edge_weight=ew,
+                        db_size=size,
+                    )  # fmt: skip
+                )
+                off.append(left_out is not None)
+    return np.array(feats), np.array(right, bool), np.array(off, bool)
+
+
+def sequence_costs_of(sp: RankedSplit, policy: Policy, fused: bool) -> np.ndarray:
+    """(Q, S) costs: squared distances, or fused ``d + lambda * e - logit / w`` (the service's
+    sessions when they re-rank)."""
+    cost = np.asarray(sp.sq_dist, dtype=np.float64)
+    if not fused:
+        return cost
+    if sp.edge is not None and policy.edge_weight:
+        cost = cost + policy.edge_weight * sp.edge
+    return cost - sp.logits / policy.distance_weight
+
+
+def _session_times(t_s: np.ndarray) -> np.ndarray:
+    """Query times of a session in the order given, made increasing: a step back in time (a
+    session that jumps along the route) takes the median forward step instead."""
+    t = np.asarray(t_s, dtype=np.float64)
+    if len(t) < 2:
+        return t
+    step = np.diff(t)
+    forward = step[step > 0]
+    typical = float(np.median(forward)) if len(forward) else 1.0
+    return t[0] + np.concatenate([[0.0], np.cumsum(np.where(step > 0, step, typical))])
+
+
+def run_session(
+    sp: RankedSplit,
+    db: Database,
+    rows: list[int],
+    cost: np.ndarray,
+    length: int,
+    method: str,
+    params: SequenceParams = SequenceParams(),
+    left_out: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One session: queries ``rows`` of ``sp`` in that order, each matched over its last
+    ``length`` (the database without half ``left_out``, if given); ``(features (N, 5), right
+    (N,))`` of each answer (N <= len(rows): queries with fewer than 2 candidates are skipped)."""
+    t_s = _session_times(sp.query_t_s[np.asarray(rows, dtype=np.int64)])
+    obs: list[Observation] = []
+    feats, right = [], []
+    for i, t in zip(rows, t_s, strict=True):
+        pos = _positions(sp, i, db, left_out)
+        if len(pos) < 2:
+            continue
+        ids = sp.ranked[i, pos]
+        ll = db.latlon[ids]
+        obs.append(
+            Observation(
+                t_s=float(t),
+                ids=ids,
+                latlon=ll,
+                cost=cost[i, pos],
+                positions=db.route_pos[ids],
+                routes=np.zeros(len(ids), np.int64),
+            )  # fmt: skip
+        )
+        hist = obs[-length:]
+        order, prob = rank_last(hist, params, method)
+        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], db.size(left_out)))
+        est = estimate_location(ll[order, 0], ll[order, 1], prob[order])
+        right.append(distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M)
+    return np.array(feats).reshape(-1, len(SEQUENCE)), np.array(right, bool)
+
+
+def sequence_examples(
+    splits: list[RankedSplit],
+    db: Database,
+    policy: Policy,
+    method: str,
+    fused: bool,
+    params: SequenceParams = SequenceParams(),
+    lengths: tuple[int, ...] = SEQUENCE_LENGTHS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(features (N, 5), right (N,), off_map (N,))`` of sequence answers: per traverse one
+    session on the whole database in time order, and per half one against the database
+    without it, that half's queries (off the map) first, then the others."""
+    feats, right, off = [], [], []
+    for sp in splits:
+        cost = sequence_costs_of(sp, policy, fused)
+        q_half = _query_halves(sp, db)
+        by_time = [int(i) for i in np.argsort(sp.query_t_s, kind="stable")]
+        for left_out in LEFT_OUT:
+            rows = by_time
+            if left_out is not None:
+                rows = [i for i in by_time if q_half[i] == left_out]
+                rows += [i for i in by_time if q_half[i] != left_out]
+            kept = [i for i in rows if len(_positions(sp, i, db, left_out)) >= 2]
+            is_off = np.array([left_out is not None and q_half[i] == left_out for i in kept])
+            for length in lengths:
+                x, y = run_session(sp, db, rows, cost, length, method, params, left_out)
+                feats.append(x)
+                right.append(y)
+                off.append(is_off)
+    if not feats:
+        return np.zeros((0, len(SEQUENCE))), np.zeros(0, bool), np.zeros(0, bool)
+    return np.concatenate(feats), np.concatenate(right), np.concatenate(off)
+
+
+def fit_calibration(
+    maps: list[tuple[list[RankedSplit], Database]],
+    policy: Policy,
+    where: str,
+    target_precision: float = TARGET_PRECISION,
+    sequence_methods: tuple[str, ...] = ("seqslam", "hmm"),
+) -> dict[str, Any]:
+    """``model.json``'s ``calibration`` block: ``{"retrieval", "rerank", "sequence": {"<method>_
+    <costs>": ...}}``, each a :class:`~evpr.confidence.calibrator.Calibrator` dict with its fix
+    threshold for ``target_precision`` and what it was fitted on (``where``), from the
+    examples of every ``(splits, database)`` of ``maps`` (databases of several sizes); a
+    calibrator whose answers were all right or all wrong is left out, and ``skipped`` says so."""
+    out: dict[str, Any] = {"target_precision": float(target_precision), "fitted_on": where}
+    sequence: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
+    scored = all(sp.logits is not None for splits, _ in maps for sp in splits)
+
+    def pooled(make) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        parts = [make(splits, db) for splits, db in maps]
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+    def fit(key: str, target: dict, examples, names, **info) -> None:
+        x, y, off = examples
+        if not y.any() or y.all():
+            skipped[key] = f"{int(y.sum())} right of {len(y)} answers: nothing to calibrate on"
+            return
+        info.update(fitted_on=where, off_map=int(off.sum()), policy=policy.to_dict())
+        cal = fit_with_threshold(x, y, names, target_precision, info=info)
+        target[key.rsplit("/", 1)[-1]] = cal.to_dict()
+
+    def bursts(rerank: bool):
+        return pooled(lambda splits, db: burst_examples(splits, db, policy, rerank))
+
+    fit("retrieval", out, bursts(False), BURST_RETRIEVAL, order="retrieval")
+    if scored:
+        fit("rerank", out, bursts(True), BURST_RERANK, order="rerank")
+    costs = ("distance", "fused") if scored and policy.distance_weight else ("distance",)
+    for method in sequence_methods:
+        for c in costs:
+            examples = pooled(
+                lambda splits, db, m=method, c=c: sequence_examples(
+                    splits, db, policy, m, c == "fused"
+                )
+            )
+            fit(f"sequence/{method}_{c}", sequence, examples, SEQUENCE, method=method, costs=c,
+                lengths=list(SEQUENCE_LENGTHS))  # fmt: skip
+    out["sequence"] = sequence
+    if skipped:
+        out["skipped"] = skipped
+    return out

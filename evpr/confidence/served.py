@@ -1,0 +1,106 @@
+"""The calibrators as the service holds them: ``model.json``'s ``calibration`` block, parsed.
+
+A model exported before ``p_correct`` has no block: :class:`Calibration` then says why, the
+service logs it once and serves the old ``confidence`` with ``p_correct`` null.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from evpr.confidence.calibrator import Calibrator
+from evpr.errors import EvprError
+
+NO_CALIBRATION = (
+    "model.json has no 'calibration' (models exported before p_correct): answers carry "
+    "p_correct null and the old confidence; re-export a checkpoint of a re-ranker stage to "
+    "calibrate"
+)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Parsed calibrators: ``retrieval``, ``rerank`` and ``sequence[f"{method}_{costs}"]``;
+    ``reason`` says why one is missing (None: all there)."""
+
+    retrieval: Calibrator | None = None
+    rerank: Calibrator | None = None
+    sequence: dict[str, Calibrator] = field(default_factory=dict)
+    target_precision: float | None = None
+    reason: str | None = NO_CALIBRATION
+    skipped: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def from_block(cls, block: dict[str, Any] | None) -> Calibration:
+        """:class:`EvprError` naming the part of a present but malformed block."""
+        if block is None:
+            return cls()
+        if not isinstance(block, dict):
+            raise EvprError("'calibration' must be an object")
+
+        def one(name: str, d: Any) -> Calibrator:
+            try:
+                return Calibrator.from_dict(d)
+            except EvprError as exc:
+                raise EvprError(f"'calibration.{name}': {exc}") from None
+
+        seq = block.get("sequence") or {}
+        if not isinstance(seq, dict):
+            raise EvprError("'calibration.sequence' must be an object")
+        tp = block.get("target_precision")
+        return cls(
+            retrieval=one("retrieval", block["retrieval"]) if "retrieval" in block else None,
+            rerank=one("rerank", block["rerank"]) if "rerank" in block else None,
+            sequence={k: one(f"sequence.{k}", v) for k, v in seq.items()},
+            target_precision=float(tp) if isinstance(tp, (int, float)) else None,
+            reason=None,
+            skipped={str(k): str(v) for k, v in (block.get("skipped") or {}).items()},
+        )
+
+    def _missing(self, key: str, what: str) -> str:
+        why = self.skipped.get(key)
+        return f"no {what} calibrator in model.json" + (f" ({why})" if why else "")
+
+    def burst(self, rerank: bool, depth: int, distance_weight: float, edge_weight: float):
+        """``(calibrator | None, why not)`` for a single-burst answer served this way: the
+        re-ranked one only at the weights it was fitted at."""
+        if self.reason:
+            return None, self.reason
+        if not rerank:
+            return self.retrieval, None if self.retrieval else self._missing(
+                "retrieval", "retrieval"
+            )
+        cal = self.rerank
+        if cal is None:
+            return None, self._missing("rerank", "re-ranking")
+        pol = cal.info.get("policy") or {}
+        fitted = (float(pol.get("distance_weight", -1)), float(pol.get("edge_weight", -1)))
+        if fitted != (float(distance_weight), float(edge_weight)):
+            return None, (
+                f"the re-ranking calibrator was fitted at distance weight {fitted[0]:g}, edge "
+                f"weight {fitted[1]:g}; this answer used {distance_weight:g}, {edge_weight:g}"
+            )
+        return cal, None
+
+    def session(self, method: str, costs: str):
+        """``(calibrator | None, why not)`` for a sequence answer of ``method`` on ``costs``."""
+        if self.reason:
+            return None, self.reason
+        cal = self.sequence.get(f"{method}_{costs}")
+        key = f"sequence/{method}_{costs}"
+        return cal, None if cal else self._missing(key, f"sequence ({method}, {costs} costs)")
+
+
+def fix_decision(p: float | None, threshold: float | None, why_none: str | None) -> dict:
+    """``{"p_correct", "fix", "fix_threshold", "fix_reason"}`` of an answer: a fix when
+    ``p >= threshold``; without a calibrated ``p`` every answer is a fix, as before
+    ``p_correct``, and ``fix_reason`` says why it is uncalibrated."""
+    if p is None:
+        return {"p_correct": None, "fix": True, "fix_threshold": None, "fix_reason": why_none}
+    p = round(float(p), 4)
+    fix = threshold is None or p >= threshold
+    reason = None
+    if not fix:
+        reason = f"p_correct {p:.3f} is below the fix threshold {threshold:.3f}"
+    return {"p_correct": p, "fix": fix, "fix_threshold": threshold, "fix_reason": reason}
