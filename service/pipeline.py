@@ -206,9 +206,8 @@ def _p_correct(
             _score(res, sc, ids, slice(j, j + 1))
         logits, edge = sc.logits, sc.edge
     x = burst_features(
-        latlon, dist, logits, depth=k, distance_weight=distance_weight, edge=edge, edge_weight=ew,
-        db_size=len(res.index),
-    )  # fmt: skip
+        latlon, dist, logits, depth=k, distance_weight=distance_weight, edge=edge, edge_weight=ew
+    )
     threshold = opts.fix_threshold if opts.fix_threshold is not None else cal.threshold
     return fix_decision(cal.predict(x), threshold, None)
 

@@ -144,7 +144,7 @@ def _sequence_fix(
     cal, why = res.models.calibration.session(method, costs)
     if cal is None:
         return fix_decision(None, None, why)
-    x = sequence_features(obs.latlon, prob, length, obs.cost, len(res.index))
+    x = sequence_features(obs.latlon, prob, length, obs.cost)
     return fix_decision(
         cal.predict(x), fix_threshold if fix_threshold is not None else cal.threshold, None
     )

@@ -98,9 +98,15 @@ class Calibrator:
 
 
 def fit_logistic(
-    x: np.ndarray, y: np.ndarray, names: tuple[str, ...], ridge: float = RIDGE, steps: int = 50
+    x: np.ndarray,
+    y: np.ndarray,
+    names: tuple[str, ...],
+    ridge: float = RIDGE,
+    steps: int = 50,
+    weight: np.ndarray | None = None,
 ) -> Calibrator:
-    """Logistic regression of labels ``y`` (N,) bool on features ``x`` (N, F) by Newton steps.
+    """Logistic regression of labels ``y`` (N,) bool on features ``x`` (N, F) by Newton steps
+    (``weight``: (N,) per-example weights, default 1).
 
     Raises:
         EvprError: no example of either label (nothing to calibrate against).
@@ -114,6 +120,7 @@ def fit_logistic(
         raise EvprError(
             f"calibrator: needs right and wrong answers to fit on, got {n_pos} right of {len(y)}"
         )
+    wt = np.ones(len(y)) if weight is None else np.asarray(weight, dtype=np.float64)
     mean = x.mean(axis=0)
     scale = x.std(axis=0)
     scale = np.where(scale > 1e-9, scale, 1.0)
@@ -123,8 +130,8 @@ def fit_logistic(
     beta = np.zeros(z.shape[1])
     for _ in range(steps):
         p = sigmoid(z @ beta)
-        grad = z.T @ (p - y) + penalty * beta
-        hess = (z * (p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
+        grad = z.T @ (wt * (p - y)) + penalty * beta
+        hess = (z * (wt * p * (1 - p))[:, None]).T @ z + np.diag(penalty + 1e-9)
         delta = np.linalg.solve(hess, grad)
         beta -= delta
         if np.abs(delta).max() < 1e-8:
@@ -135,7 +142,12 @@ def fit_logistic(
 
 
 def cross_fitted(
-    x: np.ndarray, y: np.ndarray, names: tuple[str, ...], folds: int = 5, seed: int = 0
+    x: np.ndarray,
+    y: np.ndarray,
+    names: tuple[str, ...],
+    folds: int = 5,
+    seed: int = 0,
+    weight: np.ndarray | None = None,
 ) -> np.ndarray:
     """Out-of-fold probabilities (N,): each fold predicted by a fit on the others (folds
     stratified by label, so each fit sees both; ``folds`` <= the rarer label's count)."""
@@ -148,20 +160,24 @@ def cross_fitted(
     out = np.empty(len(y))
     for f in range(folds):
         test = fold == f
-        out[test] = fit_logistic(x[~test], y[~test], names).predict(x[test])
+        w = None if weight is None else weight[~test]
+        out[test] = fit_logistic(x[~test], y[~test], names, weight=w).predict(x[test])
     return out
 
 
-def threshold_for_precision(p: np.ndarray, y: np.ndarray, target: float) -> float:
+def threshold_for_precision(
+    p: np.ndarray, y: np.ndarray, target: float, weight: np.ndarray | None = None
+) -> float:
     """The lowest threshold ``t`` whose answers ``p >= t`` reach precision ``target`` (the most
-    answers at that precision), never below 0.5 (a fix is more likely right than wrong);
-    ``1.0`` when no threshold reaches it."""
+    answers at that precision; ``weight``: what each answer counts, default 1), never below
+    0.5 (a fix is more likely right than wrong); ``1.0`` when no threshold reaches it."""
     p, y = np.asarray(p, dtype=np.float64), np.asarray(y, dtype=bool)
     if not len(p):
         return 1.0
+    w = np.ones(len(p)) if weight is None else np.asarray(weight, dtype=np.float64)
     order = np.argsort(-p, kind="stable")
-    ps, ys = p[order], y[order]
-    precision = np.cumsum(ys) / np.arange(1, len(ys) + 1)
+    ps, ys, ws = p[order], y[order], w[order]
+    precision = np.cumsum(ys * ws) / np.cumsum(ws)
     cut = np.append(ps[:-1] > ps[1:], True)  # a threshold cannot split tied probabilities
     ok = np.flatnonzero(cut & (precision >= target))
     if not len(ok):
@@ -175,15 +191,19 @@ def fit_with_threshold(
     names: tuple[str, ...],
     target_precision: float = TARGET_PRECISION,
     info: dict[str, Any] | None = None,
+    weight: np.ndarray | None = None,
 ) -> Calibrator:
-    """:func:`fit_logistic` on everything, with the fix threshold for ``target_precision``
-    chosen on cross-fitted probabilities (:func:`cross_fitted`); ``info`` is kept with it
-    (what it was fitted on)."""
+    """:func:`fit_logistic` on everything (``weight``: per-example weights, of the fit and of
+    the precision), with the fix threshold for ``target_precision`` chosen on cross-fitted
+    probabilities (:func:`cross_fitted`); ``info`` is kept with it (what it was fitted on)."""
     y = np.asarray(y, dtype=bool)
     folds = int(min(5, y.sum(), (~y).sum()))
-    oof = cross_fitted(x, y, names, folds) if folds >= 2 else fit_logistic(x, y, names).predict(x)
-    t = threshold_for_precision(oof, y, target_precision)
-    cal = fit_logistic(x, y, names)
+    if folds >= 2:
+        oof = cross_fitted(x, y, names, folds, weight=weight)
+    else:
+        oof = fit_logistic(x, y, names, weight=weight).predict(x)
+    t = threshold_for_precision(oof, y, target_precision, weight)
+    cal = fit_logistic(x, y, names, weight=weight)
     extra = {
         "threshold": t,
         "target_precision": float(target_precision),

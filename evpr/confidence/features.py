@@ -40,9 +40,9 @@ GAP_CAP = 4.0
 #: Edge-cost gaps are clipped to +-this (pixels of the edge check's grid).
 EDGE_CAP = 8.0
 
-BURST_RETRIEVAL = ("distance", "distance_gap", "support", "log_db_size")
-BURST_RERANK = (*BURST_RETRIEVAL[:3], "fused_gap", "logit", "edge_gap", "log_db_size")
-SEQUENCE = ("belief_logit", "belief_margin", "log_length", "burst_agrees", "log_db_size")
+BURST_RETRIEVAL = ("distance", "distance_gap", "support")
+BURST_RERANK = (*BURST_RETRIEVAL, "fused_gap", "logit", "edge_gap", "edge")
+SEQUENCE = ("belief_logit", "belief_margin", "log_length", "burst_agrees")
 
 
 def far_mask(latlon: np.ndarray, answer: int, radius_m: float = MATCH_RADIUS_M) -> np.ndarray:
@@ -126,10 +126,9 @@ def burst_features(
     distance_weight: float = 0.0,
     edge: np.ndarray | None = None,
     edge_weight: float = 0.0,
-    db_size: int,
     radius_m: float = MATCH_RADIUS_M,
 ) -> np.ndarray:
-    """The calibrator's inputs of one single-burst answer: float64 (4,) in the retrieval order
+    """The calibrator's inputs of one single-burst answer: float64 (3,) in the retrieval order
     (``logits`` None, names :data:`BURST_RETRIEVAL`), else (7,) (:data:`BURST_RERANK`).
 
     Args:
@@ -141,8 +140,6 @@ def burst_features(
         distance_weight, edge_weight: the fused score's weights (:mod:`evpr.scoring`); with
             ``distance_weight`` 0 (the paper's order) the fused margin is the logit margin.
         edge: (S,) edge costs (px) like ``logits``, or None (no edge check: its gap is 0).
-        db_size: images in the database searched (a larger map makes more look-alikes: the
-            calibrator learns how much from databases of several sizes).
     """
     ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
     d = np.asarray(sq_dist, dtype=np.float64)
@@ -153,7 +150,7 @@ def burst_features(
     share = float(np.mean(near))
     if logits is None:
         gap = _clip(d[far].min() - d[ans], GAP_CAP) if far.any() else GAP_CAP
-        return np.array([d[ans], gap, share, np.log(max(1, int(db_size)))])
+        return np.array([d[ans], gap, share])
     lg = np.asarray(logits, dtype=np.float64)
     k = min(int(depth), len(d))
     rows = [i for i in range(k) if far[i]]
@@ -172,8 +169,8 @@ def burst_features(
         edge_gap = _clip(e[idx[best]] - e[ans], EDGE_CAP) if e is not None else 0.0
     else:  # nothing far in the shortlist: the whole neighbourhood agrees
         fused_gap, dist_gap, edge_gap = GAP_CAP, GAP_CAP, EDGE_CAP if e is not None else 0.0
-    log_m = np.log(max(1, int(db_size)))
-    return np.array([d[ans], dist_gap, share, fused_gap, lg[ans], edge_gap, log_m])
+    e_ans = float(np.clip(e[ans], 0.0, EDGE_CAP)) if e is not None else 0.0
+    return np.array([d[ans], dist_gap, share, fused_gap, lg[ans], edge_gap, e_ans])
 
 
 def sequence_features(
@@ -181,10 +178,9 @@ def sequence_features(
     prob: np.ndarray,
     length: int,
     cost: np.ndarray,
-    db_size: int,
     radius_m: float = MATCH_RADIUS_M,
 ) -> np.ndarray:
-    """The calibrator's inputs of one sequence answer: float64 (5,) (:data:`SEQUENCE`).
+    """The calibrator's inputs of one sequence answer: float64 (4,) (:data:`SEQUENCE`).
 
     Args:
         latlon: (S, 2) the last query's shortlist positions (its candidates).
@@ -192,7 +188,6 @@ def sequence_features(
         length: queries the estimate rests on (this one included).
         cost: (S,) the last query's own costs of its candidates (its own best answer is
             their argmin: whether it agrees with the sequence is a feature).
-        db_size: images in the database searched.
     """
     ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
     p = np.asarray(prob, dtype=np.float64)
@@ -203,5 +198,4 @@ def sequence_features(
     far_best = float(p[far].max()) if far.any() else 0.0
     margin = float(np.clip(np.log(mass) - np.log(far_best + 1e-9), -20.0, 20.0))
     agrees = float(dist[int(np.argmin(cost))] <= radius_m)
-    log_n, log_m = np.log(max(1, int(length))), np.log(max(1, int(db_size)))
-    return np.array([np.log(mass / (1 - mass)), margin, log_n, agrees, log_m])
+    return np.array([np.log(mass / (1 - mass)), margin, np.log(max(1, int(length))), agrees])

@@ -27,6 +27,7 @@ from evpr.confidence.calibrator import TARGET_PRECISION, fit_with_threshold
 from evpr.confidence.features import (
     BURST_RERANK,
     BURST_RETRIEVAL,
+    FAR_RADII,
     SEQUENCE,
     answer_estimate,
     burst_features,
@@ -39,8 +40,20 @@ from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
 SEQUENCE_LENGTHS = (5, 10)
+#: Candidates of a query's shortlist (the service's sequence depth; p_correct reads 20+).
+SHORTLIST = 30
+#: How deep rankings are made: the database without a half still fills a shortlist.
+RANKED_DEPTH = 3 * SHORTLIST
 #: Matches pooled into a single burst's estimate (the service's default ``top_k``).
 TOP_K = 10
+#: The share of the weight (of the fit and of the threshold's precision) the off-map examples
+#: carry: the prior that an answer comes from off the map. Half the examples are off the map;
+#: at their full weight a single burst's p_correct is under-confident on the map (demo route:
+#: ECE 0.19 at 1/2, 0.08 at 1/5). A sequence off the map still lines up with some stretch of
+#: it, confidently: at 1/10 or more no threshold below 0.998 reaches precision 0.99 on val and
+#: a sequence never gets a fix; at 1/20 it does, after a kidnap within 5-7 queries, while 1 in
+#: 10 sequences kept off the map gets a false fix (docs/confidence.md).
+OFF_MAP_SHARE = {"burst": 0.2, "sequence": 0.05}
 
 
 @dataclass
@@ -119,15 +132,27 @@ def _query_halves(sp: RankedSplit, db: Database) -> np.ndarray:
 
 
 def _positions(sp: RankedSplit, i: int, db: Database, left_out: int | None) -> np.ndarray:
-    """Shortlist positions of query ``i`` whose images the database keeps (all, or all but
-    the half ``left_out``)."""
+    """The first :data:`SHORTLIST` positions of query ``i``'s ranking whose images the
+    database keeps (all, or all but the half ``left_out``): its shortlist against that
+    database, as the service would retrieve it (rankings are :data:`RANKED_DEPTH` deep so
+    that one without a half still holds a full shortlist)."""
     if left_out is None:
-        return np.arange(sp.ranked.shape[1])
-    return np.flatnonzero(db.group[sp.ranked[i]] != left_out)
+        return np.arange(min(SHORTLIST, sp.ranked.shape[1]))
+    return np.flatnonzero(db.group[sp.ranked[i]] != left_out)[:SHORTLIST]
 
 
 #: The databases each query meets: the whole one, then without either half.
 LEFT_OUT = (None, 0, 1)
+
+
+def _at_the_edge(sp: RankedSplit, db: Database, left_out: int) -> np.ndarray:
+    """bool (Q,): queries between one and two radii from the nearest image the database keeps
+    without the half ``left_out``: neither on the map nor clearly off it (an answer at the
+    map's edge 40 m away is a near miss, not a look-alike), left out of the examples."""
+    kept = db.latlon[db.group != left_out]
+    ql = sp.query_latlon
+    d = distance_m(ql[:, None, 0], ql[:, None, 1], kept[None, :, 0], kept[None, :, 1]).min(1)
+    return (d > MATCH_RADIUS_M) & (d <= FAR_RADII * MATCH_RADIUS_M)
 
 
 def burst_examples(
@@ -135,14 +160,16 @@ def burst_examples(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(features (N, F), right (N,) bool, off_map (N,) bool)`` of single bursts, served in
     the retrieval order or re-ranked by ``policy``: every query on the whole database, and
-    off the map against the database without its own half."""
+    off the map against the database without its own half (unless it lies at the map's edge
+    then: one to two radii from the nearest image kept)."""
     feats, right, off = [], [], []
     for sp in splits:
         q_half = _query_halves(sp, db)
+        edge = {h: _at_the_edge(sp, db, h) for h in (0, 1)}
         for i in range(len(sp.ranked)):
             for left_out in (None, int(q_half[i])):
                 pos = _positions(sp, i, db, left_out)
-                if len(pos) < 2:
+                if len(pos) < 2 or (left_out is not None and edge[left_out][i]):
                     continue
                 ids = sp.ranked[i, pos]
                 ll, sq = db.latlon[ids], sp.sq_dist[i, pos]
@@ -153,18 +180,8 @@ def burst_examples(
                 right.append(
                     distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M
                 )
-                size = db.size(left_out)
                 feats.append(
-                    burst_features(
-                        ll,
-                        sq,
-                        lg,
-                        depth=k,
-                        distance_weight=w,
-                        edge=e,
-                        edge_weight=ew,
-                        db_size=size,
-                    )  # fmt: skip
+                    burst_features(ll, sq, lg, depth=k, distance_weight=w, edge=e, edge_weight=ew)
                 )
                 off.append(left_out is not None)
     return np.array(feats), np.array(right, bool), np.array(off, bool)
@@ -204,7 +221,7 @@ def run_session(
     left_out: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One session: queries ``rows`` of ``sp`` in that order, each matched over its last
-    ``length`` (the database without half ``left_out``, if given); ``(features (N, 5), right
+    ``length`` (the database without half ``left_out``, if given); ``(features (N, 4), right
     (N,))`` of each answer (N <= len(rows): queries with fewer than 2 candidates are skipped)."""
     t_s = _session_times(sp.query_t_s[np.asarray(rows, dtype=np.int64)])
     obs: list[Observation] = []
@@ -227,7 +244,7 @@ def run_session(
         )
         hist = obs[-length:]
         order, prob = rank_last(hist, params, method)
-        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], db.size(left_out)))
+        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos]))
         est = estimate_location(ll[order, 0], ll[order, 1], prob[order])
         right.append(distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M)
     return np.array(feats).reshape(-1, len(SEQUENCE)), np.array(right, bool)
@@ -242,9 +259,10 @@ def sequence_examples(
     params: SequenceParams = SequenceParams(),
     lengths: tuple[int, ...] = SEQUENCE_LENGTHS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(features (N, 5), right (N,), off_map (N,))`` of sequence answers: per traverse one
+    """``(features (N, 4), right (N,), off_map (N,))`` of sequence answers: per traverse one
     session on the whole database in time order, and per half one against the database
-    without it, that half's queries (off the map) first, then the others."""
+    without it, that half's queries (off the map) first, then the others; answers between
+    one and two radii from the kept images (the map's edge) are not examples."""
     feats, right, off = [], [], []
     for sp in splits:
         cost = sequence_costs_of(sp, policy, fused)
@@ -257,14 +275,27 @@ def sequence_examples(
                 rows += [i for i in by_time if q_half[i] != left_out]
             kept = [i for i in rows if len(_positions(sp, i, db, left_out)) >= 2]
             is_off = np.array([left_out is not None and q_half[i] == left_out for i in kept])
+            # the session runs through the map's edge; its answers there are not examples
+            use = np.ones(len(kept), bool)
+            if left_out is not None:
+                use = ~_at_the_edge(sp, db, left_out)[np.asarray(kept, dtype=np.int64)]
             for length in lengths:
                 x, y = run_session(sp, db, rows, cost, length, method, params, left_out)
-                feats.append(x)
-                right.append(y)
-                off.append(is_off)
+                feats.append(x[use])
+                right.append(y[use])
+                off.append(is_off[use])
     if not feats:
         return np.zeros((0, len(SEQUENCE))), np.zeros(0, bool), np.zeros(0, bool)
     return np.concatenate(feats), np.concatenate(right), np.concatenate(off)
+
+
+def off_map_weight(off: np.ndarray, share: float) -> np.ndarray:
+    """(N,) weights under which the off-map examples ``off`` carry ``share`` of the total."""
+    off = np.asarray(off, dtype=bool)
+    n_off, n_on = int(off.sum()), int((~off).sum())
+    if not n_off or not n_on:
+        return np.ones(len(off))
+    return np.where(off, share / (1 - share) * n_on / n_off, 1.0)
 
 
 def fit_calibration(
@@ -294,7 +325,9 @@ def fit_calibration(
             skipped[key] = f"{int(y.sum())} right of {len(y)} answers: nothing to calibrate on"
             return
         info.update(fitted_on=where, off_map=int(off.sum()), policy=policy.to_dict())
-        cal = fit_with_threshold(x, y, names, target_precision, info=info)
+        share = OFF_MAP_SHARE["sequence" if key.startswith("sequence/") else "burst"]
+        info["off_map_share"] = share
+        cal = fit_with_threshold(x, y, names, target_precision, info, off_map_weight(off, share))
         target[key.rsplit("/", 1)[-1]] = cal.to_dict()
 
     def bursts(rerank: bool):

@@ -524,9 +524,8 @@ def main(
                 )
                 results["methods"].update(extra)
                 results["sequence"] = info
-            results["confidence"] = _confidence(
-                runner, model, ckpt, sp, db, qs, retrieved, list(sequence or CONFIDENCE_LENGTHS)
-            )
+            lengths = list(sequence or CONFIDENCE_LENGTHS)
+            results["confidence"] = _confidence(runner, model, ckpt, sp, db, qs, lengths)
         results["timing_s"][role] = round(time.perf_counter() - t0, 2)
         log.info("%s evaluated in %.1f s", role, results["timing_s"][role])
     results["empty_event_windows"] = runner.loader.n_empty
@@ -539,20 +538,17 @@ def main(
 CONFIDENCE_LENGTHS = (5, 10)
 
 
-def _confidence(
-    runner: _Runner, model, ckpt: dict, sp: _Split, db, qs, retrieved, lengths: list[int]
-) -> dict:
+def _confidence(runner: _Runner, model, ckpt: dict, sp: _Split, db, qs, lengths: list[int]) -> dict:
     """The ``confidence`` block (:mod:`evpr.evaluation.confidence`): the checkpoint's
     calibrators judged on this split's shortlists, the classifier scoring all of them."""
-    from evpr.confidence.fitting import Database, RankedSplit
+    from evpr.confidence.fitting import RANKED_DEPTH, Database, RankedSplit
     from evpr.evaluation.confidence import confidence_results
 
     calibration = (ckpt.get("metrics") or {}).get("calibration")
     if calibration is None:
         return confidence_results(None, {}, Database.of_stretch(np.zeros((0, 2))), {}, [], [])
     served = _served(ckpt) or {}
-    depth = min(S.SEQUENCE_DEPTH, len(sp.db))
-    short = {t: r[:, :depth] for t, r in retrieved.items()}
+    short = {t: M.retrieve(q.retr, db.retr, RANKED_DEPTH) for t, q in qs.items()}
     edge = _edge_costs(runner, ckpt, sp, short) if served.get("edge_weight") else None
     splits = {
         t: RankedSplit(

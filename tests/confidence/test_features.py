@@ -27,16 +27,15 @@ def _route(places):
 def test_distance_ratio_test_compares_with_the_first_far_candidate():
     ll = _route([0, 1, 2, 30, 31])  # three within 20 m, two 300 m away
     sq = np.array([0.5, 0.6, 0.7, 0.9, 1.0])
-    x = burst_features(ll, sq, db_size=100)
+    x = burst_features(ll, sq)
     assert x.shape == (len(BURST_RETRIEVAL),)
     assert x[0] == pytest.approx(0.5)  # the answer's distance
     assert x[1] == pytest.approx(0.4)  # the first far candidate (0.9) minus it
     assert x[2] == pytest.approx(3 / 5)  # 3 of the first 5 within 35 m of the answer
-    assert x[3] == pytest.approx(np.log(100))  # the map's size
 
 
 def test_no_far_candidate_is_the_strongest_gap():
-    x = burst_features(_route([0, 1, 2]), np.array([0.5, 0.6, 0.7]), db_size=3)
+    x = burst_features(_route([0, 1, 2]), np.array([0.5, 0.6, 0.7]))
     assert x[1] == GAP_CAP and x[2] == 1.0
 
 
@@ -47,7 +46,7 @@ def test_reranked_features_follow_the_served_answer(weight):
     logits = np.array([0.0, 3.0, 0.0, -1.0, 0.0, np.nan])  # candidate 1 (300 m) wins
     order = served_order(sq, logits, 5, weight, None, 0.0)
     assert order[0] == 1 and list(order[5:]) == [5]
-    x = burst_features(ll, sq, logits, depth=5, distance_weight=weight, db_size=6)
+    x = burst_features(ll, sq, logits, depth=5, distance_weight=weight)
     assert x.shape == (len(BURST_RERANK),)
     assert x[0] == pytest.approx(0.52) and x[4] == pytest.approx(3.0)
     scale = weight or 1.0
@@ -67,9 +66,7 @@ def test_the_competitor_beyond_the_reranked_depth():
     sq = np.array([0.5, 0.6, 0.7, 0.9])
     logits = np.array([1.0, 0.0, 0.0, -2.0])
     edge = np.array([1.0, 2.0, 2.0, 4.0])
-    x = burst_features(
-        ll, sq, logits, depth=3, distance_weight=10.0, edge=edge, edge_weight=0.5, db_size=4
-    )
+    x = burst_features(ll, sq, logits, depth=3, distance_weight=10.0, edge=edge, edge_weight=0.5)
     # the answer (0) against the competitor (3): fused gap in distance units, edge gap in px
     f0, f3 = 1.0 - 10 * (0.5 + 0.5 * 1.0), -2.0 - 10 * (0.9 + 0.5 * 4.0)
     assert x[3] == pytest.approx((f0 - f3) / 10.0)
@@ -86,10 +83,9 @@ def test_answer_estimate_pools_near_the_first():
 def test_sequence_features():
     ll = _route([0, 1, 30])
     prob = np.array([0.6, 0.3, 0.1])
-    x = sequence_features(ll, prob, 10, cost=np.array([0.1, 0.2, 0.05]), db_size=300)
+    x = sequence_features(ll, prob, 10, cost=np.array([0.1, 0.2, 0.05]))
     assert x.shape == (len(SEQUENCE),)
     assert x[0] == pytest.approx(np.log(0.9 / 0.1))  # belief within 35 m of the best
     assert x[1] == pytest.approx(np.log(0.9) - np.log(0.1 + 1e-9))
     assert x[2] == pytest.approx(np.log(10))
     assert x[3] == 0.0  # the last burst's own best (cost 0.05, 300 m away) disagrees
-    assert x[4] == pytest.approx(np.log(300))

@@ -46,7 +46,8 @@ def test_off_map_examples_leave_out_the_query_half():
     x, y, off = burst_examples(
         [_split(0)], Database.of_stretch(_db()), Policy(5, 8.0, 0.0), rerank=False
     )
-    assert len(y) == 2 * M and off.sum() == M  # each query on the map and off it
+    # each query on the map, and off it unless it lies at the map's edge (35-70 m from it)
+    assert (~off).sum() == M and 0.7 * M <= off.sum() < M
     # off the map the right place is gone: only queries near the halves' border are right
     assert y[off].mean() < 0.1 and y[~off].mean() > 0.6
 
@@ -60,7 +61,7 @@ def test_sequence_sessions_enter_the_map():
         fused=False,
         lengths=(5,),
     )
-    assert x.shape[1] == 5 and len(y) == 3 * M and off.sum() == M
+    assert x.shape[1] == 4 and 2.5 * M < len(y) < 3 * M and 0.7 * M <= off.sum() < M
     assert y[~off].mean() > y[off].mean()
 
 

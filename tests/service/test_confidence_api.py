@@ -35,7 +35,7 @@ def test_p_correct_is_the_calibrator_of_the_retrieval_shortlist(client, window, 
     out = client.post("/localize", **octet(window, rerank=False, top_k=20)).json()
     ll = np.array([[m["lat"], m["lon"]] for m in out["matches"]])
     sq = np.array([m["retrieval_distance"] for m in out["matches"]])
-    x = burst_features(ll, sq, db_size=len(resources.index))
+    x = burst_features(ll, sq)
     want = resources.models.calibration.retrieval.predict(x)
     assert out["location"]["p_correct"] == pytest.approx(want, abs=1e-4)
 
