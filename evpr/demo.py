@@ -140,20 +140,15 @@ def replay(
 
 
 def _answer(res, sample, sequence: bool) -> dict:
-    """One answer's ``p_correct``, fix and whether its estimate lies within the radius."""
-    if sequence:
-        lat, lon, p, fix = (
-            res.sequence.lat,
-            res.sequence.lon,
-            res.sequence.p_correct,
-            res.sequence.fix,
-        )
-    else:
-        lat, lon, p, fix = res.location.lat, res.location.lon, res.location.p_correct, res.fix
+    """One answer's ``p_correct``, old confidence, fix and whether its estimate lies within
+    the radius."""
+    est = res.sequence if sequence else res.location
+    fix = res.sequence.fix if sequence else res.fix
     return {
-        "p_correct": p,
+        "p_correct": est.p_correct,
+        "confidence": float(est.confidence),
         "fix": bool(fix.fix),
-        "right": bool(distance_m(sample.lat, sample.lon, lat, lon) <= RADIUS_M),
+        "right": bool(distance_m(sample.lat, sample.lon, est.lat, est.lon) <= RADIUS_M),
     }
 
 

@@ -58,6 +58,7 @@ def replay_off_map(dataset: Path, url: str, rerank: bool) -> list[dict]:
                 out.append(
                     {
                         "p_correct": res.location.p_correct,
+                        "confidence": float(res.location.confidence),
                         "fix": bool(res.fix.fix),
                         "right": bool(d <= MATCH_RADIUS_M),
                     }
@@ -157,6 +158,10 @@ def calibration_block(report: dict, off_map: dict[str, list[dict]], kidnap: dict
                 "p_correct_median": float(np.median(op)),
             }
             r["auroc_with_off_map"] = auroc(np.concatenate([p, op]), np.concatenate([y, oy]))
+            # the old confidence on the same answers, for comparison
+            conf = [a["confidence"] for t in report[name]["traverses"].values()
+                    for a in t["answers"]] + [a["confidence"] for a in off]  # fmt: skip
+            r["confidence_auroc_with_off_map"] = auroc(np.array(conf), np.concatenate([y, oy]))
         out["methods"][name] = r
     return out
 
@@ -171,7 +176,8 @@ def format_calibration(block: dict) -> str:
         off = r.get("off_map")
         off_txt = (
             f", off the map {off['fixes']}/{off['queries']} fixes"
-            f" (AUROC with them {r['auroc_with_off_map']:.3f})"
+            f" (AUROC with them {r['auroc_with_off_map']:.3f}; the old confidence's "
+            f"{r['confidence_auroc_with_off_map']:.3f})"
             if off
             else ""
         )

@@ -85,6 +85,38 @@ def test_replay_in_a_session_scores_the_sequence(tiny_dataset, tiny_models, tiny
         assert three["traverses"][trav]["answered"] == block["answered"]
 
 
+def test_the_calibration_block_over_http(tiny_dataset, tiny_models, tiny_index):
+    """The demo's confidence checks against a live service: every replayed answer carries
+    p_correct; off-map queries (train stretch to the test index) and the kidnap recovery are
+    measured; the block and its printout hold the precision metrics."""
+    from evpr.demo import replay
+    from evpr.demo_calibration import (
+        calibration_block,
+        format_calibration,
+        replay_kidnap,
+        replay_off_map,
+    )
+    from service.runner import start_server
+
+    data, models, index = tiny_dataset, tiny_models, tiny_index
+    with start_server(index, models, env={"EVPR_ORT_THREADS": "1"}) as server:
+        report = {
+            "retrieval": replay(data, server.url, rerank=False),
+            "hybrid": replay(data, server.url, rerank=True),
+            "sequence": replay(data, server.url, rerank=False, sequence=2),
+        }
+        off = {"retrieval": replay_off_map(data, server.url, rerank=False)}
+        kidnap = replay_kidnap(data, server.url, sequence=2, rerank=False)
+    block = calibration_block(report, off, kidnap)
+    for name in ("retrieval", "hybrid", "sequence"):
+        r = block["methods"][name]
+        assert 0 <= r["pr_auc"] <= 1 and 0 <= r["ece"] <= 1 and "recall_at_p99" in r
+    assert block["methods"]["retrieval"]["off_map"]["queries"] == len(off["retrieval"]) > 0
+    assert kidnap["sessions"] >= 1 and kidnap["queries_to_fix_median"] >= 1
+    text = format_calibration(block)
+    assert "recall at 99 % precision" in text and "kidnap" in text
+
+
 def test_a_route_of_another_seed_is_not_reused(tmp_path):
     """``--seed`` with a cached route of another seed is an error naming both, not a demo that
     silently skips every stage on the wrong route; ``--overwrite`` or the same seed pass."""

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from evpr.confidence.calibrator import Calibrator
+from evpr.confidence.features import BURST_RERANK, BURST_RETRIEVAL, SEQUENCE
 from evpr.errors import EvprError
 
 NO_CALIBRATION = (
@@ -48,14 +49,28 @@ class Calibration:
         seq = block.get("sequence") or {}
         if not isinstance(seq, dict):
             raise EvprError("'calibration.sequence' must be an object")
+        skipped = {str(k): str(v) for k, v in (block.get("skipped") or {}).items()}
+        parsed: dict[str, Calibrator] = {}
+        wanted = {"retrieval": BURST_RETRIEVAL, "rerank": BURST_RERANK}
+        entries = [(k, block[k], wanted[k]) for k in wanted if k in block]
+        entries += [(f"sequence/{k}", v, SEQUENCE) for k, v in seq.items()]
+        for key, d, names in entries:
+            cal = one(key.replace("/", "."), d)
+            if cal.features != names:  # another version's features: not computed here
+                skipped[key] = (
+                    f"fitted on the features {', '.join(cal.features)}; this version computes "
+                    f"{', '.join(names)}: re-export from a re-ranker stage of this version"
+                )
+                continue
+            parsed[key] = cal
         tp = block.get("target_precision")
         return cls(
-            retrieval=one("retrieval", block["retrieval"]) if "retrieval" in block else None,
-            rerank=one("rerank", block["rerank"]) if "rerank" in block else None,
-            sequence={k: one(f"sequence.{k}", v) for k, v in seq.items()},
+            retrieval=parsed.get("retrieval"),
+            rerank=parsed.get("rerank"),
+            sequence={k.split("/", 1)[1]: v for k, v in parsed.items() if "/" in k},
             target_precision=float(tp) if isinstance(tp, (int, float)) else None,
             reason=None,
-            skipped={str(k): str(v) for k, v in (block.get("skipped") or {}).items()},
+            skipped=skipped,
         )
 
     def _missing(self, key: str, what: str) -> str:

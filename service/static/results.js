@@ -34,6 +34,31 @@ function curve(scenario, methods, ns, chance) {
   return c;
 }
 
+// the `confidence` block of results.json (docs/confidence.md): one row per method and scenario
+function confidenceTable(block) {
+  const table = document.getElementById("confidence");
+  if (!block || !block.methods) {
+    table.replaceChildren(evpr.el("tr", {}, evpr.el("td", {}, (block && block.why) || "no confidence block")));
+    return;
+  }
+  const cols = ["PR-AUC", "R@P99", "R@P100", "ECE", "Brier", "AUROC (+off-map)", "off-map fixes (wrong)"];
+  const head = evpr.el("tr");
+  for (const c of ["method", "scenario", "queries", ...cols]) head.append(evpr.el("th", {}, c));
+  table.append(head);
+  const f = (v) => (v === null || v === undefined || Number.isNaN(v) ? "-" : v.toFixed(3));
+  for (const [name, m] of Object.entries(block.methods)) {
+    for (const [sc, r] of Object.entries(m.scenarios || {})) {
+      const tr = evpr.el("tr", { "data-method": name });
+      const off = r.off_map || {};
+      for (const v of [name, sc, String(r.queries), f(r.pr_auc), f(r.recall_at_p99), f(r.recall_at_p100),
+        f(r.ece), f(r.brier), f(r.auroc_with_off_map), `${off.fixes}/${off.queries} (${off.false_fixes})`]) {
+        tr.append(evpr.el("td", {}, v));
+      }
+      table.append(tr);
+    }
+  }
+}
+
 async function init() {
   evpr.bindKeyInput(document.getElementById("api-key"));
   const status = document.getElementById("status");
@@ -74,6 +99,7 @@ async function init() {
         table.append(tr);
       }
     }
+    confidenceTable(d.confidence);
     status.textContent = `${d.dataset ? d.dataset.name : ""}: ${methods.length} methods, ${scenarios.length} scenarios, database ${d.protocol ? d.protocol.database_size : "?"} images`;
     document.body.dataset.state = "result";
   } catch (e) {

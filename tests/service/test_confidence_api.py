@@ -136,3 +136,24 @@ def test_calibration_block_parsing():
     assert c.reason is None and c.retrieval is None
     cal, why = c.burst(False, 5, 0.0, 0.0)
     assert cal is None and "no retrieval calibrator" in why
+
+
+def test_a_calibrator_of_other_features_is_not_used(models_dir, index_dir, window, tmp_path):
+    """model.json from a version whose calibrator read other features: it loads and serves,
+    p_correct null, and the reason names both feature lists."""
+    from service.app import create_app
+    from service.resources import load_resources
+    from service.settings import Settings
+
+    other = tmp_path / "models"
+    shutil.copytree(models_dir, other)
+    meta = json.loads((other / "model.json").read_text())
+    block = meta["calibration"]["retrieval"]
+    for key in ("features", "mean", "scale", "coef"):
+        block[key] = [*block[key], "log_db_size" if key == "features" else 1.0]
+    (other / "model.json").write_text(json.dumps(meta))
+    res = load_resources(other, index_dir, ort_threads=1)
+    with TestClient(create_app(Settings(ort_threads=1), resources=res)) as c:
+        out = c.post("/localize", **octet(window, rerank=False)).json()
+    assert out["location"]["p_correct"] is None and out["fix"] is True
+    assert "log_db_size" in out["fix_reason"] and "re-export" in out["fix_reason"]

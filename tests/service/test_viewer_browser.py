@@ -53,6 +53,25 @@ def server(artifacts, tmp_path_factory):
                 "dataset": {"name": "tiny"},
                 "protocol": {"ns": [1, 5], "scenarios": ["daytime"], "database_size": 10},
                 "methods": methods,
+                "confidence": {
+                    "methods": {
+                        "served": {
+                            "threshold": 0.9,
+                            "scenarios": {
+                                "daytime": {
+                                    "queries": 10,
+                                    "pr_auc": 0.812,
+                                    "recall_at_p99": 0.4,
+                                    "recall_at_p100": 0.3,
+                                    "ece": 0.05,
+                                    "brier": 0.1,
+                                    "auroc_with_off_map": 0.93,
+                                    "off_map": {"queries": 8, "fixes": 1, "false_fixes": 1},
+                                }
+                            },
+                        }
+                    }
+                },
             }
         )
     )
@@ -116,6 +135,10 @@ def test_dropping_a_real_recording_shows_a_frame_and_matches(page, server, real_
     thumbs = _loaded_images(page, "#matches img")
     assert len(thumbs) == 10 and all(w > 0 for w in thumbs)
     assert "confidence" in page.inner_text("#estimate")
+    assert "p_correct" in page.inner_text("#estimate")
+    # the fix decision, plainly: "fix" or "NO FIX" (a real recording far from the tiny map)
+    assert page.inner_text("#fix") in ("fix", "NO FIX")
+    assert page.get_attribute("#fix", "data-fix") in ("true", "false")
     _shot(page, "viewer-recording.png")
     assert page.console_errors == []
 
@@ -155,6 +178,8 @@ def test_results_page_draws_curves_and_table(page, server) -> None:
     page.wait_for_selector("body[data-state=result]", timeout=20_000)
     assert page.locator("canvas[data-scenario=daytime]").count() == 1
     assert "0.500" in page.inner_text("#table")
+    conf = page.inner_text("#confidence")  # the confidence block: p_correct's metrics
+    assert "0.812" in conf and "1/8 (1)" in conf
     _shot(page, "viewer-results.png")
     assert page.console_errors == []
 
