@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from evpr.datasets.format import Dataset
-from evpr.datasets.geo import distance_m
+from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
 from evpr.errors import EvprError
 
 log = logging.getLogger("evpr.demo")
 
-RADIUS_M = 35.0  # paper, Sec. IV-C
+RADIUS_M = MATCH_RADIUS_M  # one radius: evpr.datasets.geo (paper, Sec. IV-C)
 RECALL_N = (1, 5, 10)
 
 

@@ -12,6 +12,7 @@ from collections import deque
 import numpy as np
 
 from evpr.confidence import estimate_location, sequence_features
+from evpr.confidence.features import history_cost
 from evpr.confidence.served import fix_decision
 from evpr.errors import EvprError
 from evpr.sequence import Observation, SequenceParams, rank_last
@@ -94,7 +95,8 @@ def sequence_step(
         ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
         pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
         loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
-        fix = _sequence_fix(res, obs, prob, len(history), method, costs, fix_threshold)
+        past = history_cost([o.cost for o in history])
+        fix = _sequence_fix(res, obs, prob, len(history), past, method, costs, fix_threshold)
         loc["p_correct"] = fix.pop("p_correct")
         if session.trail.maxlen != store.history:
             session.trail = deque(session.trail, maxlen=store.history)
@@ -135,6 +137,7 @@ def _sequence_fix(
     obs: Observation,
     prob: np.ndarray,
     length: int,
+    past_cost: float,
     method: str,
     costs: str,
     fix_threshold: float | None,
@@ -144,7 +147,7 @@ def _sequence_fix(
     cal, why = res.models.calibration.session(method, costs)
     if cal is None:
         return fix_decision(None, None, why)
-    x = sequence_features(obs.latlon, prob, length, obs.cost)
+    x = sequence_features(obs.latlon, prob, length, obs.cost, past_cost)
     return fix_decision(
         cal.predict(x), fix_threshold if fix_threshold is not None else cal.threshold, None
     )

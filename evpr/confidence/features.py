@@ -42,7 +42,7 @@ EDGE_CAP = 8.0
 
 BURST_RETRIEVAL = ("distance", "distance_gap", "support")
 BURST_RERANK = (*BURST_RETRIEVAL, "fused_gap", "logit", "edge_gap", "edge")
-SEQUENCE = ("belief_logit", "belief_margin", "log_length", "burst_agrees")
+SEQUENCE = ("belief_logit", "belief_margin", "log_length", "burst_agrees", "history_cost")
 
 
 def far_mask(latlon: np.ndarray, answer: int, radius_m: float = MATCH_RADIUS_M) -> np.ndarray:
@@ -178,9 +178,10 @@ def sequence_features(
     prob: np.ndarray,
     length: int,
     cost: np.ndarray,
+    history_cost: float,
     radius_m: float = MATCH_RADIUS_M,
 ) -> np.ndarray:
-    """The calibrator's inputs of one sequence answer: float64 (4,) (:data:`SEQUENCE`).
+    """The calibrator's inputs of one sequence answer: float64 (5,) (:data:`SEQUENCE`).
 
     Args:
         latlon: (S, 2) the last query's shortlist positions (its candidates).
@@ -188,6 +189,9 @@ def sequence_features(
         length: queries the estimate rests on (this one included).
         cost: (S,) the last query's own costs of its candidates (its own best answer is
             their argmin: whether it agrees with the sequence is a feature).
+        history_cost: the mean over the queries matched of each one's best cost (squared
+            descriptor distance, or fused cost): off the map no query matches well, however
+            consistently the sequence lines up (:func:`history_cost`).
     """
     ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
     p = np.asarray(prob, dtype=np.float64)
@@ -198,4 +202,10 @@ def sequence_features(
     far_best = float(p[far].max()) if far.any() else 0.0
     margin = float(np.clip(np.log(mass) - np.log(far_best + 1e-9), -20.0, 20.0))
     agrees = float(dist[int(np.argmin(cost))] <= radius_m)
-    return np.array([np.log(mass / (1 - mass)), margin, np.log(max(1, int(length))), agrees])
+    log_n = np.log(max(1, int(length)))
+    return np.array([np.log(mass / (1 - mass)), margin, log_n, agrees, float(history_cost)])
+
+
+def history_cost(costs: list[np.ndarray]) -> float:
+    """The mean of the best cost of each query matched (``costs``: their shortlists' costs)."""
+    return float(np.mean([np.min(c) for c in costs])) if costs else 0.0

@@ -31,6 +31,7 @@ from evpr.confidence.features import (
     SEQUENCE,
     answer_estimate,
     burst_features,
+    history_cost,
     sequence_features,
     served_order,
 )
@@ -49,11 +50,8 @@ TOP_K = 10
 #: The share of the weight (of the fit and of the threshold's precision) the off-map examples
 #: carry: the prior that an answer comes from off the map. Half the examples are off the map;
 #: at their full weight a single burst's p_correct is under-confident on the map (demo route:
-#: ECE 0.19 at 1/2, 0.08 at 1/5). A sequence off the map still lines up with some stretch of
-#: it, confidently: at 1/10 or more no threshold below 0.998 reaches precision 0.99 on val and
-#: a sequence never gets a fix; at 1/20 it does, after a kidnap within 5-7 queries, while 1 in
-#: 10 sequences kept off the map gets a false fix (docs/confidence.md).
-OFF_MAP_SHARE = {"burst": 0.2, "sequence": 0.05}
+#: ECE 0.19 at 1/2, 0.08 at 1/5; docs/confidence.md).
+OFF_MAP_SHARE = 0.2
 
 
 @dataclass
@@ -221,7 +219,7 @@ def run_session(
     left_out: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One session: queries ``rows`` of ``sp`` in that order, each matched over its last
-    ``length`` (the database without half ``left_out``, if given); ``(features (N, 4), right
+    ``length`` (the database without half ``left_out``, if given); ``(features (N, 5), right
     (N,))`` of each answer (N <= len(rows): queries with fewer than 2 candidates are skipped)."""
     t_s = _session_times(sp.query_t_s[np.asarray(rows, dtype=np.int64)])
     obs: list[Observation] = []
@@ -244,7 +242,8 @@ def run_session(
         )
         hist = obs[-length:]
         order, prob = rank_last(hist, params, method)
-        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos]))
+        past = history_cost([o.cost for o in hist])
+        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], past))
         est = estimate_location(ll[order, 0], ll[order, 1], prob[order])
         right.append(distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M)
     return np.array(feats).reshape(-1, len(SEQUENCE)), np.array(right, bool)
@@ -259,7 +258,7 @@ def sequence_examples(
     params: SequenceParams = SequenceParams(),
     lengths: tuple[int, ...] = SEQUENCE_LENGTHS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(features (N, 4), right (N,), off_map (N,))`` of sequence answers: per traverse one
+    """``(features (N, 5), right (N,), off_map (N,))`` of sequence answers: per traverse one
     session on the whole database in time order, and per half one against the database
     without it, that half's queries (off the map) first, then the others; answers between
     one and two radii from the kept images (the map's edge) are not examples."""
@@ -325,9 +324,9 @@ def fit_calibration(
             skipped[key] = f"{int(y.sum())} right of {len(y)} answers: nothing to calibrate on"
             return
         info.update(fitted_on=where, off_map=int(off.sum()), policy=policy.to_dict())
-        share = OFF_MAP_SHARE["sequence" if key.startswith("sequence/") else "burst"]
-        info["off_map_share"] = share
-        cal = fit_with_threshold(x, y, names, target_precision, info, off_map_weight(off, share))
+        info["off_map_share"] = OFF_MAP_SHARE
+        weight = off_map_weight(off, OFF_MAP_SHARE)
+        cal = fit_with_threshold(x, y, names, target_precision, info, weight)
         target[key.rsplit("/", 1)[-1]] = cal.to_dict()
 
     def bursts(rerank: bool):

@@ -12,6 +12,7 @@ from evpr.confidence.features import (
     answer_estimate,
     burst_features,
     competitor,
+    history_cost,
     sequence_features,
     served_order,
 )
@@ -83,9 +84,11 @@ def test_answer_estimate_pools_near_the_first():
 def test_sequence_features():
     ll = _route([0, 1, 30])
     prob = np.array([0.6, 0.3, 0.1])
-    x = sequence_features(ll, prob, 10, cost=np.array([0.1, 0.2, 0.05]))
+    x = sequence_features(ll, prob, 10, cost=np.array([0.1, 0.2, 0.05]), history_cost=0.4)
     assert x.shape == (len(SEQUENCE),)
     assert x[0] == pytest.approx(np.log(0.9 / 0.1))  # belief within 35 m of the best
     assert x[1] == pytest.approx(np.log(0.9) - np.log(0.1 + 1e-9))
     assert x[2] == pytest.approx(np.log(10))
     assert x[3] == 0.0  # the last burst's own best (cost 0.05, 300 m away) disagrees
+    assert x[4] == 0.4  # how well the queries matched, whatever the belief
+    assert history_cost([np.array([0.3, 0.5]), np.array([0.1])]) == pytest.approx(0.2)

@@ -61,7 +61,7 @@ def test_sequence_sessions_enter_the_map():
         fused=False,
         lengths=(5,),
     )
-    assert x.shape[1] == 4 and 2.5 * M < len(y) < 3 * M and 0.7 * M <= off.sum() < M
+    assert x.shape[1] == 5 and 2.5 * M < len(y) < 3 * M and 0.7 * M <= off.sum() < M
     assert y[~off].mean() > y[off].mean()
 
 
