@@ -19,9 +19,10 @@ from evpr.confidence import (
     competitor,
     estimate_location,
     match_weights,
-    served_answer,
+    served_order,
 )
 from evpr.confidence.calibrator import sigmoid
+from evpr.confidence.features import SHORTLIST
 from evpr.confidence.served import fix_decision
 from evpr.datasets.geo import MATCH_RADIUS_M
 from evpr.errors import EvprError, IndexError_
@@ -34,9 +35,9 @@ from service.resources import Resources
 from service.schemas import LocalizeOptions
 
 #: Retrieval candidates always searched, whatever ``top_k``: the distance-ratio test of
-#: ``p_correct`` compares the answer with the best candidate two radii away
-#: (:mod:`evpr.confidence.features`).
-CALIBRATION_DEPTH = 20
+#: ``p_correct`` compares the answer with the best candidate two radii away, in the shortlist
+#: its calibrators were fitted on (:data:`evpr.confidence.features.SHORTLIST`).
+CALIBRATION_DEPTH = SHORTLIST
 
 
 def localize(
@@ -200,7 +201,7 @@ def _p_correct(
     latlon = res.index.locations()[ids]
     logits = edge = None
     if opts.rerank:
-        ans = served_answer(dist, sc.logits, k, distance_weight, sc.edge, ew)
+        ans = int(served_order(dist, sc.logits, k, distance_weight, sc.edge, ew)[0])
         j = competitor(latlon, ans, k, MATCH_RADIUS_M)
         if j is not None and not np.isfinite(sc.logits[j]):
             _score(res, sc, ids, slice(j, j + 1))

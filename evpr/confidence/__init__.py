@@ -16,7 +16,7 @@ from evpr.confidence.features import (
     burst_features,
     competitor,
     sequence_features,
-    served_answer,
+    served_order,
 )
 from evpr.confidence.location import estimate_location, match_weights
 from evpr.confidence.metrics import confidence_report
@@ -35,6 +35,6 @@ __all__ = [
     "fit_with_threshold",
     "match_weights",
     "sequence_features",
-    "served_answer",
+    "served_order",
     "threshold_for_precision",
 ]

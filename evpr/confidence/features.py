@@ -31,6 +31,9 @@ from evpr.confidence.location import estimate_location, match_weights
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
 from evpr.scoring import fused_scores, rerank_order
 
+#: The retrieval shortlist the features read: its first this many candidates (the service
+#: searches at least this deep; the calibrators are fitted on shortlists of this length).
+SHORTLIST = 30
 #: Answers whose agreement with the first one is counted (the service's shortest answer).
 SUPPORT_N = 5
 #: A candidate this many radii from the answer is another place (the distance-ratio test).
@@ -72,18 +75,6 @@ def served_order(
         np.asarray(logits)[:k], np.asarray(sq_dist)[:k], distance_weight, e, edge_weight
     )
     return np.concatenate([top, np.arange(k, n)]).astype(np.int64)
-
-
-def served_answer(
-    sq_dist: np.ndarray,
-    logits: np.ndarray | None,
-    depth: int,
-    distance_weight: float,
-    edge: np.ndarray | None,
-    edge_weight: float,
-) -> int:
-    """Shortlist position of the served first answer (:func:`served_order`'s first)."""
-    return int(served_order(sq_dist, logits, depth, distance_weight, edge, edge_weight)[0])
 
 
 def answer_estimate(
@@ -132,7 +123,8 @@ def burst_features(
     (``logits`` None, names :data:`BURST_RETRIEVAL`), else (7,) (:data:`BURST_RERANK`).
 
     Args:
-        latlon: (S, 2) positions of the retrieval shortlist, retrieval order, degrees.
+        latlon: (S, 2) positions of the retrieval shortlist, retrieval order, degrees (its
+            first :data:`SHORTLIST` are read).
         sq_dist: (S,) their squared descriptor distances (ascending).
         logits: (S,) classifier logits, or None for the retrieval order; only the first
             ``depth`` and the :func:`competitor` need be finite (the rest may be NaN).
@@ -141,8 +133,8 @@ def burst_features(
             ``distance_weight`` 0 (the paper's order) the fused margin is the logit margin.
         edge: (S,) edge costs (px) like ``logits``, or None (no edge check: its gap is 0).
     """
-    ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
-    d = np.asarray(sq_dist, dtype=np.float64)
+    ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)[:SHORTLIST]
+    d = np.asarray(sq_dist, dtype=np.float64)[:SHORTLIST]
     first = served_order(d, logits, depth, distance_weight, edge, edge_weight)[:SUPPORT_N]
     ans = int(first[0])
     far = far_mask(ll, ans, radius_m)

@@ -29,6 +29,7 @@ from evpr.confidence.features import (
     BURST_RETRIEVAL,
     FAR_RADII,
     SEQUENCE,
+    SHORTLIST,
     answer_estimate,
     burst_features,
     history_cost,
@@ -41,8 +42,6 @@ from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
 SEQUENCE_LENGTHS = (5, 10)
-#: Candidates of a query's shortlist (the service's sequence depth; p_correct reads 20+).
-SHORTLIST = 30
 #: How deep rankings are made: the database without a half still fills a shortlist.
 RANKED_DEPTH = 3 * SHORTLIST
 #: Matches pooled into a single burst's estimate (the service's default ``top_k``).
