@@ -5,7 +5,7 @@ duration and length are summed over consecutive samples (rows i, i+1 of frames.c
 both in that split, so that a split made of several stretches does not count the gaps.
 
 Chance level of a split: the mean, over the split's query samples of every traverse, of the
-fraction of the daytime database of the same split within 35 m (paper, Sec. IV-B) of the
+fraction of the daytime database of the same split within 35 m (paper, Sec. IV-C) of the
 query, i.e. the probability that a blind guess is right at Recall@1.
 """
 
