@@ -198,6 +198,7 @@ def _p_correct(
     cal, why = res.models.calibration.burst(bool(opts.rerank), k, distance_weight, ew)
     if cal is None:
         return fix_decision(None, None, why)
+    ids, dist = ids[:SHORTLIST], dist[:SHORTLIST]  # what the features read
     latlon = res.index.locations()[ids]
     logits = edge = None
     if opts.rerank:
