@@ -31,7 +31,7 @@ class ModelError(EvprError):
     """A checkpoint or model directory is missing, corrupt, or inconsistent."""
 
 
-class IndexError_(EvprError):
+class IndexDirError(EvprError):
     """An index directory is missing, corrupt, or does not match the models."""
 
 

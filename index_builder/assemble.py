@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from evpr import __version__
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.runtime.index_store import (
     CLS_FILE,
     EDGES_FILE,
@@ -68,7 +68,7 @@ def faiss_message(exc: BaseException) -> str:
 
 
 def make_index(factory: str, dim: int) -> Any:
-    """``faiss.index_factory(dim, factory, L2)``; raises :class:`IndexError_` for a bad string.
+    """``faiss.index_factory(dim, factory, L2)``; raises :class:`IndexDirError` for a bad string.
 
     IVF-PQ's polysemous training is switched off: only polysemous (Hamming-filtered) search
     uses it, and it made training ~7x slower (65 s vs 10 s CPU for 10k vectors, PQ32).
@@ -78,7 +78,7 @@ def make_index(factory: str, dim: int) -> Any:
         index = faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
     except RuntimeError as exc:
         msg = faiss_message(exc)
-        raise IndexError_(
+        raise IndexDirError(
             f"bad FAISS factory string {factory!r} for {dim}-d descriptors ({msg}); "
             "e.g. Flat, HNSW32, PCAW256,IVF1024,PQ32"
         ) from None
@@ -137,7 +137,7 @@ def train_index(index: Any, sample: np.ndarray, factory: str) -> None:
         index.train(np.ascontiguousarray(sample, dtype=np.float32))
     except RuntimeError as exc:
         msg = faiss_message(exc)
-        raise IndexError_(
+        raise IndexDirError(
             f"cannot train {factory!r} on {len(sample)} descriptors ({msg}); "
             "use a smaller nlist/PQ or the exact 'Flat' index for a database this small"
         ) from None
@@ -185,11 +185,11 @@ def assemble(
     if index is None:
         index = make_index(factory, retr_dim)
     elif index.ntotal != 0 or not index.is_trained:
-        raise IndexError_("assemble needs an empty, trained index to fill")
+        raise IndexDirError("assemble needs an empty, trained index to fill")
     needs_training = not index.is_trained
     if needs_training:
         if train_sample is None:
-            raise IndexError_(f"factory {factory!r} needs training descriptors")
+            raise IndexDirError(f"factory {factory!r} needs training descriptors")
         train_index(index, train_sample, factory)
     feats = np.lib.format.open_memmap(
         dest / CLS_FILE, mode="w+", dtype=np.float16, shape=(count, cls_dim)
@@ -209,12 +209,12 @@ def assemble(
             if n == 0:
                 continue
             if retr.shape != (n, retr_dim) or cls.shape != (n, cls_dim):
-                raise IndexError_(
+                raise IndexDirError(
                     f"part of {n} rows has descriptors {retr.shape} and features {cls.shape}, "
                     f"expected (n, {retr_dim}) and (n, {cls_dim})"
                 )
             if row + n > count:
-                raise IndexError_(f"more than the announced {count} rows")
+                raise IndexDirError(f"more than the announced {count} rows")
             index.add(np.ascontiguousarray(retr, dtype=np.float32))
             feats[row : row + n] = np.asarray(cls, dtype=np.float16)
             if edge_rows is not None:
@@ -225,12 +225,12 @@ def assemble(
                     [_row(row + j, r) for j, r in enumerate(records)],
                 )
             except sqlite3.IntegrityError as exc:
-                raise IndexError_(
+                raise IndexDirError(
                     f"duplicate image id in rows {row}..{row + n - 1} ({exc})"
                 ) from None
             row += n
         if row != count:
-            raise IndexError_(f"got {row} rows, expected {count}")
+            raise IndexDirError(f"got {row} rows, expected {count}")
         con.commit()
     finally:
         con.close()
@@ -274,7 +274,7 @@ def _split_part(
     retr, cls, records, *rest = part
     if (edges is not None) != (len(rest) == 1) or len(rest) > 1:
         want = "(retr, cls, records, edges)" if edges is not None else "(retr, cls, records)"
-        raise IndexError_(f"a part has {len(part)} items, expected {want}")
+        raise IndexDirError(f"a part has {len(part)} items, expected {want}")
     return retr, cls, records, (rest[0] if rest else None)
 
 
@@ -282,7 +282,7 @@ def _check_packed(packed: Any, n: int, row_shape: tuple[int, ...]) -> np.ndarray
     """A part's packed edge maps, checked: uint8 ``(n, *row_shape)``."""
     arr = np.asarray(packed)
     if arr.dtype != np.uint8 or arr.shape != (n, *row_shape):
-        raise IndexError_(
+        raise IndexDirError(
             f"part of {n} rows has edge maps {arr.dtype} {arr.shape}, expected uint8 "
             f"(n, {', '.join(map(str, row_shape))}) (packed, the manifest's edge grid)"
         )

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexError_, ModelError
+from evpr.errors import EvprError, IndexDirError, ModelError
 from evpr.events.edges import EdgeConfig
 from evpr.runtime.index_store import EdgeLayout, read_manifest, sha256_file
 from index_builder.assemble import assemble, make_index
@@ -106,7 +106,7 @@ def _check_factory(factory: str, search_params: str | None, dim: int) -> None:
             faiss.ParameterSpace().set_index_parameters(index, search_params)
         except RuntimeError as exc:
             msg = str(exc).strip().splitlines()[-1].rsplit(":", 1)[-1].strip()
-            raise IndexError_(
+            raise IndexDirError(
                 f"bad --search-params {search_params!r} for {factory!r} ({msg})"
             ) from None
 
@@ -118,8 +118,8 @@ def _up_to_date(
     something else (so that nothing is replaced without ``--overwrite``)."""
     try:
         m = read_manifest(out)
-    except IndexError_ as exc:
-        raise IndexError_(
+    except IndexDirError as exc:
+        raise IndexDirError(
             f"{out} exists and is not a valid index ({exc}); pass --overwrite"
         ) from None
     diffs = []
@@ -140,7 +140,7 @@ def _up_to_date(
     elif (m["edges"] or {}).get("config") != _edge_config(ident["model_json"]):
         diffs.append("edge-check parameters")
     if diffs:
-        raise IndexError_(
+        raise IndexDirError(
             f"{out} exists, built with different {', '.join(diffs)}; pass --overwrite to rebuild"
         )
     return True
@@ -218,13 +218,15 @@ def main(
     """
     t_start = time.perf_counter()
     if batch_size < 1 or shard_size < 1:
-        raise IndexError_(f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}")
+        raise IndexDirError(
+            f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}"
+        )
     if train_size is not None and train_size < 1:
-        raise IndexError_(f"--train-size must be >= 1, got {train_size}")
+        raise IndexDirError(f"--train-size must be >= 1, got {train_size}")
     if threads is not None and threads < 1:
-        raise IndexError_(f"--threads must be >= 1, got {threads}")
+        raise IndexDirError(f"--threads must be >= 1, got {threads}")
     if workers is not None and ray is None:
-        raise IndexError_(
+        raise IndexDirError(
             "--workers sets the embedding actors of --ray; a local build is one process"
         )
     workers = 2 if workers is None else workers
@@ -289,7 +291,7 @@ def main(
             bad = [b for m in metas for b in m["bad"]]
             count = sum(counts)
             if count == 0:
-                raise IndexError_(f"none of the {len(records)} database images could be read")
+                raise IndexDirError(f"none of the {len(records)} database images could be read")
             if bad:
                 log.warning(
                     "skipped %d unreadable or missing images (listed in the manifest)", len(bad)

@@ -149,12 +149,12 @@ def _add(args: argparse.Namespace) -> int:
 
 
 def _remove(args: argparse.Namespace) -> int:
-    from evpr.errors import IndexError_
+    from evpr.errors import IndexDirError
     from index_builder.update import read_ids, remove
 
     ids = read_ids(args.ids, args.ids_file)
     if not ids:
-        raise IndexError_("give the ids to remove: --ids ID [ID ...] or --ids-file FILE")
+        raise IndexDirError("give the ids to remove: --ids ID [ID ...] or --ids-file FILE")
     print(remove(args.index_dir, ids, missing_ok=args.missing_ok))
     return 0
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.events.edges import pack_edges
 from index_builder.shards import Shard, WorkDir
 from index_builder.sources import BadImageError, ImageRecord, read_image
@@ -76,11 +76,11 @@ def embed_shard(
             retr, cls = bundle.embed_images(images)
             retr, cls = np.asarray(retr, dtype=np.float32), np.asarray(cls, dtype=np.float32)
             if retr.shape[0] != len(images) or cls.shape[0] != len(images):
-                raise IndexError_(
+                raise IndexDirError(
                     f"the model returned {retr.shape[0]} descriptors for {len(images)} images"
                 )
             if not (np.isfinite(retr).all() and np.isfinite(cls).all()):
-                raise IndexError_(
+                raise IndexDirError(
                     f"the model produced NaN/inf for database rows {kept[0]}..{kept[-1]}"
                 )
             retr_parts.append(retr)
@@ -100,7 +100,7 @@ def _packed_edges(bundle: Any, images: Sequence[np.ndarray]) -> np.ndarray:
     """uint8 (B, h, ceil(w/8)): ``bundle.image_edges(images)`` (bool (B, h, w)), packed."""
     edges = np.asarray(bundle.image_edges(images))
     if edges.ndim != 3 or edges.shape[0] != len(images):
-        raise IndexError_(f"the model returned edge maps {edges.shape} for {len(images)} images")
+        raise IndexDirError(f"the model returned edge maps {edges.shape} for {len(images)} images")
     return pack_edges(edges)
 
 

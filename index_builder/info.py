@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.runtime.index_store import EdgeLayout, data_files, read_manifest
 
 
@@ -62,7 +62,7 @@ def _edges(m: dict[str, Any], index_dir: Path) -> dict[str, Any] | None:
         return None
     try:
         lay = EdgeLayout.from_manifest(m["edges"], index_dir)
-    except IndexError_ as exc:
+    except IndexDirError as exc:
         return {"error": str(exc)}
     return lay.to_manifest()
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evpr.errors import EvprError, IndexError_
+from evpr.errors import EvprError, IndexDirError
 from index_builder.embed import embed_shard, embedding_stats, shards_to_do
 from index_builder.shards import WorkDir
 from index_builder.sources import ImageRecord
@@ -50,7 +50,7 @@ def import_ray():
         import ray
         import ray.data  # noqa: F401
     except ImportError:
-        raise IndexError_(f"evpr index build --ray needs Ray; {RAY_HINT}") from None
+        raise IndexDirError(f"evpr index build --ray needs Ray; {RAY_HINT}") from None
     return ray
 
 
@@ -130,7 +130,7 @@ def embed_all_ray(
     plus ``steady_images_per_s``: the rate after the first shard arrived, once the actors are
     up (``images_per_s`` includes starting them and loading their models)."""
     if workers < 1:
-        raise IndexError_(f"--workers must be >= 1, got {workers}")
+        raise IndexDirError(f"--workers must be >= 1, got {workers}")
     ray = import_ray()
     todo, total = shards_to_do(records, work, shard_size)
     if not todo:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ class WorkDir:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             self._lock.close()
-            raise IndexError_(
+            raise IndexDirError(
                 f"{self.path}: another build of this index is running (work directory locked)"
             ) from None
         work = self.path / "work.json"
@@ -111,7 +111,7 @@ class WorkDir:
         try:
             return json.loads(self._name(i, "json").read_text())
         except (OSError, ValueError) as exc:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{self.path}: shard {i} is unreadable ({exc}); rebuild with --no-resume"
             ) from None
 
@@ -124,11 +124,11 @@ class WorkDir:
                 f: np.load(self._name(i, ext), mmap_mode=mode) for ext, (f, _) in _ARRAYS.items()
             }
         except (OSError, ValueError) as exc:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{self.path}: shard {i} is unreadable ({exc}); rebuild with --no-resume"
             ) from None
         if any(len(a) != len(meta["rows"]) for a in arrays.values()):
-            raise IndexError_(f"{self.path}: shard {i} is inconsistent; rebuild with --no-resume")
+            raise IndexDirError(f"{self.path}: shard {i} is inconsistent; rebuild with --no-resume")
         return Shard(rows=list(meta["rows"]), bad=list(meta["bad"]), **arrays)
 
     def close(self, remove: bool = False) -> None:

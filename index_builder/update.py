@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.runtime.index_store import META_FILE, EdgeLayout, IndexStore, import_faiss
 from index_builder.assemble import Part, assemble, faiss_message
 from index_builder.atomic import cleanup_stale, staged_dir
@@ -64,7 +64,7 @@ def _reconstructor(index: Any):
             index.reconstruct_n(0, 1)
     except RuntimeError as exc:
         msg = faiss_message(exc)
-        raise IndexError_(
+        raise IndexDirError(
             f"this index type cannot give its vectors back ({msg}); rebuild it with "
             "'evpr index build --overwrite'"
         ) from None
@@ -160,7 +160,7 @@ def add(
     to INDEX_DIR, embedded with ``models`` (the models the index was built with, checked).
 
     Raises:
-        IndexError_: an id already in the index (or twice in the CSV), other models (or other
+        IndexDirError: an id already in the index (or twice in the CSV), other models (or other
             edge-check parameters than the index's edge maps), an index type that cannot give
             its vectors back.
     """
@@ -175,17 +175,17 @@ def add(
     ids = [r.id for r in new]
     if len(set(ids)) != len(ids):
         dup = sorted({i for i in ids if ids.count(i) > 1})[:5]
-        raise IndexError_(f"{images_csv}: ids listed twice: {', '.join(dup)}")
+        raise IndexDirError(f"{images_csv}: ids listed twice: {', '.join(dup)}")
     present = [i for i in ids if store.find(i) is not None]
     if present:
-        raise IndexError_(
+        raise IndexDirError(
             f"{len(present)} id(s) already in {index_dir}: {', '.join(present[:5])} "
             "(remove them first, or give new ids)"
         )
     bundle = ModelBundle.load(models, threads=threads, graphs=store.graphs)
     problem = store.check_models(bundle)
     if problem:
-        raise IndexError_(f"{index_dir} was not built with {models}: {problem}")
+        raise IndexDirError(f"{index_dir} was not built with {models}: {problem}")
     _check_edge_layout(store, bundle, models)
     _warn_without_edges(store)
     n_old = len(store)
@@ -193,7 +193,7 @@ def add(
         shard = embed_shard(bundle, new, n_old, batch_size, skip_bad, pool)
     added = [new[r - n_old] for r in shard.rows]
     if not added:
-        raise IndexError_(f"none of the {len(new)} images of {images_csv} could be read")
+        raise IndexDirError(f"none of the {len(new)} images of {images_csv} could be read")
     records = _rows(index_dir)
     keep = np.arange(n_old)
 
@@ -225,7 +225,7 @@ def remove(index_dir: Path, ids: Sequence[str], missing_ok: bool = False) -> Pat
     """Remove the images with these ids from INDEX_DIR (rows renumbered, order kept).
 
     Raises:
-        IndexError_: an id the index does not list (unless ``missing_ok``), or removing all.
+        IndexDirError: an id the index does not list (unless ``missing_ok``), or removing all.
     """
     t0 = time.perf_counter()
     index_dir = Path(index_dir).absolute()
@@ -236,14 +236,14 @@ def remove(index_dir: Path, ids: Sequence[str], missing_ok: bool = False) -> Pat
         hit = store.find(i)
         (unknown.append(i) if hit is None else rows.append(int(hit["row"])))
     if unknown and not missing_ok:
-        raise IndexError_(f"{len(unknown)} id(s) not in {index_dir}: {', '.join(unknown[:5])}")
+        raise IndexDirError(f"{len(unknown)} id(s) not in {index_dir}: {', '.join(unknown[:5])}")
     if not rows:
         log.info("nothing to remove from %s", index_dir)
         return index_dir
     n_old = len(store)
     keep = np.setdiff1d(np.arange(n_old), np.asarray(rows))
     if len(keep) == 0:
-        raise IndexError_(f"removing all {n_old} images would leave an empty index")
+        raise IndexDirError(f"removing all {n_old} images would leave an empty index")
     _warn_without_edges(store)
     records = _rows(index_dir)
     update = {
@@ -270,7 +270,7 @@ def _check_edge_layout(store: IndexStore, bundle: Any, models: Path) -> None:
         return
     theirs = EdgeLayout.of_bundle(bundle)
     if theirs != store.edge_layout:
-        raise IndexError_(
+        raise IndexDirError(
             f"{store.index_dir}'s edge maps were computed with other edge-check parameters "
             f"({store.edge_layout.to_manifest()}) than {models} gives ({theirs.to_manifest()}); "
             "rebuild the index ('evpr index build --overwrite')"

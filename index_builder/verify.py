@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexError_
+from evpr.errors import EvprError, IndexDirError
 from evpr.runtime.index_store import IndexStore, checksum_problems, read_manifest, sha256_file
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ def verify(index_dir: str | os.PathLike, models: str | os.PathLike | None = None
     index_dir = Path(index_dir)
     try:
         manifest = read_manifest(index_dir)
-    except IndexError_ as exc:
+    except IndexDirError as exc:
         return [str(exc)]
     problems = checksum_problems(index_dir, manifest)
     if not problems:  # the structural checks need readable files
@@ -72,9 +72,9 @@ def verify(index_dir: str | os.PathLike, models: str | os.PathLike | None = None
 
 
 def main(index_dir: str | os.PathLike, models: str | os.PathLike | None = None) -> Path:
-    """Verify ``index_dir``; raises :class:`IndexError_` naming every problem found."""
+    """Verify ``index_dir``; raises :class:`IndexDirError` naming every problem found."""
     problems = verify(index_dir, models)
     if problems:
-        raise IndexError_(f"{index_dir}: verification failed: " + "; ".join(problems))
+        raise IndexDirError(f"{index_dir}: verification failed: " + "; ".join(problems))
     log.info("%s: OK", index_dir)
     return Path(index_dir)

@@ -25,7 +25,7 @@ from evpr.confidence.calibrator import sigmoid
 from evpr.confidence.features import SHORTLIST
 from evpr.confidence.served import fix_decision
 from evpr.datasets.geo import MATCH_RADIUS_M
-from evpr.errors import EvprError, IndexError_
+from evpr.errors import EvprError, IndexDirError
 from evpr.events.edges import edge_costs, frame_edges
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
@@ -268,7 +268,7 @@ def localize_with_shortlist(
 
     n = len(res.index)
     if n == 0:
-        raise IndexError_(f"the index {res.index_dir} is empty")
+        raise IndexDirError(f"the index {res.index_dir} is empty")
     depth = min(max(top_k, rerank_depth) if opts.rerank else top_k, n)
     depth = min(max(depth, shortlist), n)  # what ranking and a session need
     searched = min(max(depth, CALIBRATION_DEPTH), n)  # and p_correct's far candidate
@@ -277,7 +277,7 @@ def localize_with_shortlist(
     keep = ids >= 0
     dist, ids = dist[keep], ids[keep]
     if len(ids) == 0:
-        raise IndexError_(f"the index {res.index_dir} returned no candidates")
+        raise IndexDirError(f"the index {res.index_dir} returned no candidates")
     short_dist, short_ids = dist.astype(np.float64), ids
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3

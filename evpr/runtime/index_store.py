@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexError_
+from evpr.errors import EvprError, IndexDirError
 from evpr.events.edges import EdgeConfig, unpack_edges
 from evpr.runtime.backends import graphs_of
 from evpr.runtime.hashing import sha256_file
@@ -103,7 +103,7 @@ class EdgeLayout:
 
     @classmethod
     def from_manifest(cls, block: Any, where: Path | str = MANIFEST_FILE) -> EdgeLayout:
-        """Parse an ``edges`` block; raises :class:`IndexError_` naming what is wrong."""
+        """Parse an ``edges`` block; raises :class:`IndexDirError` naming what is wrong."""
         try:
             if not isinstance(block, dict):
                 raise TypeError(f"not an object: {block!r}")
@@ -117,9 +117,9 @@ class EdgeLayout:
                 EdgeConfig.from_dict(block["config"]),
             )
         except (EvprError, KeyError, TypeError, ValueError) as exc:
-            raise IndexError_(f"{where}: bad 'edges' block ({exc})") from None
+            raise IndexDirError(f"{where}: bad 'edges' block ({exc})") from None
         if (layout.width, layout.height) != layout.config.grid(fw, fh):
-            raise IndexError_(
+            raise IndexDirError(
                 f"{where}: 'edges' grid {layout.width} x {layout.height} is not the check's grid "
                 f"{layout.config.grid(fw, fh)} of frame grid {fw} x {fh}"
             )
@@ -141,25 +141,25 @@ def import_faiss() -> Any:
 
 
 def read_manifest(index_dir: str | os.PathLike) -> dict[str, Any]:
-    """Parse ``INDEX_DIR/manifest.json``; raises :class:`IndexError_` naming what is wrong."""
+    """Parse ``INDEX_DIR/manifest.json``; raises :class:`IndexDirError` naming what is wrong."""
     index_dir = Path(index_dir)
     if not index_dir.is_dir():
-        raise IndexError_(f"{index_dir}: no such index directory")
+        raise IndexDirError(f"{index_dir}: no such index directory")
     path = index_dir / MANIFEST_FILE
     try:
         manifest = json.loads(path.read_text())
     except FileNotFoundError:
-        raise IndexError_(
+        raise IndexDirError(
             f"{path}: missing (not an index directory, or an unfinished build)"
         ) from None
     except (OSError, ValueError) as exc:
-        raise IndexError_(f"{path}: unreadable JSON ({exc})") from None
+        raise IndexDirError(f"{path}: unreadable JSON ({exc})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-        raise IndexError_(f"{path}: format is {got!r}, expected {FORMAT!r}")
+        raise IndexDirError(f"{path}: format is {got!r}, expected {FORMAT!r}")
     for key in ("factory", "count", "retrieval_dim", "cls_dim", "checksums"):
         if key not in manifest:
-            raise IndexError_(f"{path}: missing key {key!r}")
+            raise IndexDirError(f"{path}: missing key {key!r}")
     return manifest
 
 
@@ -174,7 +174,7 @@ def _read_faiss(faiss, path: Path, mmap_index: bool):
             if mmap_index and k + 1 < len(tries) and "mmap only supported" in str(exc):
                 continue  # IVF: its inverted lists are mapped by IO_FLAG_MMAP alone
             msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "?"
-            raise IndexError_(f"{path}: unreadable FAISS index ({msg})") from None
+            raise IndexDirError(f"{path}: unreadable FAISS index ({msg})") from None
     raise AssertionError("unreachable")
 
 
@@ -209,7 +209,7 @@ class IndexStore:
                 uri, uri=True, check_same_thread=False
             )
         except sqlite3.Error as exc:
-            raise IndexError_(f"{index_dir / META_FILE}: cannot open ({exc})") from None
+            raise IndexDirError(f"{index_dir / META_FILE}: cannot open ({exc})") from None
         self._con_lock = threading.Lock()
         self._cache_lock = threading.Lock()
         self._locations: np.ndarray | None = None
@@ -240,7 +240,7 @@ class IndexStore:
         without edge maps: :attr:`has_edges` is False.
 
         Raises:
-            IndexError_: a file is missing, unreadable, or the counts/dims/checksums disagree.
+            IndexDirError: a file is missing, unreadable, or the counts/dims/checksums disagree.
         """
         faiss = import_faiss()
         index_dir = Path(index_dir)
@@ -250,11 +250,11 @@ class IndexStore:
             layout = EdgeLayout.from_manifest(manifest["edges"], index_dir / MANIFEST_FILE)
         missing = [n for n in data_files(manifest) if not (index_dir / n).is_file()]
         if missing:
-            raise IndexError_(f"{index_dir}: missing file(s) {', '.join(missing)}")
+            raise IndexDirError(f"{index_dir}: missing file(s) {', '.join(missing)}")
         if verify:
             problems = checksum_problems(index_dir, manifest)
             if problems:
-                raise IndexError_(f"{index_dir}: {'; '.join(problems)}")
+                raise IndexDirError(f"{index_dir}: {'; '.join(problems)}")
         index = _read_faiss(faiss, index_dir / INDEX_FILE, mmap_index)
         feats = _load_npy(index_dir / CLS_FILE)
         edges = None if layout is None else _load_npy(index_dir / EDGES_FILE)
@@ -265,7 +265,7 @@ class IndexStore:
             try:
                 faiss.ParameterSpace().set_index_parameters(index, params)
             except RuntimeError as exc:
-                raise IndexError_(
+                raise IndexDirError(
                     f"{index_dir}: bad search parameters {params!r} ({exc})"
                 ) from None
         log.debug("opened index %s: %d vectors, %s", index_dir, len(store), manifest["factory"])
@@ -275,19 +275,19 @@ class IndexStore:
         m, d = self.manifest, self.index_dir
         n, dr, f = int(m["count"]), int(m["retrieval_dim"]), int(m["cls_dim"])
         if self._index.ntotal != n:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{d / INDEX_FILE}: holds {self._index.ntotal} vectors, manifest count is {n}"
             )
         if self._index.d != dr:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{d / INDEX_FILE}: dimension {self._index.d}, manifest retrieval_dim is {dr}"
             )
         if self._cls.dtype != np.float16 or self._cls.ndim != 2:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{d / CLS_FILE}: expected float16 (N, F), got {self._cls.dtype} {self._cls.shape}"
             )
         if self._cls.shape != (n, f):
-            raise IndexError_(
+            raise IndexDirError(
                 f"{d / CLS_FILE}: shape {self._cls.shape}, manifest says ({n}, {f}) (count, cls_dim)"
             )
         if self._edge_layout is not None:
@@ -295,7 +295,7 @@ class IndexStore:
             e = self._edges
             if e is None or e.dtype != np.uint8 or e.shape != want:
                 got = "nothing" if e is None else f"{e.dtype} {e.shape}"
-                raise IndexError_(
+                raise IndexDirError(
                     f"{d / EDGES_FILE}: expected uint8 {want} (count, h, ceil(w/8) of the "
                     f"manifest's {self._edge_layout.width} x {self._edge_layout.height} "
                     f"edge grid), got {got}"
@@ -303,9 +303,9 @@ class IndexStore:
         try:
             rows = self._query("SELECT COUNT(*), MIN(row), MAX(row) FROM images")[0]
         except sqlite3.DatabaseError as exc:
-            raise IndexError_(f"{d / META_FILE}: unreadable SQLite metadata ({exc})") from None
+            raise IndexDirError(f"{d / META_FILE}: unreadable SQLite metadata ({exc})") from None
         if rows[0] != n or (n and (rows[1] != 0 or rows[2] != n - 1)):
-            raise IndexError_(
+            raise IndexDirError(
                 f"{d / META_FILE}: {rows[0]} rows (ids {rows[1]}..{rows[2]}), manifest count is {n}"
             )
 
@@ -313,7 +313,7 @@ class IndexStore:
         """All rows of one metadata query (thread-safe)."""
         with self._con_lock:
             if self._con is None:
-                raise IndexError_(f"{self.index_dir}: the index store is closed")
+                raise IndexDirError(f"{self.index_dir}: the index store is closed")
             return self._con.execute(sql, params).fetchall()
 
     # -- queries ---------------------------------------------------------------------------
@@ -354,14 +354,16 @@ class IndexStore:
         if q.ndim == 1:
             q = q[None]
         if q.ndim != 2 or q.shape[1] != self.retrieval_dim:
-            raise IndexError_(
+            raise IndexDirError(
                 f"query descriptors must be (B, {self.retrieval_dim}), got shape {q.shape}"
             )
         if not np.isfinite(q).all():
-            raise IndexError_("query descriptors contain NaN or inf")
+            raise IndexDirError("query descriptors contain NaN or inf")
         k = min(int(k), len(self))
         if k < 1:
-            raise IndexError_(f"k must be >= 1 and the index non-empty (k={k}, count={len(self)})")
+            raise IndexDirError(
+                f"k must be >= 1 and the index non-empty (k={k}, count={len(self)})"
+            )
         dist, ids = self._index.search(np.ascontiguousarray(q), k)
         return dist, ids
 
@@ -369,7 +371,7 @@ class IndexStore:
         arr = np.asarray(ids, dtype=np.int64)
         if arr.size and (arr.min() < 0 or arr.max() >= len(self)):
             bad = arr[(arr < 0) | (arr >= len(self))].ravel()[:5].tolist()
-            raise IndexError_(f"ids out of range 0..{len(self) - 1}: {bad}")
+            raise IndexDirError(f"ids out of range 0..{len(self) - 1}: {bad}")
         return arr
 
     def cls_features(self, ids: Any) -> np.ndarray:
@@ -403,10 +405,10 @@ class IndexStore:
         """Packed edge maps of rows ``ids``: uint8 ``ids.shape + (h, ceil(w/8))`` (as stored).
 
         Raises:
-            IndexError_: the index has no edge maps, or an id is out of range.
+            IndexDirError: the index has no edge maps, or an id is out of range.
         """
         if self._edges is None:
-            raise IndexError_(
+            raise IndexDirError(
                 f"{self.index_dir} has no edge maps (built before the edge check): the edge "
                 "check is unavailable for it; rebuild it with 'evpr index build --overwrite'"
             )
@@ -417,7 +419,7 @@ class IndexStore:
         (K, h, w), for :func:`evpr.events.edges.edge_costs`.
 
         Raises:
-            IndexError_: the index has no edge maps, or an id is out of range.
+            IndexDirError: the index has no edge maps, or an id is out of range.
         """
         packed = self.packed_edges(ids)
         assert self._edge_layout is not None  # packed_edges raised otherwise
@@ -544,11 +546,11 @@ class IndexStore:
 
 
 def _load_npy(path: Path) -> np.ndarray:
-    """``np.load`` memory-mapped read-only; :class:`IndexError_` when unreadable/truncated."""
+    """``np.load`` memory-mapped read-only; :class:`IndexDirError` when unreadable/truncated."""
     try:
         return np.load(path, mmap_mode="r")
     except (OSError, ValueError) as exc:
-        raise IndexError_(f"{path}: unreadable .npy ({exc})") from None
+        raise IndexDirError(f"{path}: unreadable .npy ({exc})") from None
 
 
 def _gather(rows: np.ndarray, ids: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ import pytest
 from index_testutil import CLS_DIM, RETR_DIM, image_db, small_dataset
 
 import index_builder.embed as embed_mod
-from evpr.errors import EvprError, IndexError_
+from evpr.errors import EvprError, IndexDirError
 from evpr.runtime.hashing import sha256_file
 from evpr.runtime.index_store import IndexStore
 from evpr.runtime.models import ModelBundle
@@ -88,15 +88,15 @@ def test_compressed_factories(toy_models, tmp_path, factory, params):
 
 def test_bad_factory_fails_before_embedding(toy_models, db_csv, tmp_path, monkeypatch):
     monkeypatch.setattr(embed_mod, "embed_shard", lambda *a, **k: pytest.fail("embedded"))
-    with pytest.raises(IndexError_, match="bad FAISS factory string 'IVFxyz'"):
+    with pytest.raises(IndexDirError, match="bad FAISS factory string 'IVFxyz'"):
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", factory="IVFxyz")
-    with pytest.raises(IndexError_, match="could not set parameter nprobe"):  # not when served
+    with pytest.raises(IndexDirError, match="could not set parameter nprobe"):  # not when served
         build_main(
             images_csv=db_csv, models=toy_models, out=tmp_path / "idx", search_params="nprobe=4"
         )
-    with pytest.raises(IndexError_, match="train-size"):
+    with pytest.raises(IndexDirError, match="train-size"):
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", train_size=-5)
-    with pytest.raises(IndexError_, match="cannot train 'IVF64,Flat' on 40"):
+    with pytest.raises(IndexDirError, match="cannot train 'IVF64,Flat' on 40"):
         monkeypatch.undo()
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "idx", factory="IVF64,Flat")
     assert not (tmp_path / "idx").exists()
@@ -107,11 +107,11 @@ def test_skip_existing_and_overwrite(toy_models, db_csv, tmp_path):
     before = json.loads((out / "manifest.json").read_text())
     assert build_main(images_csv=db_csv, models=toy_models, out=out) == out
     assert json.loads((out / "manifest.json").read_text()) == before  # kept, not rebuilt
-    with pytest.raises(IndexError_, match=r"different factory \('Flat'\); pass --overwrite"):
+    with pytest.raises(IndexDirError, match=r"different factory \('Flat'\); pass --overwrite"):
         build_main(images_csv=db_csv, models=toy_models, out=out, factory="HNSW8")
     build_main(images_csv=db_csv, models=toy_models, out=out, factory="HNSW8", overwrite=True)
     assert IndexStore.load(out).factory == "HNSW8"
-    with pytest.raises(IndexError_, match="different search parameters"):  # not a silent no-op
+    with pytest.raises(IndexDirError, match="different search parameters"):  # not a silent no-op
         build_main(
             images_csv=db_csv,
             models=toy_models,
@@ -119,12 +119,12 @@ def test_skip_existing_and_overwrite(toy_models, db_csv, tmp_path):
             factory="HNSW8",
             search_params="efSearch=8",
         )
-    with pytest.raises(IndexError_, match="could not set parameter nprobe"):  # checked first
+    with pytest.raises(IndexDirError, match="could not set parameter nprobe"):  # checked first
         build_main(
             images_csv=db_csv, models=toy_models, out=out, factory="HNSW8", search_params="nprobe=4"
         )
     (tmp_path / "other").mkdir()
-    with pytest.raises(IndexError_, match="exists and is not a valid index"):
+    with pytest.raises(IndexDirError, match="exists and is not a valid index"):
         build_main(images_csv=db_csv, models=toy_models, out=tmp_path / "other")
 
 

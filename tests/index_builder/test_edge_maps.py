@@ -14,7 +14,7 @@ import pytest
 from index_testutil import image_db, write_csv, write_images, write_toy_models
 
 import index_builder.embed as embed_mod
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.runtime.hashing import sha256_file
 from evpr.runtime.index_store import EDGES_FILE, IndexStore
 from evpr.runtime.models import ModelBundle
@@ -85,7 +85,7 @@ def test_build_writes_edge_maps(toy_models, db_csv, tmp_path, bundle):
     assert got.any(axis=(1, 2)).all()  # the blocky images have edges
     assert not np.array_equal(got[0], got[1])
     assert store.edges([]).shape == (0, h, w)
-    with pytest.raises(IndexError_, match="out of range"):
+    with pytest.raises(IndexDirError, match="out of range"):
         store.edges([40])
     assert f"{w} x {h}" in format_info(info(out)) and info(out)["edges"] == m["edges"]
 
@@ -150,7 +150,7 @@ def test_old_index_without_edges(toy_models, db_csv, tmp_path, caplog):
     _strip_edges(out)
     store = IndexStore.load(out, verify=True)
     assert not store.has_edges and store.edge_config is None and store.edge_grid is None
-    with pytest.raises(IndexError_, match="no edge maps.*rebuild"):
+    with pytest.raises(IndexDirError, match="no edge maps.*rebuild"):
         store.edges([0])
     assert store.search(store.faiss_index.reconstruct_n(0, 1), 1)[1][0, 0] == 0
     store.close()
@@ -178,9 +178,9 @@ def test_other_edge_parameters(toy_models, db_csv, tmp_path):
     other = write_toy_models(tmp_path / "other")  # the same graphs
     mj = json.loads((other / "model.json").read_text())
     (other / "model.json").write_text(json.dumps({**mj, "edge_check": {"downsample": 4}}))
-    with pytest.raises(IndexError_, match="different edge-check parameters; pass --overwrite"):
+    with pytest.raises(IndexDirError, match="different edge-check parameters; pass --overwrite"):
         build_main(images_csv=db_csv, models=other, out=out)
-    with pytest.raises(IndexError_, match="other edge-check parameters"):
+    with pytest.raises(IndexDirError, match="other edge-check parameters"):
         add(out, _new_images_csv(tmp_path / "new", 2), other)
     build_main(images_csv=db_csv, models=other, out=out, overwrite=True)
     store = IndexStore.load(out, verify=True)
@@ -195,10 +195,10 @@ def test_corrupt_edge_maps_are_caught(toy_models, db_csv, tmp_path):
     IndexStore.load(out)  # structurally fine: only the checksum tells
     assert any(p.startswith(f"{EDGES_FILE} sha256") for p in verify(out))
     path.write_bytes(data[: len(data) // 2])  # truncated
-    with pytest.raises(IndexError_, match=f"{EDGES_FILE}: unreadable"):
+    with pytest.raises(IndexDirError, match=f"{EDGES_FILE}: unreadable"):
         IndexStore.load(out)
     assert verify(out)
     path.unlink()
-    with pytest.raises(IndexError_, match=f"missing file.*{EDGES_FILE}"):
+    with pytest.raises(IndexDirError, match=f"missing file.*{EDGES_FILE}"):
         IndexStore.load(out)
     assert f"{EDGES_FILE} is missing" in verify(out)

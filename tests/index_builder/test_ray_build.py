@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from index_testutil import image_db
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from index_builder.build import main as build_main
 
 ray = pytest.importorskip("ray")
@@ -177,12 +177,12 @@ def test_bad_image_on_ray(local_ray, toy_models, tmp_path):
 
 
 def test_workers_without_ray_is_an_error(db, toy_models, tmp_path):
-    with pytest.raises(IndexError_, match="--workers sets the embedding actors of --ray"):
+    with pytest.raises(IndexDirError, match="--workers sets the embedding actors of --ray"):
         build_main(images_csv=db, models=toy_models, out=tmp_path / "idx", workers=4)
 
 
 def test_without_ray_a_clear_error(db, toy_models, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
-    with pytest.raises(IndexError_, match=r"needs Ray; install the scale extra: pip install"):
+    with pytest.raises(IndexDirError, match=r"needs Ray; install the scale extra: pip install"):
         build_main(images_csv=db, models=toy_models, out=tmp_path / "idx", ray="local")
     assert not (tmp_path / "idx").exists()

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.runtime.index_store import IndexStore
 from index_builder.update import add, remove
 
@@ -104,14 +104,14 @@ def test_update_errors(index_copy, new_images_csv, tiny_models, tmp_path) -> Non
     dup.write_text(
         f"path,lat,lon,id\n{first['path']},{first['lat']},{first['lon']},{first['id']}\n"
     )
-    with pytest.raises(IndexError_, match="already in"):
+    with pytest.raises(IndexDirError, match="already in"):
         add(index_copy, dup, tiny_models)
-    with pytest.raises(IndexError_, match="not in"):
+    with pytest.raises(IndexDirError, match="not in"):
         remove(index_copy, ["no-such-image"])
     remove(index_copy, ["no-such-image"], missing_ok=True)  # nothing to do: no new version
     assert json.loads((index_copy / "manifest.json").read_text()).get("version", 1) == 1
     every = [m["id"] for m in IndexStore.load(index_copy).metadata(np.arange(3))]
-    with pytest.raises(IndexError_, match="empty index"):
+    with pytest.raises(IndexDirError, match="empty index"):
         store = IndexStore.load(index_copy)
         remove(index_copy, [m["id"] for m in store.metadata(np.arange(len(store)))])
     assert every

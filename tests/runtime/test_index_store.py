@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evpr.errors import IndexError_
+from evpr.errors import IndexDirError
 from evpr.events.edges import EdgeConfig, pack_edges
 from evpr.runtime.index_store import EDGES_FILE, EdgeLayout, IndexStore
 from index_builder.assemble import assemble
@@ -97,13 +97,13 @@ def test_search_features_metadata(flat_dir):
 
 def test_bad_queries_and_ids(flat_dir):
     store = IndexStore.load(flat_dir)
-    with pytest.raises(IndexError_, match=r"\(B, 16\)"):
+    with pytest.raises(IndexDirError, match=r"\(B, 16\)"):
         store.search(np.zeros((1, DR + 1), np.float32), 3)
-    with pytest.raises(IndexError_, match="NaN"):
+    with pytest.raises(IndexDirError, match="NaN"):
         store.search(np.full((1, DR), np.nan, np.float32), 3)
-    with pytest.raises(IndexError_, match="out of range"):
+    with pytest.raises(IndexDirError, match="out of range"):
         store.cls_features([0, N])
-    with pytest.raises(IndexError_, match="out of range"):
+    with pytest.raises(IndexDirError, match="out of range"):
         store.metadata([-1])
 
 
@@ -139,12 +139,12 @@ def _copy(src: Path, tmp_path: Path) -> Path:
 def test_missing_file(flat_dir, tmp_path):
     d = _copy(flat_dir, tmp_path)
     (d / "cls_features.f16.npy").unlink()
-    with pytest.raises(IndexError_, match="missing file.*cls_features.f16.npy"):
+    with pytest.raises(IndexDirError, match="missing file.*cls_features.f16.npy"):
         IndexStore.load(d)
     (d / "manifest.json").unlink()
-    with pytest.raises(IndexError_, match="manifest.json: missing"):
+    with pytest.raises(IndexDirError, match="manifest.json: missing"):
         IndexStore.load(d)
-    with pytest.raises(IndexError_, match="no such index directory"):
+    with pytest.raises(IndexDirError, match="no such index directory"):
         IndexStore.load(tmp_path / "nowhere")
 
 
@@ -153,14 +153,14 @@ def test_count_mismatch(flat_dir, tmp_path):
     m = json.loads((d / "manifest.json").read_text())
     m["count"] = N + 1
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(IndexError_, match=f"holds {N} vectors, manifest count is {N + 1}"):
+    with pytest.raises(IndexDirError, match=f"holds {N} vectors, manifest count is {N + 1}"):
         IndexStore.load(d)
 
 
 def test_features_from_another_index(flat_dir, tmp_path):
     d = _copy(flat_dir, tmp_path)
     np.save(d / "cls_features.f16.npy", np.zeros((N - 1, F), np.float16))
-    with pytest.raises(IndexError_, match=r"shape \(199, 6\)"):
+    with pytest.raises(IndexDirError, match=r"shape \(199, 6\)"):
         IndexStore.load(d)
 
 
@@ -173,14 +173,14 @@ def test_bad_checksum_on_verify(flat_dir, tmp_path):
     con.commit()
     con.close()
     IndexStore.load(d)  # structurally fine: only the checksum tells
-    with pytest.raises(IndexError_, match="metadata.sqlite sha256"):
+    with pytest.raises(IndexDirError, match="metadata.sqlite sha256"):
         IndexStore.load(d, verify=True)
 
 
 def test_garbage_index_file(flat_dir, tmp_path):
     d = _copy(flat_dir, tmp_path)
     (d / "index.faiss").write_bytes(b"not an index")
-    with pytest.raises(IndexError_, match="index.faiss: unreadable FAISS index"):
+    with pytest.raises(IndexDirError, match="index.faiss: unreadable FAISS index"):
         IndexStore.load(d)
 
 
@@ -191,7 +191,7 @@ def test_ivf_search_params(tmp_path):
     retr, _, _ = _data()
     _, ids = store.search(retr[:20], 1)
     assert (ids[:, 0] == np.arange(20)).all()  # nprobe = nlist: exhaustive
-    with pytest.raises(IndexError_, match="bad search parameters"):
+    with pytest.raises(IndexDirError, match="bad search parameters"):
         IndexStore.load(d, search_params="nonsense=3")
 
 
@@ -282,7 +282,7 @@ def test_edge_maps(edge_dir):
     np.testing.assert_array_equal(got, edges[ids])
     assert store.edges(ids.reshape(5, 1)).shape == (5, 1, 10, 13)
     assert store.packed_edges(ids).shape == (5, 10, 2)
-    with pytest.raises(IndexError_, match="out of range"):
+    with pytest.raises(IndexDirError, match="out of range"):
         store.edges([N])
 
 
@@ -291,7 +291,7 @@ def test_index_without_edge_maps(flat_dir):
     assert not store.has_edges and store.edge_layout is None
     assert store.edge_config is None and store.edge_grid is None
     assert "edges" not in store.manifest and not (flat_dir / EDGES_FILE).exists()
-    with pytest.raises(IndexError_, match="no edge maps"):
+    with pytest.raises(IndexDirError, match="no edge maps"):
         store.edges([0])
 
 
@@ -300,14 +300,14 @@ def test_edge_maps_of_another_shape(edge_dir, tmp_path):
     packed = pack_edges(_edges())
     for wrong in (packed[:-1], packed[:, :, :1], packed.astype(np.int16)):
         np.save(d / EDGES_FILE, wrong)
-        with pytest.raises(IndexError_, match=r"edges.u1.npy: expected uint8 \(200, 10, 2\)"):
+        with pytest.raises(IndexDirError, match=r"edges.u1.npy: expected uint8 \(200, 10, 2\)"):
             IndexStore.load(d)
     with (d / EDGES_FILE).open("wb") as f:  # a header promising more rows than the file has
         np.lib.format.write_array_header_1_0(
             f, {"descr": "|u1", "fortran_order": False, "shape": (N, 10, 2)}
         )
         f.write(packed[:10].tobytes())
-    with pytest.raises(IndexError_, match="edges.u1.npy: unreadable"):
+    with pytest.raises(IndexDirError, match="edges.u1.npy: unreadable"):
         IndexStore.load(d)
 
 
@@ -317,12 +317,12 @@ def test_corrupt_edge_maps_on_verify(edge_dir, tmp_path):
         f.seek(-1, 2)
         f.write(b"\xff")
     IndexStore.load(d)  # structurally fine: only the checksum tells
-    with pytest.raises(IndexError_, match="edges.u1.npy sha256"):
+    with pytest.raises(IndexDirError, match="edges.u1.npy sha256"):
         IndexStore.load(d, verify=True)
     m = json.loads((d / "manifest.json").read_text())
     del m["checksums"][EDGES_FILE]
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(IndexError_, match="no checksum for edges.u1.npy"):
+    with pytest.raises(IndexDirError, match="no checksum for edges.u1.npy"):
         IndexStore.load(d, verify=True)
 
 
@@ -341,7 +341,7 @@ def test_bad_edges_block(edge_dir, tmp_path, change, message):
     m = json.loads((d / "manifest.json").read_text())
     m["edges"].update(change)
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(IndexError_, match=message):
+    with pytest.raises(IndexDirError, match=message):
         IndexStore.load(d)
 
 
@@ -355,5 +355,5 @@ def test_parts_must_match_the_edge_layout(tmp_path):
     ]
     for i, (parts, layout, message) in enumerate(cases):
         (tmp_path / str(i)).mkdir()
-        with pytest.raises(IndexError_, match=message):
+        with pytest.raises(IndexDirError, match=message):
             assemble(tmp_path / str(i), lambda p=parts: p, N, DR, F, "Flat", edges=layout)
