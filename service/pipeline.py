@@ -19,7 +19,6 @@ from evpr.confidence import (
     competitor,
     estimate_location,
     match_weights,
-    served_order,
 )
 from evpr.confidence.calibrator import sigmoid
 from evpr.confidence.features import SHORTLIST
@@ -187,13 +186,15 @@ def _p_correct(
     dist: np.ndarray,
     ids: np.ndarray,
     k: int,
+    answer: int,
     distance_weight: float,
     edge_weight: float,
     opts: LocalizeOptions,
 ) -> dict:
     """:func:`fix_decision` of the answer, its ``p_correct`` from the model's calibrator of
     the order served (:mod:`evpr.confidence`), scoring the far competitor of the
-    distance-ratio test when the re-ranked candidates hold none."""
+    distance-ratio test when the re-ranked candidates hold none; ``answer``: the shortlist
+    position of the served first answer."""
     ew = edge_weight if sc.edge is not None else 0.0
     cal, why = res.models.calibration.burst(bool(opts.rerank), k, distance_weight, ew)
     if cal is None:
@@ -202,8 +203,7 @@ def _p_correct(
     latlon = res.index.locations()[ids]
     logits = edge = None
     if opts.rerank:
-        ans = int(served_order(dist, sc.logits, k, distance_weight, sc.edge, ew)[0])
-        j = competitor(latlon, ans, k, MATCH_RADIUS_M)
+        j = competitor(latlon, answer, k, MATCH_RADIUS_M)
         if j is not None and not np.isfinite(sc.logits[j]):
             _score(res, sc, ids, slice(j, j + 1))
         logits, edge = sc.logits, sc.edge
@@ -311,7 +311,10 @@ def localize_with_shortlist(
     lon = np.array([m["lon"] for m in matches])
     location = estimate_location(lat, lon, weights, evidence)
     t5 = time.perf_counter()
-    fix = _p_correct(res, scored, short_dist, short_ids, k, distance_weight, edge_weight, opts)
+    answer = int(order[0])
+    fix = _p_correct(
+        res, scored, short_dist, short_ids, k, answer, distance_weight, edge_weight, opts
+    )
     location["p_correct"] = fix.pop("p_correct")
     timings["calibration"] = (time.perf_counter() - t5) * 1e3
     timings["pipeline"] = (time.perf_counter() - t0) * 1e3

@@ -38,6 +38,7 @@ from evpr.confidence.features import (
 )
 from evpr.confidence.location import estimate_location
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
+from evpr.scoring import fused_scores
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
@@ -187,12 +188,10 @@ def burst_examples(
 def sequence_costs_of(sp: RankedSplit, policy: Policy, fused: bool) -> np.ndarray:
     """(Q, S) costs: squared distances, or fused ``d + lambda * e - logit / w`` (the service's
     sessions when they re-rank)."""
-    cost = np.asarray(sp.sq_dist, dtype=np.float64)
     if not fused:
-        return cost
-    if sp.edge is not None and policy.edge_weight:
-        cost = cost + policy.edge_weight * sp.edge
-    return cost - sp.logits / policy.distance_weight
+        return np.asarray(sp.sq_dist, dtype=np.float64)
+    w = policy.distance_weight  # the fused score over -w, in distance units
+    return -fused_scores(sp.logits, sp.sq_dist, w, sp.edge, policy.edge_weight) / w
 
 
 def _session_times(t_s: np.ndarray) -> np.ndarray:

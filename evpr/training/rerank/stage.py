@@ -143,7 +143,6 @@ class RerankStage:
             edges = (store.edges(vq_cache.samples, qmod), store.edges(vdb_cache.samples, dmod))
         self.val = ValSet.build(vdb_cache, vq_cache, cfg.radius_m, edges, store.edge_config)
         self.store = store
-        self.store_edge_config = store.edge_config
         self.epoch, self.step = 0, 0
         self.history: list[dict[str, Any]] = []
         self.best_key: list | None = None
@@ -259,7 +258,7 @@ class RerankStage:
             weights, edge_weights,
         )  # fmt: skip
         if self.val.edge is not None:
-            m["edge_check"] = self.store_edge_config.to_dict()
+            m["edge_check"] = self.store.edge_config.to_dict()
         m["train_auc"] = self.train_auc()
         if self.cfg.residual_weight:
             m["learnt_distance_weight"] = float(F.softplus(self.rho.detach()))
