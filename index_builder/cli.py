@@ -9,20 +9,26 @@ from pathlib import Path
 
 def register(subparsers) -> None:
     """Add ``evpr index`` and its three subcommands to ``subparsers``."""
-    p = subparsers.add_parser("index", help="build, inspect and verify the database index")
+    p = subparsers.add_parser(
+        "index", help="build, inspect, update (add, remove) and verify the database index"
+    )
     sub = p.add_subparsers(dest="index_command", metavar="SUBCOMMAND", required=True)
 
     b = sub.add_parser(
         "build",
         help="embed a database of images and write an INDEX_DIR",
         description="Embed the images of a dataset traverse (--dataset) or of a CSV "
-        "(--images-csv: columns path, lat, lon, optional id, timestamp) with MODEL_DIR's image "
-        "branch and write the FAISS index, float16 features, SQLite metadata and manifest.",
+        "(--images-csv: a header row, columns path, lat, lon and optional id, timestamp, route, "
+        "position; docs/index.md) with MODEL_DIR's image branch and write the FAISS index, "
+        "float16 features, edge maps, SQLite metadata and manifest.",
     )
     src = b.add_mutually_exclusive_group(required=True)
     src.add_argument("--dataset", type=Path, metavar="DIR", help="dataset directory")
     src.add_argument(
-        "--images-csv", type=Path, metavar="FILE", help="CSV: path,lat,lon[,id,timestamp]"
+        "--images-csv",
+        type=Path,
+        metavar="FILE",
+        help="CSV: path,lat,lon[,id,timestamp,route,position] (a position needs a route)",
     )
     b.add_argument("--traverse", default="daytime", help="dataset traverse (default daytime)")
     b.add_argument("--split", default="test", help="train, val, test or all (default test)")
@@ -83,7 +89,12 @@ def register(subparsers) -> None:
 
     a = sub.add_parser("add", help="add images to an INDEX_DIR (a new version, no rebuild)")
     a.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
-    a.add_argument("--images-csv", type=Path, required=True, help="path,lat,lon[,id,...] CSV")
+    a.add_argument(
+        "--images-csv",
+        type=Path,
+        required=True,
+        help="CSV: path,lat,lon[,id,timestamp,route,position] (a position needs a route)",
+    )
     a.add_argument("--models", type=Path, required=True, metavar="MODEL_DIR")
     a.add_argument("--batch-size", type=int, default=16)
     a.add_argument("--threads", type=int, default=None, help="inference threads")
