@@ -7,26 +7,36 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 
+from evpr.sequence import SequenceParams
 from service.metrics import Metrics
 from service.resources import ResourceHolder, Resources
 from service.settings import Settings
 
 
 async def get_settings(request: Request) -> Settings:
+    """The service's settings (``app.state.settings``)."""
     return request.app.state.settings
 
 
 async def get_holder(request: Request) -> ResourceHolder:
+    """The holder of the current models and index (``app.state.holder``)."""
     return request.app.state.holder
 
 
 async def get_metrics(request: Request) -> Metrics:
+    """This app's Prometheus metrics (``app.state.metrics``)."""
     return request.app.state.metrics
+
+
+async def get_sequence_params(request: Request) -> SequenceParams:
+    """The sequence matchers' parameters, parsed from EVPR_SEQUENCE_PARAMS at start-up."""
+    return request.app.state.sequence_params
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 HolderDep = Annotated[ResourceHolder, Depends(get_holder)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+SequenceParamsDep = Annotated[SequenceParams, Depends(get_sequence_params)]
 
 
 _CHALLENGE = {"WWW-Authenticate": "Bearer"}

@@ -252,7 +252,7 @@ def localize_with_shortlist(
         order, before re-ranking (S = the candidates ranking and a session need), with its squared retrieval
         distances, or the fused costs (``rerank_shortlist``).
     """
-    if opts.rerank is None:  # service.app._options resolves it (request, settings, model.json)
+    if opts.rerank is None:  # resolved by service.options.resolve_options
         raise ValueError("localize: opts.rerank must be resolved to true or false")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

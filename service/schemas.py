@@ -189,3 +189,7 @@ class LocalizeOut(FixFields):
 
 class ErrorOut(BaseModel):
     detail: str
+
+
+#: The error answers ``POST /localize`` and ``POST /admin/reload`` document in OpenAPI.
+ERROR_RESPONSES = {s: {"model": ErrorOut} for s in (401, 408, 409, 413, 415, 422, 503)}

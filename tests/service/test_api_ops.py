@@ -13,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from svc_helpers import octet
 
-import service.app as service_app
+import service.localize_api as localize_api
 from service.app import create_app
 from service.settings import Settings
 
@@ -101,19 +101,19 @@ def test_readyz_503_when_the_index_does_not_match_the_models(models_dir, mismatc
 
 
 class _Gate:
-    """Holds ``service.app.localize_with_shortlist`` in its worker thread until released."""
+    """Holds ``service.localize_api.localize_with_shortlist`` in its thread until released."""
 
     def __init__(self, monkeypatch) -> None:
         self.entered = threading.Event()
         self.release = threading.Event()
-        real = service_app.localize_with_shortlist
+        real = localize_api.localize_with_shortlist
 
         def held(*args, **kw):
             self.entered.set()
             assert self.release.wait(30), "test gate never released"
             return real(*args, **kw)
 
-        monkeypatch.setattr(service_app, "localize_with_shortlist", held)
+        monkeypatch.setattr(localize_api, "localize_with_shortlist", held)
 
     async def wait_entered(self) -> None:
         for _ in range(3000):
@@ -204,7 +204,7 @@ def test_a_bug_is_a_logged_json_500_and_counted(make_app, window, monkeypatch):
     def broken(*args, **kw):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(service_app, "localize_with_shortlist", broken)
+    monkeypatch.setattr(localize_api, "localize_with_shortlist", broken)
     with TestClient(make_app(), raise_server_exceptions=False) as c:
         r = c.post("/localize", **octet(window))
         assert r.status_code == 500
@@ -427,7 +427,7 @@ def test_the_watch_swaps_in_a_new_index_version_by_itself(make_app, window, inde
 def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
     """EVPR_REQUEST_TIMEOUT_S bounds decoding + computing (#15): a 503 with Retry-After, the
     timeout counted; the service keeps answering."""
-    real = service_app.localize_with_shortlist
+    real = localize_api.localize_with_shortlist
     slow = threading.Event()
 
     def held(*args, **kw):
@@ -436,7 +436,7 @@ def test_a_request_that_takes_too_long_is_a_503(make_app, window, monkeypatch):
             time.sleep(1.5)
         return real(*args, **kw)
 
-    monkeypatch.setattr(service_app, "localize_with_shortlist", held)
+    monkeypatch.setattr(localize_api, "localize_with_shortlist", held)
     with TestClient(make_app(request_timeout_s=0.3)) as c:
         t0 = time.perf_counter()
         r = c.post("/localize", **octet(window))

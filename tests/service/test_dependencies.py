@@ -22,9 +22,19 @@ def _calls(dependant):
         yield from _calls(dep)
 
 
+def _api_routes(routes):
+    """The API routes, those of included routers too (newer FastAPI keeps an included router as
+    one entry of ``app.routes``, its routes under ``original_router``)."""
+    for route in routes:
+        if isinstance(route, APIRoute):
+            yield route
+        elif hasattr(route, "original_router"):
+            yield from _api_routes(route.original_router.routes)
+
+
 def test_every_route_dependency_is_async():
     app = create_app(Settings(shared_dir=None))
-    routes = [r for r in app.routes if isinstance(r, APIRoute)]
+    routes = list(_api_routes(app.routes))
     assert any(r.path == "/localize" for r in routes)
     seen = set()
     for route in routes:
