@@ -22,10 +22,80 @@ from evpr.datasets.simulate import world as W
 from evpr.datasets.simulate.geometry import Caster, Geometry, Intrinsics, Pose
 from evpr.datasets.simulate.vehicles import Vehicle, draw_vehicles
 
-__all__ = ["Intrinsics", "Pose", "Renderer", "Vehicle"]
+__all__ = ["Intrinsics", "Pose", "REMAP_LIMIT", "Renderer", "Vehicle", "remap"]
 
 _LUM = np.array([0.299, 0.587, 0.114], np.float32)
 _F = np.float32
+
+#: ``cv2.remap`` refuses sources and destinations with a side of ``SHRT_MAX`` (32767) pixels or
+#: more (it stores the integer part of the coordinates as 16-bit). The full-resolution atlases
+#: are looked up through the window in view, but the coarse irradiance is passed whole: one
+#: column per 0.5 m, past the limit from a 16.2 km route on (~1610 places at 10 m).
+REMAP_LIMIT = 32767
+_REMAP_MARGIN = 8  # texels around the looked-up coordinates: covers the taps of any interpolation
+
+
+def _span(v: np.ndarray, n: int) -> tuple[int, int]:
+    """``[lo, hi)`` of source indices, within ``[0, n)``, that could be read at the
+    coordinates ``v``; ``lo`` is even, so that shifting by it keeps the ties of OpenCV's
+    round-half-to-even (``INTER_NEAREST``) where they were."""
+    lo = max(math.floor(float(v.min())) - _REMAP_MARGIN, 0)
+    return lo - lo % 2, min(math.floor(float(v.max())) + _REMAP_MARGIN + 1, n)
+
+
+def _remap_into(out, src, mx, my, interpolation, limit) -> None:
+    """``out[...] = cv2.remap(src, mx, my)`` for a ``src`` of any size: remaps from the crop
+    of ``src`` that covers the coordinates (shifted by the crop's offset), splitting the
+    destination in halves while the crop, or the destination, is still too large.
+
+    Exact for finite coordinates: the shift is by an integer (exact in float32 below 2^24,
+    and even), every texel inside the source that a lookup can tap is inside the crop, and
+    lookups that tap texels outside the crop tap texels outside the source. (What OpenCV
+    returns at a NaN or infinite coordinate depends on its neighbours in the SIMD lanes: not
+    reproducible either way. The renderer's maps are finite.)"""
+    h, w = src.shape[:2]
+    ok = (
+        np.isfinite(mx)
+        & np.isfinite(my)
+        & (mx > -_REMAP_MARGIN)
+        & (mx < w + _REMAP_MARGIN)
+        & (my > -_REMAP_MARGIN)
+        & (my < h + _REMAP_MARGIN)
+    )
+    if not ok.any():  # every lookup outside the source: the border value (BORDER_CONSTANT, 0)
+        out[...] = 0
+        return
+    c0, c1 = _span(mx[ok], w)
+    r0, r1 = _span(my[ok], h)
+    if max(mx.shape) < limit and c1 - c0 < limit and r1 - r0 < limit:
+        out[...] = cv2.remap(src[r0:r1, c0:c1], mx - _F(c0), my - _F(r0), interpolation)
+        return
+    ax = 0 if mx.shape[0] >= mx.shape[1] else 1
+    k = mx.shape[ax] // 2
+    for part in (slice(None, k), slice(k, None)):
+        ix = (part, slice(None)) if ax == 0 else (slice(None), part)
+        _remap_into(out[ix], src, mx[ix], my[ix], interpolation, limit)
+
+
+def remap(
+    src: np.ndarray,
+    mx: np.ndarray,
+    my: np.ndarray,
+    interpolation: int = cv2.INTER_LINEAR,
+    limit: int | None = None,
+) -> np.ndarray:
+    """``cv2.remap(src, mx, my, interpolation)`` (float32 maps, constant zero border) without
+    its size limit: sources and maps with every side below ``limit`` (default
+    :data:`REMAP_LIMIT`) go to OpenCV as they are; larger ones are remapped from crops
+    (:func:`_remap_into`), with the same result wherever OpenCV would accept the whole source.
+    A lower ``limit`` (or :data:`REMAP_LIMIT`) is for the tests only: it forces the crops."""
+    limit = REMAP_LIMIT if limit is None else limit
+    h, w = src.shape[:2]
+    if max(h, w, *mx.shape) < limit:
+        return cv2.remap(src, mx, my, interpolation)
+    out = np.empty((*mx.shape, *src.shape[2:]), src.dtype)
+    _remap_into(out, src, mx, my, interpolation, limit)
+    return out
 
 
 def _over(q: np.ndarray, p: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -79,9 +149,9 @@ class Renderer:
         r0 = self._beam_row(sc, g.b)  # rows >= r0 may be lit by the low beams
         e_head = None if r0 is None else self._headlights(sc, g.b.reshape(-1, 1)[r0:], g.t[r0:])
         if color:
-            alb = cv2.split(cv2.remap(world.atlas_rgb[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR))
+            alb = cv2.split(remap(world.atlas_rgb[:, sl], g.mapx, g.mapy))
             em = (  # cv2.LUT: ~8x faster than indexing a table with an image
-                cv2.LUT(cv2.remap(lit.atlas_e[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR), lit.em_lut)
+                cv2.LUT(remap(lit.atlas_e[:, sl], g.mapx, g.mapy), lit.em_lut)
                 if lit.any_emission
                 else None
             )
@@ -94,9 +164,9 @@ class Renderer:
                 if em is not None:
                     L[c] += em * _F(sc.lamp_rgb[c])
         elif e_head is None:
-            L = [cv2.remap(lit.rad_y[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)]
+            L = [remap(lit.rad_y[:, sl], g.mapx, g.mapy)]
         else:  # radiance and albedo (lit by the headlights) in one lookup
-            ry = cv2.remap(lit.rad_ya[:, sl], g.mapx, g.mapy, cv2.INTER_LINEAR)
+            ry = remap(lit.rad_ya[:, sl], g.mapx, g.mapy)
             L = [ry[..., 0].copy()]
             L[0][r0:] += ry[r0:, :, 1] * e_head
         if math.isfinite(sc.haze_m):
@@ -207,7 +277,7 @@ class Renderer:
         planes; ``mx``/``my`` are full-resolution atlas maps offset by ``col_off``/``row_off``."""
         cx = (mx[::2, ::2] + _F(col_off - 2)) * _F(1 / IL.COARSE)
         cy = (my[::2, ::2] + _F(row_off - 2)) * _F(1 / IL.COARSE)
-        small = cv2.remap(src, cx, cy, cv2.INTER_LINEAR)
+        small = remap(src, cx, cy)  # src: the whole route (past REMAP_LIMIT when long)
         return cv2.split(
             cv2.resize(small, (mx.shape[1], mx.shape[0]), interpolation=cv2.INTER_LINEAR)
         )
@@ -248,7 +318,7 @@ class Renderer:
         my += self._fur_row0[g.split][:, cs]
         if coarse:
             return cv2.merge(self._irr_half(src, mx, my, g.c_lo, 0))
-        return cv2.remap(src[:, g.c_lo : g.c_hi], mx, my, cv2.INTER_LINEAR)
+        return remap(src[:, g.c_lo : g.c_hi], mx, my)
 
     def _fur_windows(self, g: Geometry, strip: int = 48) -> list[tuple[slice, slice]]:
         """Rectangles ``(rows, cols)`` of a single pose's image outside which its furniture is
