@@ -5,11 +5,13 @@
    from the shipped pretrained weights at a fine-tuning rate (``--init``: ``pretrained``, a
    checkpoint, or ``none`` for random weights; :mod:`evpr.model.init_weights`);
 3. export the branches to ONNX (parity-checked; int8 when its Recall@1 change is < 0.01);
-4. build the index of the daytime test-split RGB images;
+4. build the index of the daytime test-split RGB images (and, for the map-scale replay, a
+   second one of every daytime image);
 5. start ``evpr serve`` on 127.0.0.1, replay the held-out (test-split) event queries of every
    traverse over HTTP with :class:`evpr.client.Localizer` (retrieval order, hybrid re-ranking,
    and sequence matching over 5 queries in one session per traverse), print Recall@1/5/10 per
-   scenario and the latency p50/p95, write ``report.json``; then stop the server
+   scenario and the latency p50/p95; replay the same queries against the whole-route index
+   (``map_scale``: :mod:`evpr.demo_map_scale`), write ``report.json``; then stop the server
    (``--keep-serving`` leaves it up).
 
 Every stage skips work already done (delete ``demo/`` or pass ``--overwrite`` to redo it).
@@ -232,6 +234,10 @@ def format_report(report: dict) -> str:
         from evpr.demo_calibration import format_calibration
 
         lines.append(format_calibration(report["calibration"]))
+    if report.get("map_scale"):
+        from evpr.demo_map_scale import format_map_scale
+
+        lines.append(format_map_scale(report))
     rt = report.get("runtime")
     if rt:
         lines.append(f"inference: {rt['backend']}/{rt['precision']} ({rt['how']}; docs/runtime.md)")
@@ -262,6 +268,7 @@ def main(
     from evpr.client import Localizer
     from evpr.datasets.simulate import simulate
     from evpr.demo_calibration import calibration_block, replay_kidnap, replay_off_map
+    from evpr.demo_map_scale import index_size, replay_map_scale
     from evpr.training.train import main as train_main
     from index_builder.build import main as build_main
     from model_export.export import main as export_main
@@ -350,8 +357,15 @@ def main(
         kidnap = replay_kidnap(data, server.url, sequence, bool(defaults["rerank"]))
         report["calibration"] = calibration_block(report, off_map, kidnap)
         timings["replay_s"] = time.perf_counter() - t
-        report["stage_seconds"] = timings
         report["url"] = server.url
+        t = time.perf_counter()
+        log.info("[map scale] the same queries against every daytime image (a second server)")
+        report["map_scale"] = replay_map_scale(
+            data, models, out / "index-route", bool(defaults["rerank"])
+        )
+        report["map_scale"]["stretch_size"] = index_size(index)
+        timings["map_scale_s"] = time.perf_counter() - t
+        report["stage_seconds"] = timings
         path = out / "report.json"
         path.write_text(json.dumps(report, indent=2))
         print("\n" + format_report(report))

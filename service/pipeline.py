@@ -214,6 +214,44 @@ def _p_correct(
     return fix_decision(cal.predict(x), threshold, None)
 
 
+def _embed(res: Resources, frames: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """The query of one or several windows' frames: ``(descriptor float32 (1, D), spread,
+    classification features (W, F))``; several windows search with their mean descriptor,
+    the spread (their mean squared distance to it) added to every distance."""
+    retr, cls = res.models.embed_event_frames(frames)
+    query = retr.mean(axis=0, keepdims=True) if len(frames) > 1 else retr
+    spread = float(((retr - query) ** 2).sum(axis=1).mean()) if len(frames) > 1 else 0.0
+    return query, spread, cls
+
+
+def _search(
+    res: Resources, query: np.ndarray, spread: float, depth: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The index's first ``depth`` candidates: ``(squared distances float64 (S,), ids int64
+    (S,))``, padding dropped."""
+    dist, ids = res.index.search(np.ascontiguousarray(query, dtype=np.float32), depth)
+    dist, ids = dist[0] + np.float32(spread), ids[0]
+    keep = ids >= 0
+    if not keep.any():
+        raise IndexDirError(f"the index {res.index_dir} returned no candidates")
+    return dist[keep].astype(np.float64), ids[keep]
+
+
+def _served_order(
+    scored, short_dist: np.ndarray, k: int, distance_weight: float, edge_weight: float
+) -> np.ndarray:
+    """Positions of the shortlist in the order served: its first ``k`` re-ranked
+    (:func:`evpr.scoring.rerank_order`; ``k = 0``: the retrieval order), then the rest."""
+    n = len(short_dist)
+    if not k:
+        return np.arange(n)
+    order = rerank_order(
+        scored.logits[:k], short_dist[:k], distance_weight,
+        None if scored.edge is None else scored.edge[:k], edge_weight,
+    )  # fmt: skip
+    return np.concatenate([order, np.arange(k, n)])
+
+
 def localize_with_shortlist(
     res: Resources,
     stream: EventStream,
@@ -260,9 +298,7 @@ def localize_with_shortlist(
     t1 = time.perf_counter()
     timings["frame"] = (t1 - t0) * 1e3
 
-    retr, cls = res.models.embed_event_frames(frames)
-    query = retr.mean(axis=0, keepdims=True) if len(frames) > 1 else retr
-    spread = float(((retr - query) ** 2).sum(axis=1).mean()) if len(frames) > 1 else 0.0
+    query, spread, cls = _embed(res, frames)
     t2 = time.perf_counter()
     timings["embed"] = (t2 - t1) * 1e3
 
@@ -272,17 +308,11 @@ def localize_with_shortlist(
     depth = min(max(top_k, rerank_depth) if opts.rerank else top_k, n)
     depth = min(max(depth, shortlist), n)  # what ranking and a session need
     searched = min(max(depth, CALIBRATION_DEPTH), n)  # and p_correct's far candidate
-    dist, ids = res.index.search(np.ascontiguousarray(query, dtype=np.float32), searched)
-    dist, ids = dist[0] + np.float32(spread), ids[0]
-    keep = ids >= 0
-    dist, ids = dist[keep], ids[keep]
-    if len(ids) == 0:
-        raise IndexDirError(f"the index {res.index_dir} returned no candidates")
-    short_dist, short_ids = dist.astype(np.float64), ids
+    short_dist, short_ids = _search(res, query, spread, searched)
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3
 
-    k = min(len(ids), max(top_k, rerank_depth)) if opts.rerank else 0
+    k = min(len(short_ids), max(top_k, rerank_depth)) if opts.rerank else 0
     fuse = bool(opts.rerank and rerank_shortlist and distance_weight > 0)
     session_n = min(depth, len(short_ids))  # the shortlist a session matches over
     scored = _score_shortlist(
@@ -292,14 +322,7 @@ def localize_with_shortlist(
     if fuse:
         extra = 0.0 if scored.edge is None else float(edge_weight) * scored.edge[:session_n]
         short_cost = short_cost + extra - scored.logits[:session_n] / float(distance_weight)
-    if opts.rerank:
-        order = rerank_order(
-            scored.logits[:k], short_dist[:k], distance_weight,
-            None if scored.edge is None else scored.edge[:k], edge_weight,
-        )  # fmt: skip
-        order = np.concatenate([order, np.arange(k, len(short_ids))])
-    else:
-        order = np.arange(len(short_ids))
+    order = _served_order(scored, short_dist, k, distance_weight, edge_weight)
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3
 

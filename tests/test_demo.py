@@ -133,3 +133,24 @@ def test_a_route_of_another_seed_is_not_reused(tmp_path):
     _check_route_seed(ds, 2, overwrite=True)
     with pytest.raises(EvprError, match="seed 0, not 2"):
         _check_route_seed(ds, 2, overwrite=False)
+
+
+def test_the_map_scale_block_over_http(tiny_dataset, tiny_models, tmp_path):
+    """The demo's map-scale replay: an index of every daytime image (all splits), the same
+    test queries, retrieval, hybrid and sequence figures, and their printed line."""
+    from evpr.datasets.format import Dataset
+    from evpr.demo_map_scale import format_map_scale, replay_map_scale
+
+    ds = Dataset.open(tiny_dataset)
+    block = replay_map_scale(tiny_dataset, tiny_models, tmp_path / "route", False, sequence=2)
+    assert block["database_size"] == len(ds.samples("daytime"))
+    assert len({s.split for s in ds.samples("daytime")}) == 3  # train, val and test images
+    for name in ("retrieval", "hybrid", "sequence"):
+        for trav, t in block[name]["traverses"].items():
+            assert t["queries"] == len(ds.samples(trav, "test")) and t["errors"] == 0
+    assert block["sequence"]["length"] == 2
+    stretch = {"traverses": {t: {"recall@1": 1.0} for t in block["hybrid"]["traverses"]}}
+    report = {"retrieval": stretch, "hybrid": stretch, "map_scale": {**block, "stretch_size": 9}}
+    line = format_map_scale(report)
+    assert f"the database 9 -> {len(ds.samples('daytime'))} images" in line
+    assert "retrieval 1.00 -> " in line and "sequence 2 " in line

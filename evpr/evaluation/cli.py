@@ -92,6 +92,12 @@ def register(subparsers) -> None:
         help="what sequence matching ranks by: squared distances, or fused with the re-ranker's "
         "logits (auto: as the service does by default with this checkpoint)",
     )
+    p.add_argument(
+        "--no-map-scale",
+        dest="map_scale",
+        action="store_false",
+        help="skip the map-scale rows (the same queries against the whole daytime traverse)",
+    )
     p.add_argument("--overwrite", action="store_true", help="redo an existing --out")
     p.set_defaults(func=_run)
 
@@ -124,6 +130,7 @@ def _run(args: argparse.Namespace) -> int:
         windows_ms=args.windows,
         sequence_method=args.sequence_method,
         sequence_costs=args.sequence_costs,
+        map_scale=args.map_scale,
     )
     import json
 

@@ -213,16 +213,40 @@ def confidence_table(results: dict[str, Any]) -> str | None:
     return "\n".join(lines)
 
 
-def markdown_report(results: dict[str, Any]) -> str:
-    """Table II, Table III and the per-traverse table with their captions, as markdown."""
+def map_scale_table(results: dict[str, Any], ns: Sequence[int] = (1, 10)) -> str | None:
+    """Recall@N of the cross-modal rows against the paper's test-stretch database and against
+    the whole route (the ``map_scale`` block), per scenario; None without the block."""
+    block = results.get("map_scale")
+    if not block:
+        return None
+    columns = list(block["protocol"]["scenarios"])
+    sizes = {
+        "stretch": results["protocol"]["database_size"],
+        "route": block["protocol"]["database_size"],
+    }
+    lines = [
+        "| Methods | database (images) | N | " + " | ".join(columns) + " |",
+        "|---|---|---:|" + "---:|" * len(columns),
+    ]
+    for key in block["methods"]:
+        for name, res in (("stretch", results), ("route", block)):
+            if key not in res["methods"]:
+                continue
+            for n in ns:
+                cells = [_fmt(_cell(res, key, "scenarios", c, n)) for c in columns]
+                label = _label(block, key) if name == "stretch" and n == ns[0] else ""
+                where = f"{name} ({sizes[name]})" if n == ns[0] else ""
+                lines.append(f"| {label} | {where} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _head(results: dict[str, Any]) -> str:
+    """The caption of the tables: the protocol in one paragraph."""
     p = results["protocol"]
-    pooled = {}
+    pooled: dict[str, list[str]] = {}
     for trav, sc in p["traverses"].items():
         pooled.setdefault(sc, []).append(trav)
     pooled_txt = "; ".join(f"{sc} = {' + '.join(t)}" for sc, t in pooled.items() if len(t) > 1)
-    k = results.get("rerank_k")
-    sel = results.get("rerank_k_selection") or {}
-    k_txt = f"K = {k}" + (f", {sel['how']}" if sel.get("how") else "") if k else ""
     head = (
         f"Database: the `{p['split']}` split of `{p['database_traverse']}` "
         f"({p['database_size']} samples); queries: the `{p['split']}` split of every traverse; "
@@ -232,71 +256,118 @@ def markdown_report(results: dict[str, Any]) -> str:
     )
     if pooled_txt:
         head += f" Scenario columns pool the queries of their traverses ({pooled_txt})."
-    parts = [head, "", "### Table II: methods by scenario", "", table_ii(results), ""]
-    if "retrieval" in results["methods"] or "hybrid" in results["methods"]:
-        cap = "### Table III: cross-modal retrieval only against hybrid re-ranking"
-        parts += [cap + (f" ({k_txt})" if k_txt else ""), ""]
-        fu = results.get("fusion") or {}
-        if "fused" in results["methods"] and fu:
-            parts += [
-                f"The hybrid re-orders the top K by the classifier's logit (the paper); the fused "
-                f"score re-orders the top {fu['depth']} by logit - {fu['distance_weight']:g} x "
-                "the squared descriptor distance, depth and weight chosen on val.",
-                "",
-            ]
-        fe = results.get("fusion_edges") or {}
-        if "fused_edges" in results["methods"] and fe:
-            parts += [
-                f"The edge check adds each candidate's edge cost e (the mean distance, in "
-                f"pixels, from its image's edges to the query's events; evpr.events.edges): "
-                f"the top {fe['depth']} by logit - {fe['distance_weight']:g} x (distance + "
-                f"{fe['edge_weight']:g} x e), depth and weights chosen on val.",
-                "",
-            ]
-        parts += [table_iii(results), ""]
+    return head
+
+
+def _table_iii_section(results: dict[str, Any]) -> list[str]:
+    """Table III with its caption (none without the cross-modal rows)."""
+    if "retrieval" not in results["methods"] and "hybrid" not in results["methods"]:
+        return []
+    k = results.get("rerank_k")
+    sel = results.get("rerank_k_selection") or {}
+    k_txt = f"K = {k}" + (f", {sel['how']}" if sel.get("how") else "") if k else ""
+    cap = "### Table III: cross-modal retrieval only against hybrid re-ranking"
+    parts = [cap + (f" ({k_txt})" if k_txt else ""), ""]
+    fu = results.get("fusion") or {}
+    if "fused" in results["methods"] and fu:
+        parts += [
+            f"The hybrid re-orders the top K by the classifier's logit (the paper); the fused "
+            f"score re-orders the top {fu['depth']} by logit - {fu['distance_weight']:g} x "
+            "the squared descriptor distance, depth and weight chosen on val.",
+            "",
+        ]
+    fe = results.get("fusion_edges") or {}
+    if "fused_edges" in results["methods"] and fe:
+        parts += [
+            f"The edge check adds each candidate's edge cost e (the mean distance, in "
+            f"pixels, from its image's edges to the query's events; evpr.events.edges): "
+            f"the top {fe['depth']} by logit - {fe['distance_weight']:g} x (distance + "
+            f"{fe['edge_weight']:g} x e), depth and weights chosen on val.",
+            "",
+        ]
+    return parts + [table_iii(results), ""]
+
+
+def _sequence_section(results: dict[str, Any]) -> list[str]:
     seq = sequence_methods(results)
-    if seq:
-        info = results.get("sequence") or {}
-        parts += [
-            "### Sequence matching and temporal-window ensembles",
-            "",
-            f"Each traverse's queries in time order; a sequence-L row ranks query n by "
-            f"{info.get('method', 'sequence')} matching over queries n-L+1..n (fewer at the "
-            f"traverse's start), over each query's top {info.get('depth', '-')} retrieval "
-            "candidates (docs/sequences.md).",
-            "",
-            recall_table(results, seq),
-            "",
-        ]
+    if not seq:
+        return []
+    info = results.get("sequence") or {}
+    return [
+        "### Sequence matching and temporal-window ensembles",
+        "",
+        f"Each traverse's queries in time order; a sequence-L row ranks query n by "
+        f"{info.get('method', 'sequence')} matching over queries n-L+1..n (fewer at the "
+        f"traverse's start), over each query's top {info.get('depth', '-')} retrieval "
+        "candidates (docs/sequences.md).",
+        "",
+        recall_table(results, seq),
+        "",
+    ]
+
+
+def _confidence_section(results: dict[str, Any]) -> list[str]:
     conf = confidence_table(results)
-    if conf:
-        parts += [
-            "### Confidence: p_correct and fixes",
-            "",
-            "The checkpoint's calibrators (fitted on val) on this split: PR-AUC, recall at 99 % "
-            "and 100 % precision (of all queries), ECE and Brier of p_correct on the queries "
-            "on the map; AUROC of right answers against wrong or off-map ones (each query "
-            "against the database without its half of the stretch); the off-map queries that "
-            "get a fix at the served threshold (of them wrong); kidnapped sessions' queries "
-            "until the sequence fix is right again (docs/confidence.md).",
-            "",
-            conf,
-            "",
-        ]
-    parts += ["### Per traverse", "", per_traverse_table(results), ""]
+    if not conf:
+        return []
+    return [
+        "### Confidence: p_correct and fixes",
+        "",
+        "The checkpoint's calibrators (fitted on val) on this split: PR-AUC, recall at 99 % "
+        "and 100 % precision (of all queries), ECE and Brier of p_correct on the queries "
+        "on the map; AUROC of right answers against wrong or off-map ones (each query "
+        "against the database without its half of the stretch); the off-map queries that "
+        "get a fix at the served threshold (of them wrong); kidnapped sessions' queries "
+        "until the sequence fix is right again (docs/confidence.md).",
+        "",
+        conf,
+        "",
+    ]
+
+
+def _map_scale_section(results: dict[str, Any]) -> list[str]:
+    scale = map_scale_table(results)
+    if not scale:
+        return []
+    return [
+        "### Map scale: the whole route as the database",
+        "",
+        "The same queries against the whole daytime traverse (every split: the route a "
+        "robot's map holds) instead of the paper's test stretch: a query must also beat "
+        "the look-alikes of the train and val stretches (docs/results.md, Map scale).",
+        "",
+        scale,
+        "",
+    ]
+
+
+def _errors_section(results: dict[str, Any]) -> list[str]:
     errors = error_table(results)
-    if errors:
-        parts += [
-            "### Where the first answers are wrong",
-            "",
-            "Per traverse: the queries whose first answer is wrong, @ the median distance from "
-            "the query to that answer. Near misses lie just beyond the radius; look-alikes "
-            "elsewhere on the route hundreds of metres away. Recall@K - Recall@1 is what "
-            "re-ranking the top K can at most recover.",
-            "",
-            errors,
-            "",
-        ]
+    if not errors:
+        return []
+    return [
+        "### Where the first answers are wrong",
+        "",
+        "Per traverse: the queries whose first answer is wrong, @ the median distance from "
+        "the query to that answer. Near misses lie just beyond the radius; look-alikes "
+        "elsewhere on the route hundreds of metres away. Recall@K - Recall@1 is what "
+        "re-ranking the top K can at most recover.",
+        "",
+        errors,
+        "",
+    ]
+
+
+def markdown_report(results: dict[str, Any]) -> str:
+    """Table II, Table III, the sequence, confidence and map-scale tables and the
+    per-traverse table with their captions, as markdown."""
+    parts = [_head(results), "", "### Table II: methods by scenario", "", table_ii(results), ""]
+    parts += _table_iii_section(results)
+    parts += _sequence_section(results)
+    parts += _confidence_section(results)
+    parts += _map_scale_section(results)
+    parts += ["### Per traverse", "", per_traverse_table(results), ""]
+    parts += _errors_section(results)
     return "\n".join(parts)
 
 

@@ -122,10 +122,12 @@ def test_skip_existing_then_cli_with_fixed_k(evaluated, tiny_dataset, tiny_check
 
     out = evaluated.parent / "k5"
     argv = ["evaluate", "--dataset", str(tiny_dataset), "--cross-modal", str(tiny_checkpoint)]
-    assert cli([*argv, "--out", str(out), "--rerank-k", "5", "--device", "cpu"]) == 0
+    fixed = ["--rerank-k", "5", "--device", "cpu", "--no-map-scale"]
+    assert cli([*argv, "--out", str(out), *fixed]) == 0
     assert "Table III" in capsys.readouterr().out
     res = json.loads((out / "results.json").read_text())
     assert res["rerank_k"] == 5
+    assert "map_scale" not in res and "Map scale" not in (out / "tables.md").read_text()
     assert set(res["methods"]) - {"fused", "fused_edges"} == {"retrieval", "hybrid", "served"}
     # a given K: the fused row uses the checkpoint's own weight, when it chose one
     w = torch.load(tiny_checkpoint, weights_only=False)["metrics"]["rerank_distance_weight"]
@@ -171,9 +173,16 @@ def test_sequence_and_window_rows(tiny_dataset, tiny_checkpoint, tmp_path, capsy
         assert m["sequence_3"]["scenarios"][sc]["n_queries"] == block["n_queries"]
     assert "### Sequence matching" in (out / "tables.md").read_text()
     assert "Ours (retrieval, sequence 3, seqslam)" in capsys.readouterr().out
+    # the map scale's sequence rows: the same lengths against the whole route
+    route = res["map_scale"]["methods"]
+    assert {"retrieval", "sequence_1", "sequence_3"} <= set(route)
+    for sc, block in route["sequence_1"]["scenarios"].items():
+        for n, r in block["recall"].items():
+            assert r == pytest.approx(route["retrieval"]["scenarios"][sc]["recall"][n])
 
     out = tmp_path / "win"
-    assert cli([*argv, "--out", str(out), "--windows", "10,25", "--sequence", "2"]) == 0
+    windows = ["--windows", "10,25", "--sequence", "2", "--no-map-scale"]
+    assert cli([*argv, "--out", str(out), *windows]) == 0
     res = json.loads((out / "results.json").read_text())
     assert "windows" in res["methods"] and "sequence_2_w10-25" in res["methods"]
     assert res["sequence"]["windows_ms"] == [10.0, 25.0]
@@ -206,14 +215,15 @@ def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path, e
     """--sequence-costs fused: the rows match on ``distance + edge * edge cost - logit / w``
     over the whole shortlist (sequence 1 is that order itself); auto follows the checkpoint's
     val choice; fused without a weight is an error."""
-    from evpr.evaluation import evaluate as E
     from evpr.evaluation import methods as M
     from evpr.evaluation import sequences as S
+    from evpr.evaluation.runner import Runner
+    from evpr.evaluation.splits import Split, score
     from evpr.events.edges import shortlist_edge_costs
     from evpr.model import load_checkpoint
 
     ck = _with_fusion(tiny_checkpoint, tmp_path / "fused.pt", 2.0, helps=True, edge=edge)
-    kw = dict(rerank_k=5, device="cpu", sequence=[1, 3])
+    kw = dict(rerank_k=5, device="cpu", sequence=[1, 3], map_scale=False)
     res = json.loads((main(tiny_dataset, ck, tmp_path / "f", **kw) / "results.json").read_text())
     assert res["sequence"]["costs"] == "fused" and res["sequence"]["distance_weight"] == 2.0
     assert res["sequence"]["edge_weight"] == edge
@@ -223,8 +233,8 @@ def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path, e
     ds, dev = Dataset.open(tiny_dataset), torch.device("cpu")
     model, ckpt = load_checkpoint(ck, dev)
     model.eval()
-    sp = E._Split(ds, "test")
-    runner = E._Runner(ds, dev, 32)
+    sp = Split(ds, "test")
+    runner = Runner(ds, dev, 32)
     db, qs = runner.embed(model, ckpt, sp, "t")
     spec = ckpt["preprocess"]
     db_edges = M.edge_maps(runner.loader, sp.db, "rgb", spec)
@@ -240,7 +250,7 @@ def test_sequence_rows_on_fused_costs(tiny_dataset, tiny_checkpoint, tmp_path, e
         ranked[t] = np.take_along_axis(short, np.argsort(cost, axis=1, kind="stable"), 1)
         moved += int((ranked[t][:, 0] != short[:, 0]).sum())
     assert moved, "the logits never moved a top candidate: fused and distance rows look alike"
-    want = E._score(sp, ranked)["scenarios"]
+    want = score(sp, ranked)["scenarios"]
     for sc, block in res["methods"]["sequence_1_fused"]["scenarios"].items():
         assert block["recall"]["1"] == pytest.approx(want[sc]["recall"]["1"])
     # auto: the service's default; a checkpoint whose val said no re-ranking: distances
@@ -280,3 +290,31 @@ def test_the_confidence_block(evaluated):
     kid = conf["methods"]["sequence_5"]["kidnap"]
     assert kid["sessions"] > 0 and kid["queries_to_fix_median"] >= 1
     assert "### Confidence: p_correct and fixes" in (evaluated / "tables.md").read_text()
+
+
+def test_map_scale_block_holds_the_whole_route_and_the_same_queries(evaluated, tiny_dataset):
+    """The map-scale protocol: the database is every daytime sample (all splits), the queries
+    are the paper's (the test split of every traverse), the rows are the cross-modal ones."""
+    res = json.loads((evaluated / "results.json").read_text())
+    block = res["map_scale"]
+    ds = Dataset.open(tiny_dataset)
+    route = ds.samples("daytime")
+    assert block["protocol"]["database"] == "route"
+    assert block["protocol"]["database_size"] == len(route) > res["protocol"]["database_size"]
+    assert block["protocol"]["database_splits"] == sorted({s.split for s in route})
+    assert len(block["protocol"]["database_splits"]) == 3  # train, val and test images
+    assert block["protocol"]["traverses"] == res["protocol"]["traverses"]
+    assert set(block["methods"]) == set(res["methods"]) - {"rgb", "aps", "events"}
+    for t, r in block["methods"]["retrieval"]["traverses"].items():
+        paper = res["methods"]["retrieval"]["traverses"][t]
+        n = len(ds.samples(t, "test"))
+        # the same queries: every one answerable against the stretch stays answerable
+        assert paper["n_queries"] + paper["n_unanswerable"] == n
+        assert r["n_queries"] + r["n_unanswerable"] == n
+        assert r["n_queries"] >= paper["n_queries"]
+    # chance follows the database: the route's images dilute each query's positives
+    for sc, ch in block["chance"]["scenarios"].items():
+        assert 0 < ch["1"] < res["chance"]["scenarios"][sc]["1"]
+    md = (evaluated / "tables.md").read_text()
+    assert "Map scale: the whole route as the database" in md
+    assert f"route ({len(route)})" in md

@@ -1,0 +1,183 @@
+"""Recall@1 and latency as the database grows: the test stretch, the whole route, a city.
+
+The same queries at every size, the demo route's test split of every traverse, replayed over
+HTTP against the demo's models (``evpr.demo.replay``): retrieval, hybrid (the service's
+default re-ranking) and sequence matching over ``--sequence`` queries. The databases:
+
+- ``stretch``: the demo's index (the daytime test stretch: the paper's protocol);
+- ``route``: every daytime image of the demo route (all splits);
+- ``city-N``: the route plus the daytime images of a long simulated route of another seed
+  (``evpr simulate --places P --traverses daytime --seed 7``), moved 1 degree north so that
+  none lies within the radius of a query: look-alike streets the queries must beat, N images
+  in all.
+
+    .venv/bin/python benchmarks/bench_map_scale.py --demo demo [--city CITY_DATASET]
+        [--sizes 1000,2004] [--sequence 10] [--out bench-map-scale]
+
+Without ``--city`` the long route is simulated into ``OUT/city`` (``--city-places`` places;
+minutes on 2 cores). Prints a table, writes ``OUT/map_scale.json`` and ``OUT/map_scale.png``.
+Goal (issue 33): the 2,000-place query latency within 1.5x of the test stretch's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+#: How far north the city's images are moved (degrees latitude, ~111 km).
+CITY_SHIFT_DEG = 1.0
+
+
+def _route_rows(dataset: Path, route: str, shift_deg: float = 0.0) -> list[dict]:
+    """Index CSV rows of a dataset's daytime RGB images, in route order."""
+    from evpr.datasets.format import Dataset
+
+    ds = Dataset.open(dataset)
+    return [
+        {
+            "path": str(s.rgb),
+            "lat": f"{s.lat + shift_deg:.8f}",
+            "lon": f"{s.lon:.8f}",
+            "id": f"{route}-{s.index}",
+            "route": route,
+            "position": s.index,
+        }
+        for s in ds.samples("daytime")
+    ]
+
+
+def _write_csv(rows: list[dict], path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return path
+
+
+def _index(csv_path: Path, models: Path, out: Path) -> Path:
+    from index_builder.build import main as build_main
+
+    if not (out / "manifest.json").is_file():
+        build_main(dataset=None, images_csv=csv_path, models=models, out=out, overwrite=True)
+    return out
+
+
+def _mean(rep: dict, key: str) -> float:
+    return float(np.mean([t[key] for t in rep["traverses"].values()]))
+
+
+def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) -> dict:
+    """Replay the demo's test queries against one index; mean Recall@1 and latency."""
+    from evpr.demo import replay
+    from evpr.demo_map_scale import index_size
+    from service.runner import start_server
+
+    server = start_server(index, models)
+    try:
+        retr = replay(data, server.url, rerank=False)
+        hyb = replay(data, server.url, rerank=True)
+        seq = replay(data, server.url, rerank=True, sequence=sequence)
+    finally:
+        server.stop()
+    row = {"database": name, "images": index_size(index)}
+    for label, rep in (("retrieval", retr), ("hybrid", hyb), (f"sequence_{sequence}", seq)):
+        row[f"{label}_r1"] = _mean(rep, "recall@1")
+        row[f"{label}_p50_ms"] = rep["latency_ms_p50"]
+        row[f"{label}_server_p50_ms"] = _mean(rep, "server_ms_p50")
+    print(f"{name}: {json.dumps(row)}", flush=True)
+    return row
+
+
+def _city(args, out: Path) -> Path:
+    if args.city:
+        return args.city
+    from evpr.datasets.simulate import simulate
+
+    city = out / "city"
+    if not (city / "dataset.json").is_file():
+        simulate(city, preset="demo", places=args.city_places, traverses=["daytime"], seed=7,
+                 overwrite=True)  # fmt: skip
+    return city
+
+
+def _table(rows: list[dict], sequence: int) -> str:
+    base = rows[0]
+    lines = [
+        f"| database | images | retrieval R@1 | hybrid R@1 | sequence {sequence} R@1 | "
+        "hybrid p50 ms (HTTP) | server p50 ms | x stretch |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        ratio = r["hybrid_server_p50_ms"] / base["hybrid_server_p50_ms"]
+        lines.append(
+            f"| {r['database']} | {r['images']} | {r['retrieval_r1']:.3f} | {r['hybrid_r1']:.3f} "
+            f"| {r[f'sequence_{sequence}_r1']:.3f} | {r['hybrid_p50_ms']:.1f} | "
+            f"{r['hybrid_server_p50_ms']:.1f} | {ratio:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def _plot(rows: list[dict], sequence: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["images"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, label in (
+        ("retrieval_r1", "retrieval"),
+        ("hybrid_r1", "hybrid"),
+        (f"sequence_{sequence}_r1", f"sequence {sequence}"),
+    ):
+        ax.plot(x, [r[key] for r in rows], marker="o", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("database images")
+    ax.set_ylabel("mean Recall@1 (test queries)")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--demo", type=Path, default=Path("demo"), help="a `make demo` output")
+    ap.add_argument("--city", type=Path, help="a long simulated daytime route (dataset dir)")
+    ap.add_argument("--city-places", type=int, default=1800)
+    ap.add_argument("--sizes", default="1000,2004", help="city database sizes (images)")
+    ap.add_argument("--sequence", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=Path("bench-map-scale"))
+    args = ap.parse_args(argv)
+    data, models = args.demo / "data", args.demo / "models"
+    out = args.out
+    route = _route_rows(data, "demo")
+    rows = [_measure("stretch", args.demo / "index", models, data, args.sequence)]
+    idx = _index(_write_csv(route, out / "route.csv"), models, out / "index-route")
+    rows.append(_measure("route", idx, models, data, args.sequence))
+    city = _route_rows(_city(args, out), "city", CITY_SHIFT_DEG)
+    for size in (int(s) for s in args.sizes.split(",")):
+        extra = city[: max(0, size - len(route))]
+        if len(route) + len(extra) < size:
+            print(f"city-{size}: the city route has only {len(city)} images; skipped")
+            continue
+        name = f"city-{size}"
+        idx = _index(_write_csv(route + extra, out / f"{name}.csv"), models, out / f"index-{name}")
+        rows.append(_measure(name, idx, models, data, args.sequence))
+    (out / "map_scale.json").write_text(json.dumps(rows, indent=2))
+    _plot(rows, args.sequence, out / "map_scale.png")
+    print(_table(rows, args.sequence))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
