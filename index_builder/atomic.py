@@ -1,120 +1,36 @@
-"""Atomic replacement of an output directory, and SIGTERM as a clean interruption.
+"""Atomic replacement of an index directory, and SIGTERM as a clean interruption.
 
 The index is written into a temporary sibling ``<out>.tmp-<pid>`` and only moved to ``<out>``
-once complete. Replacing an existing ``<out>`` uses Linux ``renameat2(RENAME_EXCHANGE)``, which
-swaps the two directories in one step, so at every instant ``<out>`` is either the old index or
-the new one. Where that call is missing, two renames are used and the old index waits at
-``<out>.old-<pid>`` in between; :func:`cleanup_stale` restores it if a build died there.
+once complete, by :func:`evpr.atomic.replace_dir` (re-exported here with
+:func:`~evpr.atomic.tmp_sibling`, :func:`~evpr.atomic.fsync_tree` and
+:func:`~evpr.atomic.cleanup_stale`, which restores the old index if a build died while
+swapping). :func:`staged_dir` looks ``replace_dir`` up in this module.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import errno
-import logging
-import os
 import shutil
 import signal
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-log = logging.getLogger(__name__)
+from evpr.atomic import cleanup_stale, fsync_tree, replace_dir, tmp_sibling
 
-_AT_FDCWD = -100
-_RENAME_EXCHANGE = 2
+__all__ = [
+    "BuildInterrupted",
+    "cleanup_stale",
+    "fsync_tree",
+    "replace_dir",
+    "sigterm_raises",
+    "staged_dir",
+    "tmp_sibling",
+]
 
 
 class BuildInterrupted(KeyboardInterrupt):
     """Raised in the main thread when the build receives SIGTERM (the CLI exits 130)."""
-
-
-def tmp_sibling(out: Path, tag: str = "tmp") -> Path:
-    """``<out>.<tag>-<pid>`` next to ``out`` (same filesystem, so renames are atomic)."""
-    return out.with_name(f"{out.name}.{tag}-{os.getpid()}")
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def cleanup_stale(out: Path) -> None:
-    """Remove ``<out>.tmp-<pid>`` left by dead builds; put back an ``<out>.old-<pid>`` that a
-    build killed between its two fallback renames left without ``<out>``."""
-    parent = out.parent
-    if not parent.is_dir():
-        return
-    for p in parent.glob(f"{out.name}.*-*"):
-        tag, _, pid = p.name[len(out.name) + 1 :].rpartition("-")
-        if tag not in ("tmp", "old") or not pid.isdigit() or _pid_alive(int(pid)):
-            continue
-        if tag == "old" and not out.exists():
-            log.warning("restoring %s from %s (a build was killed while swapping)", out, p)
-            os.rename(p, out)
-        else:
-            log.info("removing %s left by an interrupted build", p)
-            shutil.rmtree(p, ignore_errors=True)
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap directories ``a`` and ``b``; False where the kernel/libc cannot."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        fn = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    rc = fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
-    if rc == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
-        return False
-    raise OSError(err, os.strerror(err), str(a))
-
-
-def fsync_tree(path: Path) -> None:
-    """fsync every file of ``path`` and the directory itself (durability before the rename)."""
-    for p in path.iterdir():
-        if p.is_file():
-            fd = os.open(p, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-    _fsync_dir(path)
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def replace_dir(tmp: Path, out: Path) -> None:
-    """Move the complete directory ``tmp`` to ``out``, replacing an existing ``out`` atomically."""
-    if out.exists():
-        if _exchange(tmp, out):
-            shutil.rmtree(tmp)  # tmp now holds the old index
-        else:
-            old = tmp_sibling(out, "old")
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old)
-    else:
-        os.rename(tmp, out)
-    _fsync_dir(out.parent)
 
 
 @contextlib.contextmanager

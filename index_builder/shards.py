@@ -15,7 +15,6 @@ import contextlib
 import fcntl
 import json
 import logging
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from evpr.atomic import atomic_open, atomic_write_json
 from evpr.errors import IndexDirError
 
 log = logging.getLogger(__name__)
@@ -49,13 +49,6 @@ _ARRAYS: dict[str, tuple[str, type]] = {
 
 def default_work_dir(out: Path) -> Path:
     return out.with_name(f".{out.name}.work")
-
-
-def _save_npy(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
-        np.save(f, arr)
-    os.replace(tmp, path)
 
 
 class WorkDir:
@@ -87,9 +80,7 @@ class WorkDir:
             for p in self.path.iterdir():
                 if p.name != "lock":
                     shutil.rmtree(p) if p.is_dir() else p.unlink()
-            tmp = work.with_name("work.json.part")
-            tmp.write_text(json.dumps(key, indent=1))
-            os.replace(tmp, work)
+            atomic_write_json(work, key, indent=1)
 
     def _name(self, i: int, ext: str) -> Path:
         return self.path / f"shard-{i:05d}.{ext}"
@@ -100,11 +91,9 @@ class WorkDir:
     def write(self, i: int, shard: Shard) -> None:
         for ext, (field, dtype) in _ARRAYS.items():
             arr = np.ascontiguousarray(getattr(shard, field), dtype=dtype)
-            _save_npy(self._name(i, ext), arr)
-        meta = {"rows": shard.rows, "bad": shard.bad}
-        tmp = self._name(i, "json.part")
-        tmp.write_text(json.dumps(meta))
-        os.replace(tmp, self._name(i, "json"))
+            with atomic_open(self._name(i, ext)) as f:
+                np.save(f, arr)
+        atomic_write_json(self._name(i, "json"), {"rows": shard.rows, "bad": shard.bad})
 
     def read_meta(self, i: int) -> dict[str, Any]:
         """Shard ``i``'s ``{"rows": [...], "bad": [...]}`` without opening its arrays."""

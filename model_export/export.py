@@ -10,23 +10,23 @@ Layout of MODEL_DIR (see ``docs/export.md``)::
     model.json               format, preset, config, preprocess, dims, opset, sha256 of every
                              file, checkpoint path + sha256, parity and int8 reports, ...
 
-The directory is built in a temporary sibling ``<out>.tmp-<pid>`` and renamed into place, so a
-failed or interrupted export leaves no MODEL_DIR (or the previous one). An export that is
+The directory is built in a temporary sibling ``<out>.tmp-<pid>`` and swapped into place
+(:func:`evpr.atomic.replace_dir`), so a failed or interrupted export leaves no MODEL_DIR (or the
+previous one); the next export removes what a killed one left (:func:`evpr.atomic.cleanup_stale`). An export that is
 already done (same checkpoint sha256) is skipped unless ``overwrite``; asking for ``quantize``
 on a done fp32 export adds the int8 graphs to it.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import os
 import shutil
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from evpr import __version__
+from evpr.atomic import atomic_write_json, cleanup_stale, replace_dir, tmp_sibling
 from evpr.errors import DatasetError, ModelError, is_int_at_least
 from evpr.events.edges import EdgeConfig
 from evpr.runtime.hashing import check_files, sha256_file
@@ -41,10 +41,9 @@ from evpr.runtime.models import (
 log = logging.getLogger(__name__)
 
 
-def _write_json(path: Path, obj: dict[str, Any]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+def _write_model_json(directory: Path, meta: dict[str, Any]) -> None:
+    """``directory/model.json``, indented, atomically."""
+    atomic_write_json(directory / MODEL_JSON, meta, indent=2, newline=True)
 
 
 def _existing(out: Path, ck_sha: str, opset: int | None) -> dict[str, Any] | None:
@@ -70,36 +69,6 @@ def _existing(out: Path, ck_sha: str, opset: int | None) -> dict[str, Any] | Non
     if problems:
         raise ModelError(f"{out} is corrupt ({', '.join(sorted(problems))}); {hint}")
     return meta
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)  # signal 0: existence check only
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _remove_stale_tmp(out: Path) -> None:
-    """Remove the ``<out>.tmp-<pid>`` directories of exports that were killed."""
-    for p in out.parent.glob(f"{out.name}.tmp-*"):
-        pid = p.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _pid_alive(int(pid)):
-            log.info("removing %s, left by an interrupted export", p)
-            shutil.rmtree(p, ignore_errors=True)
-
-
-def _swap(tmp: Path, out: Path) -> None:
-    """Move the finished ``tmp`` to ``out``, replacing a previous ``out``."""
-    if out.exists():
-        old = out.with_name(f"{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
 
 
 def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str, Any]:
@@ -202,7 +171,7 @@ def _add_int8(
         meta["files"][INT8_FILES[role]] = sha256_file(tmp / INT8_FILES[role])
     meta["quantized"] = True
     meta["quantization"] = report
-    _write_json(tmp / MODEL_JSON, meta)
+    _write_model_json(tmp, meta)
     q, d, _ = parity_inputs(spec, modality, dataset, n_parity[0], n_parity[1])
     report["parity"] = int8_parity(net, tmp, q, d, threads)
 
@@ -289,8 +258,8 @@ def main(
         return out
     net, ckpt = load_checkpoint(checkpoint, "cpu")
     out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(out)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    cleanup_stale(out)
+    tmp = tmp_sibling(out)
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         if done is not None:  # a done fp32 export: add the int8 graphs
@@ -301,7 +270,7 @@ def main(
             meta = _base_meta(ckpt, checkpoint, ck_sha)
             meta["opset"] = export_graphs(net, tmp, meta["preprocess"], graph_metadata(meta), opset)
             meta["files"] = {n: sha256_file(tmp / n) for n in FP32_FILES.values()}
-            _write_json(tmp / MODEL_JSON, meta)
+            _write_model_json(tmp, meta)
             q, d, desc = parity_inputs(
                 meta["preprocess"], meta["modality"], dataset, parity_queries, parity_database
             )
@@ -316,7 +285,7 @@ def main(
                 calib_samples,
                 threads,
             )
-        _write_json(tmp / MODEL_JSON, meta)
+        _write_model_json(tmp, meta)
         meta["runtime"] = _runtimes(
             tmp,
             meta,
@@ -329,8 +298,8 @@ def main(
             meta["quantization"]["recall_at_1"] = int8_recall(meta["runtime"])
         meta["serving_precision"] = meta["runtime"]["choice"]["precision"]
         meta["serving_backend"] = meta["runtime"]["choice"]["backend"]
-        _write_json(tmp / MODEL_JSON, meta)
-        _swap(tmp, out)
+        _write_model_json(tmp, meta)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import anyio
 
+from evpr.atomic import atomic_write_json
+
 log = logging.getLogger(__name__)
 
 RELOAD_FILE = "reload.json"
@@ -61,9 +63,7 @@ def announce_reload(shared_dir: Path, models_dir: Path, index_dir: Path) -> None
         "models_dir": str(models_dir),
         "index_dir": str(index_dir),
     }
-    tmp = Path(shared_dir) / f".{RELOAD_FILE}.{os.getpid()}"
-    tmp.write_text(json.dumps(note))
-    os.replace(tmp, Path(shared_dir) / RELOAD_FILE)
+    atomic_write_json(Path(shared_dir) / RELOAD_FILE, note)
 
 
 def read_reload(shared_dir: Path) -> dict | None:

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from evpr.atomic import atomic_open, atomic_write_json
 from evpr.errors import EvprError
 from evpr.events.types import EventStream
 
@@ -124,13 +125,11 @@ class SharedRecordingStore:
 
     def add(self, name: str, data: bytes, sensor: tuple[int, int] | None = None) -> Recording:
         rec = decode_upload(name, data, sensor)
-        tmp = self.dir / f".{rec.id}.tmp.npy"
-        np.save(tmp, rec.stream.events)
-        os.replace(tmp, self.dir / f"{rec.id}.npy")
+        with atomic_open(self.dir / f"{rec.id}.npy") as f:
+            np.save(f, rec.stream.events)
         meta = {"name": rec.name, "format": rec.format, "created": rec.created}
         meta.update(width=rec.stream.width, height=rec.stream.height)
-        (self.dir / f".{rec.id}.tmp.json").write_text(json.dumps(meta))
-        os.replace(self.dir / f".{rec.id}.tmp.json", self.dir / f"{rec.id}.json")
+        atomic_write_json(self.dir / f"{rec.id}.json", meta)
         kept = sorted(self.dir.glob("*.json"), key=lambda f: f.stat().st_mtime, reverse=True)
         for old in kept[self.capacity :]:
             old.unlink(missing_ok=True)

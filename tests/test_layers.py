@@ -12,6 +12,18 @@ REPO = Path(__file__).resolve().parents[1]
 
 # module -> top-level packages it must never pull in
 FORBIDDEN = {
+    "evpr.atomic": [  # the bottom layer: standard library only
+        "numpy",
+        "torch",
+        "cv2",
+        "onnxruntime",
+        "faiss",
+        "fastapi",
+        "evpr.events",
+        "evpr.datasets",
+        "evpr.model",
+        "evpr.runtime",
+    ],
     "evpr.events.readers": [
         "torch",
         "onnxruntime",

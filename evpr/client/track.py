@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import os
 import uuid
 from collections.abc import Iterable, Sequence
@@ -18,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from evpr.atomic import atomic_write_json, atomic_write_text
 from evpr.client.errors import LocalizerError
 from evpr.errors import EvprError
 from evpr.events.types import EventStream
@@ -188,15 +188,6 @@ def track_windows(
     return points
 
 
-def _atomic_write(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
 def write_csv(points: Sequence[TrackPoint], path: Path) -> Path:
     """One row per point, the :class:`TrackPoint` fields as columns (header first)."""
     import io
@@ -208,7 +199,7 @@ def write_csv(points: Sequence[TrackPoint], path: Path) -> Path:
     for p in points:
         d = asdict(p)
         w.writerow([d[n] for n in names])
-    return _atomic_write(path, buf.getvalue())
+    return atomic_write_text(path, buf.getvalue(), parents=True)
 
 
 def write_geojson(points: Sequence[TrackPoint], path: Path) -> Path:
@@ -232,4 +223,5 @@ def write_geojson(points: Sequence[TrackPoint], path: Path) -> Path:
                 "properties": props,
             }
         )
-    return _atomic_write(path, json.dumps({"type": "FeatureCollection", "features": feats}))
+    doc = {"type": "FeatureCollection", "features": feats}
+    return atomic_write_json(path, doc, parents=True)

@@ -26,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from evpr.atomic import replace_dir, tmp_sibling
 from evpr.datasets.archive import BLOCK_EVENTS, EventArchive, EventArchiveWriter
 from evpr.errors import DatasetError
 
@@ -341,7 +342,7 @@ class DatasetWriter:
         self.root = Path(root).absolute()
         if self.root.exists() and not overwrite:
             raise DatasetError(f"{self.root}: already exists (pass overwrite=True / --overwrite)")
-        self.tmp = self.root.with_name(f"{self.root.name}.tmp-{os.getpid()}")
+        self.tmp = tmp_sibling(self.root)
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         self.tmp.mkdir(parents=True)
@@ -384,13 +385,7 @@ class DatasetWriter:
         split = self.meta["split"]
         split.setdefault("counts", {s: sum(v["splits"][s] for v in stats.values()) for s in SPLITS})
         (self.tmp / "dataset.json").write_text(json.dumps(self.meta, indent=2) + "\n")
-        old = None
-        if self.root.exists():
-            old = self.root.with_name(f"{self.root.name}.old-{os.getpid()}")
-            os.replace(self.root, old)
-        os.replace(self.tmp, self.root)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_dir(self.tmp, self.root)
         self.closed = True
         log.info("wrote dataset %s (%d traverses)", self.root, len(stats))
         return self.root

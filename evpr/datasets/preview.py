@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from evpr.atomic import atomic_path
 from evpr.datasets.format import DEFAULT_WINDOW_US, Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.errors import DatasetError, EmptyWindowError, is_int_at_least
@@ -131,10 +132,8 @@ def main(
         raise DatasetError(f"--places must be at least 1, got {places!r}")
     img = render(Dataset.open(dataset), places, traverses, split)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}{out.suffix or '.png'}")
-    if not cv2.imwrite(str(tmp), img):
-        raise DatasetError(f"{out}: could not write the preview (unknown image extension?)")
-    os.replace(tmp, out)
+    with atomic_path(out, suffix=out.suffix or ".png", parents=True) as tmp:  # imwrite reads it
+        if not cv2.imwrite(str(tmp), img):
+            raise DatasetError(f"{out}: could not write the preview (unknown image extension?)")
     log.info("wrote %s (%dx%d)", out, img.shape[1], img.shape[0])
     return out

@@ -17,12 +17,12 @@ Results dict (``results.json``), as built by :mod:`evpr.evaluation.evaluate`::
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from evpr.atomic import atomic_path, atomic_write_bytes, atomic_write_json
 
 #: Method keys in table order and their labels (the paper's row names).
 METHOD_LABELS: dict[str, str] = {
@@ -300,24 +300,14 @@ def markdown_report(results: dict[str, Any]) -> str:
     return "\n".join(parts)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def write_json(results: dict[str, Any], path: Path) -> Path:
     """Write ``results`` as indented JSON (atomically)."""
-    path = Path(path)
-    _atomic_write(path, (json.dumps(results, indent=2, allow_nan=True) + "\n").encode())
-    return path
+    return atomic_write_json(path, results, indent=2, newline=True)
 
 
 def write_markdown(results: dict[str, Any], path: Path) -> Path:
     """Write :func:`markdown_report` (atomically)."""
-    path = Path(path)
-    _atomic_write(path, (markdown_report(results) + "\n").encode())
-    return path
+    return atomic_write_bytes(path, (markdown_report(results) + "\n").encode())
 
 
 def plot_curves(results: dict[str, Any], path: Path) -> Path:
@@ -354,8 +344,7 @@ def plot_curves(results: dict[str, Any], path: Path) -> Path:
     fig.legend(handles, labels, loc="lower center", ncol=min(6, len(labels)), frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
     path = Path(path)
-    tmp = path.with_name(f"{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    fig.savefig(tmp, dpi=110)
+    with atomic_path(path, suffix=path.suffix) as tmp:  # savefig reads the format from it
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
     return path

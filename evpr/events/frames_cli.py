@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from evpr.atomic import atomic_write_bytes, atomic_write_json
 from evpr.errors import EmptyWindowError, EvprError
 from evpr.events.frame import FORMULATIONS, FrameConfig, event_frame
 from evpr.events.types import EVENT_DTYPE, EventStream
@@ -136,12 +136,6 @@ def _recording_hot_pixels(path: Path, sensor: Any) -> np.ndarray | None:
     return np.stack([xs, ys], axis=1)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def main(
     path: str | Path,
     out: str | Path,
@@ -227,7 +221,7 @@ def main(
         if not ok:  # pragma: no cover - OpenCV failure
             raise EvprError(f"could not encode frame {k} as PNG")
         name = f"frame_{k:06d}_t{t_end}.png"
-        _write_atomic(out / name, png.tobytes())
+        atomic_write_bytes(out / name, png.tobytes())
         frames.append({"file": name, "index": k, "t_end_us": t_end})
         if max_frames is not None and len(frames) >= max_frames:
             gen.close()
@@ -241,7 +235,7 @@ def main(
         "hot_pixels": [] if hot is None else hot.tolist(),
         "frames": frames,
     }
-    _write_atomic(manifest, json.dumps(doc, indent=1).encode())
+    atomic_write_json(manifest, doc, indent=1)
     log.info(
         "%s: %d frames written to %s (%d empty windows skipped)",
         path,

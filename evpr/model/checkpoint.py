@@ -7,12 +7,12 @@ plus optional training state (``optimizer``, ``step``...) used by ``--resume``.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from evpr.atomic import atomic_path
 from evpr.errors import ModelError
 from evpr.model.config import ModelConfig
 from evpr.model.network import CrossModalNet
@@ -56,12 +56,10 @@ def save_checkpoint(
     extra: dict[str, Any] | None = None,
     preprocess: dict[str, Any] | None = None,
 ) -> Path:
-    """Write ``model`` atomically to ``path`` (temporary sibling, then ``os.replace``)."""
+    """Write ``model`` atomically to ``path`` (:func:`evpr.atomic.atomic_path`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    torch.save(checkpoint_dict(model, epoch, metrics, extra, preprocess), tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, parents=True) as tmp:
+        torch.save(checkpoint_dict(model, epoch, metrics, extra, preprocess), tmp)
     return path
 
 

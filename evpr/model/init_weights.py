@@ -22,12 +22,12 @@ each; docs/training.md).
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from evpr.atomic import atomic_path
 from evpr.errors import ModelError
 from evpr.model.checkpoint import FORMAT as CKPT_FORMAT
 from evpr.model.config import RERANKER_FIELDS
@@ -241,8 +241,6 @@ def write_init(
         doc["reranker"] = {"heads": reranker_heads(r["config"]), "state_dict": _half(heads)}
     doc["source"] = source
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    torch.save(doc, tmp)
-    os.replace(tmp, out)
+    with atomic_path(out, parents=True) as tmp:
+        torch.save(doc, tmp)
     return out

@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from evpr.atomic import atomic_path
 from evpr.datasets.format import Dataset, Sample
 from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.errors import EmptyWindowError, EvprError
@@ -163,15 +163,12 @@ class InputStore:
                         full.setdefault(int(i), f)
             mine = sorted(full)
             bad = sorted(k[1] for k in self.missing if k[0] == traverse and k[2] == "event")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
-            np.savez_compressed(
-                tmp,
-                index=np.array(mine, np.int64),
-                frames=np.stack([full[i] for i in mine]) if mine else np.zeros((0, h, w), np.uint8),
-                bad=np.array(bad, np.int64),
-            )
-            tmp.replace(path)
+            stacked = np.stack([full[i] for i in mine]) if mine else np.zeros((0, h, w), np.uint8)
+            # ending in .npz, the temporary gets no second .npz from savez
+            with atomic_path(path, suffix=".npz", parents=True) as tmp:
+                np.savez_compressed(
+                    tmp, index=np.array(mine, np.int64), frames=stacked, bad=np.array(bad, np.int64)
+                )
 
     def _load_images(self, samples: list[Sample], modality: str) -> None:
         todo = [s for s in samples if _key(s, modality) not in self._mem]

@@ -226,8 +226,8 @@ def test_killed_export_leaves_no_model_dir(tmp_path: Path, tiny_checkpoint: Path
     leftovers = list(tmp_path.glob("models.tmp-*"))
     assert not out.exists() and len(leftovers) == 1
     assert (leftovers[0] / "event_branch.onnx").is_file()
-    from model_export.export import _remove_stale_tmp
+    from evpr.atomic import cleanup_stale  # what the next export runs first
 
     time.sleep(0.1)
-    _remove_stale_tmp(out)
+    cleanup_stale(out)
     assert not list(tmp_path.glob("models.tmp-*"))
