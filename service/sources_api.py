@@ -23,6 +23,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
 
 from evpr.errors import EvprError
+from evpr.events.types import parse_sensor
 from service.deps import AuthDep, SettingsDep
 from service.recordings import DatasetSamples, RecordingStore, SharedRecordingStore, packed_window
 from service.schemas import ErrorOut
@@ -60,12 +61,14 @@ def _window_response(body: bytes, meta: dict) -> Response:
 
 
 def _sensor(value: str | None) -> tuple[int, int] | None:
+    """The ``sensor`` query parameter (:func:`evpr.events.types.parse_sensor`); absent or
+    empty is None, a bad one a 422."""
     if not value:
         return None
-    w, sep, h = value.lower().partition("x")
-    if not (sep and w.isdigit() and h.isdigit() and 0 < int(w) <= 65535 and 0 < int(h) <= 65535):
-        raise HTTPException(422, f"sensor must be WIDTHxHEIGHT (e.g. 346x260), got {value!r}")
-    return int(w), int(h)
+    try:
+        return parse_sensor(value, "sensor")
+    except EvprError as exc:
+        raise HTTPException(422, str(exc)) from None
 
 
 @router.post("/recordings")

@@ -9,11 +9,14 @@ from pathlib import Path
 
 
 def _sensor(text: str) -> tuple[int, int]:
+    """``--sensor WxH`` (:func:`evpr.events.types.parse_sensor`), an argparse error if bad."""
+    from evpr.errors import EvprError
+    from evpr.events.types import parse_sensor
+
     try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--sensor must be WIDTHxHEIGHT, got {text!r}") from None
+        return parse_sensor(text)
+    except EvprError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 @contextlib.contextmanager

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
@@ -27,20 +26,11 @@ import numpy as np
 from evpr.atomic import atomic_write_bytes, atomic_write_json
 from evpr.errors import EmptyWindowError, EvprError
 from evpr.events.frame import FORMULATIONS, FrameConfig, event_frame
-from evpr.events.types import EVENT_DTYPE, EventStream
+from evpr.events.types import EVENT_DTYPE, EventStream, parse_sensor
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "frames.json"
-
-
-def _parse_wh(text: str | None, what: str) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
-        raise EvprError(f"invalid {what} {text!r}: expected WxH, e.g. 346x260")
-    return int(m.group(1)), int(m.group(2))
 
 
 def iter_frames(
@@ -187,7 +177,7 @@ def main(
         raise EvprError(f"--every-ms must be positive, got {every_ms}")
     if max_frames is not None and max_frames < 1:
         raise EvprError(f"--max-frames must be at least 1, got {max_frames}")
-    grid_wh = _parse_wh(grid, "grid") if isinstance(grid, str) else grid
+    grid_wh = parse_sensor(grid, "grid") if isinstance(grid, str) else grid
     params: dict[str, Any] = {
         "source": str(path.resolve()),
         "frame": config.to_dict(),

@@ -8,14 +8,25 @@ without its sensor geometry: :class:`EventStream` holds both.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import re
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from evpr.errors import EventValidationError
+from evpr.errors import EventFormatError, EventValidationError
 
 EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "u1")])
+
+#: A sensor's (or a grid's) ``(width, height)`` in pixels.
+Sensor = tuple[int, int]
+
+#: The largest width or height: event coordinates are uint16.
+MAX_SENSOR_SIDE = 65535
+
+# W and H as int() reads them (optional "+", digits, single "_" between digits), the
+# separator x, X, the multiplication sign or a comma, white space around each.
+_SIZE = re.compile(r"\s*(\+?\d+(?:_\d+)*)\s*[xX\u00d7,]\s*(\+?\d+(?:_\d+)*)\s*")
 
 
 @dataclass(frozen=True)
@@ -49,6 +60,46 @@ class EventStream:
         lo = int(np.searchsorted(t, t_start_us, side="right"))
         hi = int(np.searchsorted(t, t_end_us, side="right"))
         return EventStream(self.events[lo:hi], self.width, self.height)
+
+
+def parse_sensor(
+    sensor: str | Iterable[int] | None, what: str = "sensor geometry"
+) -> Sensor | None:
+    """A sensor or grid size, ``"WxH"`` or ``(W, H)``, as ``(W, H)``; None stays None.
+
+    The text is two integers with ``x``, ``X``, ``×`` or ``,`` between them, white space
+    allowed around each (``"346x260"``, ``" 346 X 260 "``, ``"346,260"``, ``"+346x2_60"``); a
+    pair is two values ``int()`` takes. Each side must be 1 to :data:`MAX_SENSOR_SIDE`.
+
+    Args:
+        sensor: the size, or None.
+        what: what the size is, for the error (``"sensor geometry"``, ``"grid"``).
+
+    Raises:
+        EventFormatError: ``invalid <what> <value>: expected WIDTHxHEIGHT ...``.
+    """
+    if sensor is None:
+        return None
+    size = _size_from_text(sensor) if isinstance(sensor, str) else _size_from_pair(sensor)
+    if size is None or not all(1 <= v <= MAX_SENSOR_SIDE for v in size):
+        raise EventFormatError(
+            f"invalid {what} {sensor!r}: expected WIDTHxHEIGHT, each 1 to {MAX_SENSOR_SIDE} "
+            "pixels, e.g. 346x260"
+        )
+    return size
+
+
+def _size_from_text(text: str) -> Sensor | None:
+    m = _SIZE.fullmatch(text)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+def _size_from_pair(pair: Iterable[int]) -> Sensor | None:
+    try:
+        w, h = (int(v) for v in pair)
+    except (TypeError, ValueError):
+        return None
+    return w, h
 
 
 def make_events(x: np.ndarray, y: np.ndarray, t: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -29,7 +29,6 @@ from evpr.events.readers._common import (
     Source,
     check_chunks,
     concat,
-    parse_sensor,
 )
 from evpr.events.readers.evt2 import encode_evt2
 from evpr.events.readers.evt3 import encode_evt3
@@ -38,7 +37,7 @@ from evpr.events.readers.raw_header import parse_raw_header
 from evpr.events.readers.rosbag1 import iter_dvs_event_arrays
 from evpr.events.readers.text import looks_like_text
 from evpr.events.readers.windows import last_window, sliding_windows, window_bounds, window_of
-from evpr.events.types import EventStream, validate_events
+from evpr.events.types import EventStream, parse_sensor, validate_events
 
 log = logging.getLogger(__name__)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,11 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from evpr.errors import EventFormatError, EventValidationError
-from evpr.events.types import EVENT_DTYPE, validate_events
+from evpr.events.types import EVENT_DTYPE, Sensor, validate_events
 
 log = logging.getLogger(__name__)
 
-Sensor = tuple[int, int]
 
 #: events per chunk when a reader slices a large array (about 16 MB of canonical events)
 CHUNK_EVENTS = 1 << 20
@@ -50,31 +48,6 @@ class Source:
     height: int
     chunks: Iterator[np.ndarray]
     extra: dict = field(default_factory=dict)
-
-
-def parse_sensor(sensor: str | Sensor | None) -> Sensor | None:
-    """``"640x480"`` or ``(640, 480)`` -> ``(640, 480)``; None stays None.
-
-    Raises:
-        EventFormatError: for anything that is not two positive integers.
-    """
-    if sensor is None:
-        return None
-    if isinstance(sensor, str):
-        m = re.fullmatch(r"\s*(\d+)\s*[xX×,]\s*(\d+)\s*", sensor)
-        if not m:
-            raise EventFormatError(
-                f"invalid sensor geometry {sensor!r}: expected WxH, e.g. 346x260"
-            )
-        w, h = int(m.group(1)), int(m.group(2))
-    else:
-        try:
-            w, h = (int(v) for v in sensor)
-        except (TypeError, ValueError) as exc:
-            raise EventFormatError(f"invalid sensor geometry {sensor!r}: expected (W, H)") from exc
-    if w <= 0 or h <= 0 or w > 65535 or h > 65535:
-        raise EventFormatError(f"invalid sensor geometry {w}x{h}")
-    return w, h
 
 
 def resolve_geometry(
