@@ -17,30 +17,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from evpr.atomic import atomic_write_bytes, atomic_write_json
 from evpr.errors import EmptyWindowError, EvprError
 from evpr.events.frame import FORMULATIONS, FrameConfig, event_frame
-from evpr.events.types import EVENT_DTYPE, EventStream
+from evpr.events.types import EVENT_DTYPE, EventStream, parse_sensor
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "frames.json"
-
-
-def _parse_wh(text: str | None, what: str) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", str(text))
-    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
-        raise EvprError(f"invalid {what} {text!r}: expected WxH, e.g. 346x260")
-    return int(m.group(1)), int(m.group(2))
 
 
 def iter_frames(
@@ -136,12 +126,6 @@ def _recording_hot_pixels(path: Path, sensor: Any) -> np.ndarray | None:
     return np.stack([xs, ys], axis=1)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def main(
     path: str | Path,
     out: str | Path,
@@ -193,7 +177,7 @@ def main(
         raise EvprError(f"--every-ms must be positive, got {every_ms}")
     if max_frames is not None and max_frames < 1:
         raise EvprError(f"--max-frames must be at least 1, got {max_frames}")
-    grid_wh = _parse_wh(grid, "grid") if isinstance(grid, str) else grid
+    grid_wh = parse_sensor(grid, "grid") if isinstance(grid, str) else grid
     params: dict[str, Any] = {
         "source": str(path.resolve()),
         "frame": config.to_dict(),
@@ -227,7 +211,7 @@ def main(
         if not ok:  # pragma: no cover - OpenCV failure
             raise EvprError(f"could not encode frame {k} as PNG")
         name = f"frame_{k:06d}_t{t_end}.png"
-        _write_atomic(out / name, png.tobytes())
+        atomic_write_bytes(out / name, png.tobytes())
         frames.append({"file": name, "index": k, "t_end_us": t_end})
         if max_frames is not None and len(frames) >= max_frames:
             gen.close()
@@ -241,7 +225,7 @@ def main(
         "hot_pixels": [] if hot is None else hot.tolist(),
         "frames": frames,
     }
-    _write_atomic(manifest, json.dumps(doc, indent=1).encode())
+    atomic_write_json(manifest, doc, indent=1)
     log.info(
         "%s: %d frames written to %s (%d empty windows skipped)",
         path,
