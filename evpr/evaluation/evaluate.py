@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from evpr.atomic import replace_dir, tmp_sibling
 from evpr.datasets.format import Dataset
 from evpr.errors import DatasetError, EvprError, ModelError, is_int_at_least
 from evpr.evaluation import methods, protocol, tables
@@ -364,18 +365,15 @@ def _check_role(role: str, path: Path, q_mod: str, d_mod: str) -> None:
 
 
 def _write(results: dict, out: Path) -> Path:
+    """Write the outputs into a temporary sibling, then swap it in (:mod:`evpr.atomic`)."""
     out = out.absolute()
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    tmp = tmp_sibling(out)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     tables.write_json(results, tmp / "results.json")
     tables.write_markdown(results, tmp / "tables.md")
     tables.plot_curves(results, tmp / "recall_curves.png")
-    if out.exists():
-        old = out.with_name(f"{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-        shutil.rmtree(old, ignore_errors=True)
-    os.replace(tmp, out)
+    replace_dir(tmp, out)
     log.info("wrote %s", out)
     return out
