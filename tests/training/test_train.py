@@ -89,6 +89,18 @@ def test_run_directory(tiny_checkpoint, tiny_dataset):
     assert r.shape == (1, model.config.retrieval_dim) and c.shape == (1, model.config.cls_dim)
 
 
+def test_train_request_mirrors_main():
+    """What args.json records (evpr.training.options.TrainRequest) is main's arguments, in its
+    order, with ``overrides`` for its ``**overrides``."""
+    import dataclasses
+    import inspect
+
+    from evpr.training.options import TrainRequest
+
+    fields = [f.name for f in dataclasses.fields(TrainRequest)]
+    assert fields == list(inspect.signature(train_main).parameters)
+
+
 def test_finished_run_is_skipped(tiny_checkpoint, tiny_dataset):
     before = tiny_checkpoint.stat().st_mtime_ns
     again = train_main(
