@@ -90,25 +90,12 @@ def simulate(
     """
     from evpr.datasets.format import DatasetWriter
     from evpr.datasets.simulate import generate as G
-    from evpr.datasets.simulate import illumination as IL
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS
+    from evpr.datasets.simulate.cameras import CONSUMER
     from evpr.datasets.simulate.worldgen import build_world
 
     out = Path(out)
-    if preset not in PRESETS:
-        raise DatasetError(f"unknown simulator preset {preset!r} (have: {', '.join(PRESETS)})")
-    p = PRESETS[preset]
-    if not is_int_at_least(seed, 0):
-        raise DatasetError(f"--seed {seed!r}: expected a non-negative integer")
-    if workers is not None and not is_int_at_least(workers, 1):
-        raise DatasetError(f"--workers {workers!r}: expected at least 1")
-    trav = tuple(traverses) if traverses else p.traverses
-    bad = [t for t in trav if t not in R.TRAVERSES]
-    if bad or not trav:
-        raise DatasetError(f"unknown traverse(s) {bad} (have: {', '.join(R.TRAVERSES)})")
-    if len(set(trav)) != len(trav):
-        raise DatasetError(f"traverses listed twice: {list(trav)}")
+    p, trav = _checked(preset, seed, workers, traverses)
     n_places = int(places) if places is not None else p.places
     if (out / "dataset.json").is_file() and not overwrite:
         log.info("%s exists: skipped (pass overwrite=True / --overwrite to regenerate)", out)
@@ -122,7 +109,71 @@ def simulate(
     route = R.Route(layout.length_m, seed)
     cfg = G.RenderConfig(seed=seed, traverses=trav, vehicles=p.vehicles)
     tasks = [(t, i, float(s)) for t in trav for i, s in enumerate(layout.s)]
-    provenance = {
+    provenance = _provenance(preset, seed, n_places, p, layout, trav, cfg)
+    split = {
+        "method": "contiguous stretches along the route",
+        "segments_m": {k: [round(a, 1), round(b, 1)] for k, (a, b) in layout.segments.items()},
+        "gap_m": p.gap_m,
+        "spacing_m": p.spacing_m,
+    }
+    from tqdm import tqdm
+
+    exts = (".jpg", ".png")  # images are encoded in the workers, the parent writes the bytes
+    with DatasetWriter(
+        out, f"synthetic-{preset}", G.SENSOR, (CONSUMER.width, CONSUMER.height), provenance,
+        split=split, overwrite=overwrite, rgb_ext=exts[0], aps_ext=exts[1],
+    ) as w:  # fmt: skip
+        bar = tqdm(total=len(tasks), desc="simulate", unit="sample", disable=len(tasks) < 50)
+        for (name, i, _), res in zip(
+            tasks, G.render_all(world, route, cfg, tasks, workers, encode=exts), strict=True
+        ):
+            tw = w.traverse(name)
+            tw.append_events(res["events"])
+            tw.add_sample(
+                res["t_us"], res["lat"], res["lon"], res["rgb"], res["aps"], str(layout.split[i])
+            )
+            bar.update(1)
+        bar.close()
+    log.info(
+        "simulated %d samples (%d traverses) in %.1f s -> %s", len(tasks), len(trav),
+        time.perf_counter() - t_start, out,
+    )  # fmt: skip
+    return out
+
+
+def _checked(
+    preset: str, seed: int, workers: int | None, traverses: list[str] | None
+) -> tuple[Preset, tuple[str, ...]]:
+    """(the preset, the traverses to render) of :func:`simulate`'s arguments, checked."""
+    from evpr.datasets.simulate import route as R
+
+    if preset not in PRESETS:
+        raise DatasetError(f"unknown simulator preset {preset!r} (have: {', '.join(PRESETS)})")
+    p = PRESETS[preset]
+    if not is_int_at_least(seed, 0):
+        raise DatasetError(f"--seed {seed!r}: expected a non-negative integer")
+    if workers is not None and not is_int_at_least(workers, 1):
+        raise DatasetError(f"--workers {workers!r}: expected at least 1")
+    trav = tuple(traverses) if traverses else p.traverses
+    bad = [t for t in trav if t not in R.TRAVERSES]
+    if bad or not trav:
+        raise DatasetError(f"unknown traverse(s) {bad} (have: {', '.join(R.TRAVERSES)})")
+    if len(set(trav)) != len(trav):
+        raise DatasetError(f"traverses listed twice: {list(trav)}")
+    return p, trav
+
+
+def _provenance(
+    preset: str, seed: int, n_places: int, p: Preset, layout, trav: tuple[str, ...], cfg
+) -> dict:
+    """``dataset.json``'s provenance of a generated route (``layout``: its places, ``trav``:
+    its traverses, ``cfg``: the :class:`~evpr.datasets.simulate.generate.RenderConfig`)."""
+    from evpr.datasets.simulate import generate as G
+    from evpr.datasets.simulate import illumination as IL
+    from evpr.datasets.simulate import route as R
+    from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS
+
+    return {
         "source": "synthetic",
         "synthetic": True,
         "generator": "evpr.datasets.simulate",
@@ -147,42 +198,3 @@ def simulate(
         ),
         "cameras": {"rgb": asdict(CONSUMER), "aps": asdict(DAVIS_APS)},
     }
-    split = {
-        "method": "contiguous stretches along the route",
-        "segments_m": {k: [round(a, 1), round(b, 1)] for k, (a, b) in layout.segments.items()},
-        "gap_m": p.gap_m,
-        "spacing_m": p.spacing_m,
-    }
-    from tqdm import tqdm
-
-    exts = (".jpg", ".png")  # images are encoded in the workers, the parent writes the bytes
-    with DatasetWriter(
-        out,
-        f"synthetic-{preset}",
-        G.SENSOR,
-        (CONSUMER.width, CONSUMER.height),
-        provenance,
-        split=split,
-        overwrite=overwrite,
-        rgb_ext=exts[0],
-        aps_ext=exts[1],
-    ) as w:
-        bar = tqdm(total=len(tasks), desc="simulate", unit="sample", disable=len(tasks) < 50)
-        for (name, i, _), res in zip(
-            tasks, G.render_all(world, route, cfg, tasks, workers, encode=exts), strict=True
-        ):
-            tw = w.traverse(name)
-            tw.append_events(res["events"])
-            tw.add_sample(
-                res["t_us"], res["lat"], res["lon"], res["rgb"], res["aps"], str(layout.split[i])
-            )
-            bar.update(1)
-        bar.close()
-    log.info(
-        "simulated %d samples (%d traverses) in %.1f s -> %s",
-        len(tasks),
-        len(trav),
-        time.perf_counter() - t_start,
-        out,
-    )
-    return out
