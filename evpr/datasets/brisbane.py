@@ -303,60 +303,18 @@ def main(
         k: Path(v) if v is not None else None
         for k, v in (("bags", bags), ("nmea", nmea), ("videos", videos), ("parquet", parquet))
     }
-    offsets = {n: t.video_beginning for n, t in TRAVERSES.items()}
-    for name, value in (video_beginning or {}).items():
-        if name not in TRAVERSES:
-            raise DatasetError(
-                f"unknown Brisbane traverse {name!r} (known: {', '.join(TRAVERSES)})"
-            )
-        offsets[name] = float(value)
+    offsets = _offsets(video_beginning)
     wanted = traverses or list(TRAVERSES)
-    unknown = [n for n in wanted if n not in TRAVERSES]
-    if unknown:
-        raise DatasetError(
-            f"unknown Brisbane traverse(s) {unknown} (known: {', '.join(TRAVERSES)})"
-        )
-    spacing = float(DEFAULT_SPACING_M if spacing_m is None else spacing_m)
-    if not spacing > 0:
-        raise DatasetError(f"--spacing-m must be > 0, got {spacing_m}")
-    if not split_gap_m >= 0:
-        raise DatasetError(f"--split-gap-m must be >= 0, got {split_gap_m}")
-    if rgb_size is not None and (len(rgb_size) != 2 or min(int(v) for v in rgb_size) < 1):
-        raise DatasetError(f"--rgb-size must be WxH with both >= 1, got {rgb_size}")
-
+    spacing = _check_options(wanted, spacing_m, split_gap_m, rgb_size)
     plans = {}
     for name in wanted:
-        tr = TRAVERSES[name]
-        src = _find(dirs["parquet"], tr.bag, (".parquet",)) or _find(
-            dirs["bags"], tr.bag, (".bag",)
-        )
-        gps = _find(dirs["nmea"], tr.stem, (".nmea", ".txt", ".log"))
-        if src is None or gps is None:
-            what = f"events {tr.bag}*" if src is None else f"NMEA {tr.stem}*"
-            if traverses:  # asked for by name: an error
-                raise DatasetError(f"{name}: {what} not found")
-            log.info("%s: no %s; skipped", name, what)
-            continue
-        bag = _find(dirs["bags"], tr.bag, (".bag",))
-        video = _find(dirs["videos"], tr.stem, VIDEO_EXTS)
-        if dirs["videos"] is not None and video is None:
-            log.warning(
-                "%s: no video %s* in %s; samples get no rgb image", name, tr.stem, dirs["videos"]
-            )
-        t_us, latlon = plan_samples(read_nmea(gps), offsets[name], spacing)
-        plans[name] = {
-            "events": src,
-            "bag": bag,
-            "nmea": gps,
-            "video": video,
-            "t_us": t_us,
-            "latlon": latlon,
-        }
+        plan = _plan(name, dirs, offsets[name], spacing, asked=bool(traverses))
+        if plan is not None:
+            plans[name] = plan
     if not plans:
         raise DatasetError(
             f"no Brisbane traverse found (bags {dirs['bags']}, parquet {dirs['parquet']}, nmea {dirs['nmea']})"
         )
-
     provenance = {
         "source": "Brisbane-Event-VPR",
         "synthetic": False,
@@ -370,48 +328,113 @@ def main(
     }
     split_meta = {"method": "along-route", "fractions": dict(fractions), "gap_m": split_gap_m}
     with DatasetWriter(
-        out,
-        "brisbane-event-vpr",
-        SENSOR,
-        rgb_size,
-        provenance,
-        split=split_meta,
+        out, "brisbane-event-vpr", SENSOR, rgb_size, provenance, split=split_meta,
         overwrite=overwrite,
-    ) as w:
+    ) as w:  # fmt: skip
         for name, p in plans.items():
-            counts = _stream_events(p["events"], w.traverse(name), p["t_us"], f"{name} events")
-            keep = counts > 0
-            if p["video"] is not None:  # only times the video covers
-                cap = cv2.VideoCapture(str(p["video"]))
-                n_frames, fps = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
-                cap.release()
-                rel = p["t_us"] / 1e6 - offsets[name]
-                keep &= (rel >= 0) & ((rel < n_frames / fps) if n_frames > 0 and fps > 0 else True)
-            log.info("%s: %d of %d planned samples kept", name, int(keep.sum()), len(keep))
-            p["t_us"], p["latlon"] = p["t_us"][keep], p["latlon"][keep]
+            _write_events(w.traverse(name), name, p, offsets[name])
         ref = "daytime" if "daytime" in plans else next(iter(plans))
         split_meta["reference"] = ref
         labels = assign_splits(
             {n: p["latlon"] for n, p in plans.items()}, ref, fractions, gap_m=split_gap_m
         )
         for name, p in plans.items():
-            tw = w.traverse(name)
-            t_us, lab = p["t_us"], labels[name]
-            aps = (
-                nearest_frames(t_us, iter_aps_frames(p["bag"]))
-                if p["bag"]
-                else iter([None] * len(t_us))
-            )
-            rgb = (
-                video_frames(p["video"], t_us / 1e6 - offsets[name], rgb_size)
-                if p["video"]
-                else iter([None] * len(t_us))
-            )
-            for i, (a, r) in enumerate(
-                tqdm(
-                    zip(aps, rgb, strict=True), total=len(t_us), desc=f"{name} images", leave=False
-                )
-            ):
-                if lab[i] and not (p["video"] is not None and r is None):
-                    tw.add_sample(int(t_us[i]), *map(float, p["latlon"][i]), r, a, str(lab[i]))
+            _write_samples(w.traverse(name), name, p, labels[name], offsets[name], rgb_size)
     return out
+
+
+def _offsets(video_beginning: Mapping[str, float] | None) -> dict[str, float]:
+    """Each traverse's ``video_beginning`` (ROS s): :data:`TRAVERSES`' with the overrides."""
+    offsets = {n: t.video_beginning for n, t in TRAVERSES.items()}
+    for name, value in (video_beginning or {}).items():
+        if name not in TRAVERSES:
+            raise DatasetError(
+                f"unknown Brisbane traverse {name!r} (known: {', '.join(TRAVERSES)})"
+            )
+        offsets[name] = float(value)
+    return offsets
+
+
+def _check_options(
+    wanted: list[str],
+    spacing_m: float | None,
+    split_gap_m: float,
+    rgb_size: tuple[int, int] | None,
+) -> float:
+    """Checks :func:`main`'s options; returns the sample spacing (m)."""
+    unknown = [n for n in wanted if n not in TRAVERSES]
+    if unknown:
+        raise DatasetError(
+            f"unknown Brisbane traverse(s) {unknown} (known: {', '.join(TRAVERSES)})"
+        )
+    spacing = float(DEFAULT_SPACING_M if spacing_m is None else spacing_m)
+    if not spacing > 0:
+        raise DatasetError(f"--spacing-m must be > 0, got {spacing_m}")
+    if not split_gap_m >= 0:
+        raise DatasetError(f"--split-gap-m must be >= 0, got {split_gap_m}")
+    if rgb_size is not None and (len(rgb_size) != 2 or min(int(v) for v in rgb_size) < 1):
+        raise DatasetError(f"--rgb-size must be WxH with both >= 1, got {rgb_size}")
+    return spacing
+
+
+def _plan(
+    name: str, dirs: dict[str, Path | None], offset: float, spacing: float, asked: bool
+) -> dict | None:
+    """Traverse ``name``'s files and planned samples (``t_us`` (N,) ROS us, ``latlon`` (N, 2)
+    degrees, every ``spacing`` m); None when its events or NMEA are missing and it was not
+    ``asked`` for by name (then an error)."""
+    tr = TRAVERSES[name]
+    src = _find(dirs["parquet"], tr.bag, (".parquet",)) or _find(dirs["bags"], tr.bag, (".bag",))
+    gps = _find(dirs["nmea"], tr.stem, (".nmea", ".txt", ".log"))
+    if src is None or gps is None:
+        what = f"events {tr.bag}*" if src is None else f"NMEA {tr.stem}*"
+        if asked:  # asked for by name: an error
+            raise DatasetError(f"{name}: {what} not found")
+        log.info("%s: no %s; skipped", name, what)
+        return None
+    bag = _find(dirs["bags"], tr.bag, (".bag",))
+    video = _find(dirs["videos"], tr.stem, VIDEO_EXTS)
+    if dirs["videos"] is not None and video is None:
+        log.warning(
+            "%s: no video %s* in %s; samples get no rgb image", name, tr.stem, dirs["videos"]
+        )
+    t_us, latlon = plan_samples(read_nmea(gps), offset, spacing)
+    return {"events": src, "bag": bag, "nmea": gps, "video": video, "t_us": t_us, "latlon": latlon}
+
+
+def _write_events(tw: TraverseWriter, name: str, p: dict, offset: float) -> None:
+    """Stream the plan ``p``'s events into ``tw``; keep (in ``p``) the samples that have events
+    and that the video covers, if there is one."""
+    counts = _stream_events(p["events"], tw, p["t_us"], f"{name} events")
+    keep = counts > 0
+    if p["video"] is not None:  # only times the video covers
+        cap = cv2.VideoCapture(str(p["video"]))
+        n_frames, fps = cap.get(cv2.CAP_PROP_FRAME_COUNT), cap.get(cv2.CAP_PROP_FPS)
+        cap.release()
+        rel = p["t_us"] / 1e6 - offset
+        keep &= (rel >= 0) & ((rel < n_frames / fps) if n_frames > 0 and fps > 0 else True)
+    log.info("%s: %d of %d planned samples kept", name, int(keep.sum()), len(keep))
+    p["t_us"], p["latlon"] = p["t_us"][keep], p["latlon"][keep]
+
+
+def _write_samples(
+    tw: TraverseWriter,
+    name: str,
+    p: dict,
+    lab: np.ndarray,
+    offset: float,
+    rgb_size: tuple[int, int] | None,
+) -> None:
+    """The samples of plan ``p`` that have a split label ``lab`` (and a video frame when there
+    is a video), with their nearest APS frame and their consumer frame."""
+    t_us = p["t_us"]
+    aps = nearest_frames(t_us, iter_aps_frames(p["bag"])) if p["bag"] else iter([None] * len(t_us))
+    rgb = (
+        video_frames(p["video"], t_us / 1e6 - offset, rgb_size)
+        if p["video"]
+        else iter([None] * len(t_us))
+    )
+    pairs = zip(aps, rgb, strict=True)
+    for i, (a, r) in enumerate(tqdm(pairs, total=len(t_us), desc=f"{name} images", leave=False)):
+        if lab[i] and not (p["video"] is not None and r is None):
+            tw.add_sample(int(t_us[i]), *map(float, p["latlon"][i]), r, a, str(lab[i]))
