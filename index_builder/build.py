@@ -217,18 +217,7 @@ def main(
             (default 1); without ``ray`` an error (a local build is one process).
     """
     t_start = time.perf_counter()
-    if batch_size < 1 or shard_size < 1:
-        raise IndexDirError(
-            f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}"
-        )
-    if train_size is not None and train_size < 1:
-        raise IndexDirError(f"--train-size must be >= 1, got {train_size}")
-    if threads is not None and threads < 1:
-        raise IndexDirError(f"--threads must be >= 1, got {threads}")
-    if workers is not None and ray is None:
-        raise IndexDirError(
-            "--workers sets the embedding actors of --ray; a local build is one process"
-        )
+    _check_args(batch_size, shard_size, train_size, threads, workers, ray)
     workers = 2 if workers is None else workers
     out = Path(out).expanduser().absolute()
     models = Path(models).expanduser().absolute()
@@ -263,7 +252,48 @@ def main(
         _check_factory(factory, search_params, bundle.retrieval_dim)
     bundle.batch_size = batch_size  # images per ONNX Runtime call
     edges = EdgeLayout.of_bundle(bundle)
-    key = {
+    key = _work_key(ident, bundle, precision, source, shard_size, edges)
+    with sigterm_raises():
+        work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
+        ok = False
+        try:
+            stats = _embed(
+                bundle, models, records, work, shard_size, batch_size, skip_bad, ray, workers,
+                threads,
+            )  # fmt: skip
+            counts, bad, dims = _read_shards(work, len(records), shard_size)
+            n_train = min(
+                sum(counts), train_size or min(TRAIN_MAX, max(1000, TRAIN_BYTES // (4 * dims[0])))
+            )
+            sample = None
+            if not make_index(factory, dims[0]).is_trained:
+                sample = _train_sample(work, counts, n_train, seed)
+            build = {"batch_size": batch_size, "shard_size": shard_size, "threads": threads}
+            extra = _manifest_extra(ident, bundle, precision, source, bad, build, stats)
+            manifest = _write_index(
+                out, work, records, counts, dims, factory, sample, search_params, extra, edges
+            )
+            ok = True
+        finally:
+            work.close(remove=ok)
+    log.info(
+        "wrote %s: %d images, %s, %d-d (%.1f s)", out, manifest["count"], factory, dims[0],
+        time.perf_counter() - t_start,
+    )  # fmt: skip
+    return out
+
+
+def _work_key(
+    ident: dict[str, Any],
+    bundle: Any,
+    precision: str,
+    source: dict[str, Any],
+    shard_size: int,
+    edges: EdgeLayout,
+) -> dict[str, Any]:
+    """What the shards of a work directory are valid for: the models, the runtime, the images,
+    the shard size and the edge maps' layout."""
+    return {
         "models": ident["files"],
         "precision": getattr(bundle, "precision", precision),
         "backend": getattr(bundle, "backend", "onnxruntime"),
@@ -271,74 +301,125 @@ def main(
         "shard_size": shard_size,
         "edges": edges.to_manifest(),  # model.json's edge_check is not in the graphs' hashes
     }
-    with sigterm_raises():
-        work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
-        ok = False
-        try:
-            if ray is None:
-                stats = embed_all(bundle, records, work, shard_size, batch_size, skip_bad)
-            else:
-                from index_builder.ray_embed import embed_all_ray
 
-                stats = embed_all_ray(
-                    bundle, models, records, work, shard_size, batch_size, skip_bad,
-                    ray, workers, threads,
-                )  # fmt: skip
-                stats["ray"] = {"address": ray, "workers": workers}
-            n_shards = (len(records) + shard_size - 1) // shard_size
-            metas = [work.read_meta(i) for i in range(n_shards)]  # arrays stay closed
-            counts = [len(m["rows"]) for m in metas]
-            bad = [b for m in metas for b in m["bad"]]
-            count = sum(counts)
-            if count == 0:
-                raise IndexDirError(f"none of the {len(records)} database images could be read")
-            if bad:
-                log.warning(
-                    "skipped %d unreadable or missing images (listed in the manifest)", len(bad)
-                )
-            first = work.read(next(i for i, c in enumerate(counts) if c))
-            dims = (first.retr.shape[1], first.cls.shape[1])
-            del first
-            n_train = min(
-                count, train_size or min(TRAIN_MAX, max(1000, TRAIN_BYTES // (4 * dims[0])))
-            )
-            sample = None
-            if not make_index(factory, dims[0]).is_trained:
-                sample = _train_sample(work, counts, n_train, seed)
 
-            def parts():
-                for i in range(n_shards):
-                    sh = work.read(i)
-                    yield sh.retr, sh.cls, [records[r] for r in sh.rows], sh.edges
+def _embed(
+    bundle: Any,
+    models: Path,
+    records: list[ImageRecord],
+    work: WorkDir,
+    shard_size: int,
+    batch_size: int,
+    skip_bad: bool,
+    ray: str | None,
+    workers: int,
+    threads: int | None,
+) -> dict[str, Any]:
+    """Embed ``records`` into ``work``'s shards, in this process or on Ray (``ray``: its
+    address, ``workers`` actors); returns the embedding's statistics."""
+    if ray is None:
+        return embed_all(bundle, records, work, shard_size, batch_size, skip_bad)
+    from index_builder.ray_embed import embed_all_ray
 
-            extra = {
-                "models": {**ident, "identity": getattr(bundle, "identity", None)},
-                "source": source,
-                "skipped": {"count": len(bad), "images": bad[:1000]},
-                "build": {
-                    "tool": "evpr index build",
-                    "batch_size": batch_size,
-                    "shard_size": shard_size,
-                    "threads": threads,
-                    "precision": getattr(bundle, "precision", precision),
-                    "backend": getattr(bundle, "backend", "onnxruntime"),
-                    "embedding": stats,
-                },
-            }
-            with staged_dir(out) as tmp:
-                manifest = assemble(
-                    tmp, parts, count, dims[0], dims[1], factory, sample, search_params, extra,
-                    edges=edges,
-                )  # fmt: skip
-            ok = True
-        finally:
-            work.close(remove=ok)
-    log.info(
-        "wrote %s: %d images, %s, %d-d (%.1f s)",
-        out,
-        manifest["count"],
-        factory,
-        dims[0],
-        time.perf_counter() - t_start,
+    stats = embed_all_ray(
+        bundle, models, records, work, shard_size, batch_size, skip_bad, ray, workers, threads
     )
-    return out
+    stats["ray"] = {"address": ray, "workers": workers}
+    return stats
+
+
+def _manifest_extra(
+    ident: dict[str, Any],
+    bundle: Any,
+    precision: str,
+    source: dict[str, Any],
+    bad: list,
+    build: dict[str, Any],
+    stats: dict[str, Any],
+) -> dict[str, Any]:
+    """What the manifest records besides the index: the models (``ident`` and the runtime's
+    identity), the source, the images skipped, and the build (``build``: its batch size,
+    shard size and threads; the runtime; ``stats``: the embedding's)."""
+    return {
+        "models": {**ident, "identity": getattr(bundle, "identity", None)},
+        "source": source,
+        "skipped": {"count": len(bad), "images": bad[:1000]},
+        "build": {
+            "tool": "evpr index build",
+            **build,
+            "precision": getattr(bundle, "precision", precision),
+            "backend": getattr(bundle, "backend", "onnxruntime"),
+            "embedding": stats,
+        },
+    }
+
+
+def _check_args(
+    batch_size: int,
+    shard_size: int,
+    train_size: int | None,
+    threads: int | None,
+    workers: int | None,
+    ray: str | None,
+) -> None:
+    """:func:`main`'s sizes and counts: each >= 1, ``workers`` only with ``ray``."""
+    if batch_size < 1 or shard_size < 1:
+        raise IndexDirError(
+            f"batch size and shard size must be >= 1, got {batch_size}, {shard_size}"
+        )
+    if train_size is not None and train_size < 1:
+        raise IndexDirError(f"--train-size must be >= 1, got {train_size}")
+    if threads is not None and threads < 1:
+        raise IndexDirError(f"--threads must be >= 1, got {threads}")
+    if workers is not None and ray is None:
+        raise IndexDirError(
+            "--workers sets the embedding actors of --ray; a local build is one process"
+        )
+
+
+def _read_shards(
+    work: WorkDir, n_records: int, shard_size: int
+) -> tuple[list[int], list, tuple[int, int]]:
+    """(descriptors in each shard, the images skipped, (retrieval, classification) widths) of
+    the embedded shards; an error when none of the ``n_records`` images could be read."""
+    n_shards = (n_records + shard_size - 1) // shard_size
+    metas = [work.read_meta(i) for i in range(n_shards)]  # arrays stay closed
+    counts = [len(m["rows"]) for m in metas]
+    bad = [b for m in metas for b in m["bad"]]
+    if sum(counts) == 0:
+        raise IndexDirError(f"none of the {n_records} database images could be read")
+    if bad:
+        log.warning("skipped %d unreadable or missing images (listed in the manifest)", len(bad))
+    first = work.read(next(i for i, c in enumerate(counts) if c))
+    dims = (first.retr.shape[1], first.cls.shape[1])
+    del first
+    return counts, bad, dims
+
+
+def _write_index(
+    out: Path,
+    work: WorkDir,
+    records: list[ImageRecord],
+    counts: list[int],
+    dims: tuple[int, int],
+    factory: str,
+    sample: np.ndarray | None,
+    search_params: str | None,
+    extra: dict[str, Any],
+    edges: EdgeLayout,
+) -> dict[str, Any]:
+    """Stream the shards into the index (trained on ``sample`` if it needs training), written
+    in a staging directory renamed to ``out``; returns its manifest."""
+    n_shards = len(counts)
+
+    def parts():
+        for i in range(n_shards):
+            sh = work.read(i)
+            yield sh.retr, sh.cls, [records[r] for r in sh.rows], sh.edges
+
+    with staged_dir(out) as tmp:
+        manifest = assemble(
+            tmp, parts, sum(counts), dims[0], dims[1], factory, sample, search_params, extra,
+            edges=edges,
+        )  # fmt: skip
+    return manifest
