@@ -259,96 +259,19 @@ def main(
     trained on a route of another seed; a checkpoint path; None: random weights); from an
     init, training fine-tunes at ``evpr.training.train.FINETUNE_LR``.
     """
-    from evpr.client import Localizer
-    from evpr.datasets.simulate import simulate
-    from evpr.demo_calibration import calibration_block, replay_kidnap, replay_off_map
-    from evpr.training.train import main as train_main
-    from index_builder.build import main as build_main
-    from model_export.export import main as export_main
     from service.runner import start_server
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-
-    t = time.perf_counter()
-    data = out / "data"
-    _check_route_seed(data / "dataset.json", seed, overwrite)
-    if _stage("simulate", data / "dataset.json", overwrite):
-        simulate(data, preset="demo", seed=seed, overwrite=True)
-    timings["simulate_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    run = out / "run"
-    ckpt = run / "best.pt"
-    if _stage("train", ckpt, overwrite):
-        ckpt = train_main(
-            dataset=data,
-            out=run,
-            preset="lite",
-            max_minutes=train_minutes,
-            device=device,
-            init=init,
-            overwrite=True,
-        )
-    timings["train_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    models = out / "models"
-    if _stage("export", models / "model.json", overwrite):
-        export_main(checkpoint=ckpt, out=models, dataset=data, quantize=quantize, overwrite=True)
-    timings["export_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    index = out / "index"
-    if _stage("index", index / "manifest.json", overwrite):
-        build_main(
-            dataset=data,
-            traverse="daytime",
-            split="test",
-            images="rgb",
-            models=models,
-            out=index,
-            overwrite=True,
-        )
-    timings["index_s"] = time.perf_counter() - t
-
+    data, models, index = _build(
+        out, timings, train_minutes, quantize, overwrite, device, seed, init
+    )
     t = time.perf_counter()
     log.info("[serve] starting evpr serve on 127.0.0.1")
     server = start_server(index, models)
     try:
-        log.info("[replay] %s: sending the test-split queries of every traverse", server.url)
-        with Localizer(server.url) as client:
-            info = client.info()
-            defaults = info["defaults"]
-        depth = defaults["rerank_depth"]
-        log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
-        # the sessions re-rank as the service does by default: then their costs are fused
-        seq = replay(data, server.url, rerank=bool(defaults["rerank"]), sequence=sequence)
-        seq["method"] = defaults.get("sequence_resolved")
-        report = {
-            "retrieval": replay(data, server.url, rerank=False),
-            "hybrid": replay(data, server.url, rerank=True),
-            "sequence": seq,
-            "rerank_depth": depth,
-            "rerank_distance_weight": defaults.get("rerank_distance_weight"),
-            "rerank_edge_weight": defaults.get("rerank_edge_weight"),
-            "default_rerank": defaults.get("rerank"),
-            "default_rerank_from": defaults.get("rerank_from"),
-            "chance_r1": chance_r1(data),
-            "runtime": {
-                "backend": info["model"].get("backend"),
-                "precision": info["model"].get("precision"),
-                "how": (info["model"].get("runtime") or {}).get("how"),
-            },
-        }
-        log.info("[replay] off the map (train-stretch queries) and kidnapped sessions")
-        off_map = {
-            "retrieval": replay_off_map(data, server.url, rerank=False),
-            "hybrid": replay_off_map(data, server.url, rerank=True),
-        }
-        kidnap = replay_kidnap(data, server.url, sequence, bool(defaults["rerank"]))
-        report["calibration"] = calibration_block(report, off_map, kidnap)
+        report = _replay_report(data, server.url, sequence)
         timings["replay_s"] = time.perf_counter() - t
         report["stage_seconds"] = timings
         report["url"] = server.url
@@ -362,6 +285,99 @@ def main(
     finally:
         server.stop()
     return path
+
+
+def _build(
+    out: Path,
+    timings: dict[str, float],
+    train_minutes: float,
+    quantize: bool,
+    overwrite: bool,
+    device: str,
+    seed: int,
+    init: str | None,
+) -> tuple[Path, Path, Path]:
+    """The route, the trained network, its export and the index, each built unless there
+    (``overwrite``: all rebuilt); ``timings`` gets each stage's seconds. Returns the DATASET,
+    MODEL_DIR and INDEX_DIR."""
+    from evpr.datasets.simulate import simulate
+    from evpr.training.train import main as train_main
+    from index_builder.build import main as build_main
+    from model_export.export import main as export_main
+
+    t = time.perf_counter()
+    data = out / "data"
+    _check_route_seed(data / "dataset.json", seed, overwrite)
+    if _stage("simulate", data / "dataset.json", overwrite):
+        simulate(data, preset="demo", seed=seed, overwrite=True)
+    timings["simulate_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    run = out / "run"
+    ckpt = run / "best.pt"
+    if _stage("train", ckpt, overwrite):
+        ckpt = train_main(
+            dataset=data, out=run, preset="lite", max_minutes=train_minutes, device=device,
+            init=init, overwrite=True,
+        )  # fmt: skip
+    timings["train_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    models = out / "models"
+    if _stage("export", models / "model.json", overwrite):
+        export_main(checkpoint=ckpt, out=models, dataset=data, quantize=quantize, overwrite=True)
+    timings["export_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    index = out / "index"
+    if _stage("index", index / "manifest.json", overwrite):
+        build_main(
+            dataset=data, traverse="daytime", split="test", images="rgb", models=models,
+            out=index, overwrite=True,
+        )  # fmt: skip
+    timings["index_s"] = time.perf_counter() - t
+    return data, models, index
+
+
+def _replay_report(data: Path, url: str, sequence: int) -> dict:
+    """The replays of the demo against the service at ``url``: retrieval, re-ranked, sequence,
+    off the map and kidnapped, as ``report.json`` holds them (timings aside)."""
+    from evpr.client import Localizer
+    from evpr.demo_calibration import calibration_block, replay_kidnap, replay_off_map
+
+    log.info("[replay] %s: sending the test-split queries of every traverse", url)
+    with Localizer(url) as client:
+        info = client.info()
+        defaults = info["defaults"]
+    depth = defaults["rerank_depth"]
+    log.info("[replay] retrieval only, then re-ranking the top %d (the model's default)", depth)
+    # the sessions re-rank as the service does by default: then their costs are fused
+    seq = replay(data, url, rerank=bool(defaults["rerank"]), sequence=sequence)
+    seq["method"] = defaults.get("sequence_resolved")
+    report = {
+        "retrieval": replay(data, url, rerank=False),
+        "hybrid": replay(data, url, rerank=True),
+        "sequence": seq,
+        "rerank_depth": depth,
+        "rerank_distance_weight": defaults.get("rerank_distance_weight"),
+        "rerank_edge_weight": defaults.get("rerank_edge_weight"),
+        "default_rerank": defaults.get("rerank"),
+        "default_rerank_from": defaults.get("rerank_from"),
+        "chance_r1": chance_r1(data),
+        "runtime": {
+            "backend": info["model"].get("backend"),
+            "precision": info["model"].get("precision"),
+            "how": (info["model"].get("runtime") or {}).get("how"),
+        },
+    }
+    log.info("[replay] off the map (train-stretch queries) and kidnapped sessions")
+    off_map = {
+        "retrieval": replay_off_map(data, url, rerank=False),
+        "hybrid": replay_off_map(data, url, rerank=True),
+    }
+    kidnap = replay_kidnap(data, url, sequence, bool(defaults["rerank"]))
+    report["calibration"] = calibration_block(report, off_map, kidnap)
+    return report
 
 
 def cli(argv: list[str] | None = None) -> int:
