@@ -1,7 +1,7 @@
 """Recall@1 and latency as the database grows: the test stretch, the whole route, a city.
 
 The same queries at every size, the demo route's test split of every traverse, replayed over
-HTTP against the demo's models (``evpr.demo.replay``): retrieval, hybrid (the service's
+HTTP against the demo's models (``evpr.demo_replay.replay``): retrieval, hybrid (the service's
 default re-ranking) and sequence matching over ``--sequence`` queries. The databases:
 
 - ``stretch``: the demo's index (the daytime test stretch: the paper's protocol);
@@ -15,7 +15,10 @@ default re-ranking) and sequence matching over ``--sequence`` queries. The datab
         [--sizes 1000,2004] [--sequence 10] [--out bench-map-scale]
 
 Without ``--city`` the long route is simulated into ``OUT/city`` (``--city-places`` places;
-minutes on 2 cores). Prints a table, writes ``OUT/map_scale.json`` and ``OUT/map_scale.png``.
+minutes on 2 cores). Recall comes from one replay per database; the latency from a second
+pass with every server up at once, each query window sent to each database in turn (the
+machine's load then drifts alike for all of them). Prints a table, writes
+``OUT/map_scale.json`` and ``OUT/map_scale.png``.
 Goal (issue 33): the 2,000-place query latency within 1.5x of the test stretch's.
 """
 
@@ -76,8 +79,8 @@ def _mean(rep: dict, key: str) -> float:
 
 def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) -> dict:
     """Replay the demo's test queries against one index; mean Recall@1 and latency."""
-    from evpr.demo import replay
     from evpr.demo_map_scale import index_size
+    from evpr.demo_replay import replay
     from service.runner import start_server
 
     server = start_server(index, models)
@@ -94,6 +97,44 @@ def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) ->
         row[f"{label}_server_p50_ms"] = _mean(rep, "server_ms_p50")
     print(f"{name}: {json.dumps(row)}", flush=True)
     return row
+
+
+def _interleaved_latency(indexes: dict[str, Path], models: Path, data: Path, n: int) -> dict:
+    """Median server-side and HTTP time (ms) of a re-ranked request per index, every server
+    up at once and each query window sent to each in turn (the machine's load drifts alike
+    for all of them)."""
+    import time as _time
+    from contextlib import ExitStack
+
+    from evpr.client import Localizer
+    from evpr.datasets.format import Dataset
+    from service.runner import start_server
+
+    ds = Dataset.open(data)
+    windows = []
+    for trav in ds.traverses:
+        arch = ds.events(trav)
+        windows += [(arch, s) for s in ds.samples(trav, split="test")]
+    step = max(1, len(windows) // n)
+    windows = windows[::step][:n]
+    http: dict[str, list[float]] = {k: [] for k in indexes}
+    server: dict[str, list[float]] = {k: [] for k in indexes}
+    with ExitStack() as stack:
+        clients = {
+            k: stack.enter_context(Localizer(stack.enter_context(start_server(i, models)).url))
+            for k, i in indexes.items()
+        }
+        for arch, s in windows:
+            win = arch.event_window(s.t_us, 25_000)
+            for k, c in clients.items():
+                t0 = _time.perf_counter()
+                res = c.localize(win, top_k=10, t_end_us=s.t_us, rerank=True)
+                http[k].append((_time.perf_counter() - t0) * 1e3)
+                server[k].append(res.timings_ms["total"])
+    return {
+        k: {"http_p50_ms": float(np.median(http[k])), "server_p50_ms": float(np.median(server[k]))}
+        for k in indexes
+    }
 
 
 def _city(args, out: Path) -> Path:
@@ -116,11 +157,11 @@ def _table(rows: list[dict], sequence: int) -> str:
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        ratio = r["hybrid_server_p50_ms"] / base["hybrid_server_p50_ms"]
+        ratio = r["server_p50_ms"] / base["server_p50_ms"]
         lines.append(
             f"| {r['database']} | {r['images']} | {r['retrieval_r1']:.3f} | {r['hybrid_r1']:.3f} "
-            f"| {r[f'sequence_{sequence}_r1']:.3f} | {r['hybrid_p50_ms']:.1f} | "
-            f"{r['hybrid_server_p50_ms']:.1f} | {ratio:.2f} |"
+            f"| {r[f'sequence_{sequence}_r1']:.3f} | {r['http_p50_ms']:.1f} | "
+            f"{r['server_p50_ms']:.1f} | {ratio:.2f} |"
         )
     return "\n".join(lines)
 
@@ -157,13 +198,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", default="1000,2004", help="city database sizes (images)")
     ap.add_argument("--sequence", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("bench-map-scale"))
+    ap.add_argument("--latency-queries", type=int, default=120, help="per database")
     args = ap.parse_args(argv)
     data, models = args.demo / "data", args.demo / "models"
     out = args.out
     route = _route_rows(data, "demo")
-    rows = [_measure("stretch", args.demo / "index", models, data, args.sequence)]
-    idx = _index(_write_csv(route, out / "route.csv"), models, out / "index-route")
-    rows.append(_measure("route", idx, models, data, args.sequence))
+    indexes = {"stretch": args.demo / "index"}
+    indexes["route"] = _index(_write_csv(route, out / "route.csv"), models, out / "index-route")
     city = _route_rows(_city(args, out), "city", CITY_SHIFT_DEG)
     for size in (int(s) for s in args.sizes.split(",")):
         extra = city[: max(0, size - len(route))]
@@ -171,8 +212,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"city-{size}: the city route has only {len(city)} images; skipped")
             continue
         name = f"city-{size}"
-        idx = _index(_write_csv(route + extra, out / f"{name}.csv"), models, out / f"index-{name}")
-        rows.append(_measure(name, idx, models, data, args.sequence))
+        csv_path = _write_csv(route + extra, out / f"{name}.csv")
+        indexes[name] = _index(csv_path, models, out / f"index-{name}")
+    rows = [_measure(k, i, models, data, args.sequence) for k, i in indexes.items()]
+    latency = _interleaved_latency(indexes, models, data, args.latency_queries)
+    for r in rows:
+        r.update(latency[r["database"]])
     (out / "map_scale.json").write_text(json.dumps(rows, indent=2))
     _plot(rows, args.sequence, out / "map_scale.png")
     print(_table(rows, args.sequence))

@@ -26,7 +26,7 @@ def replay_map_scale(
     """Index every daytime image into ``out`` (kept when it exists), serve it, replay the
     test-split queries; returns the ``map_scale`` block (``database_size``, ``retrieval``,
     ``hybrid``, ``sequence``: :func:`evpr.demo.replay` reports)."""
-    from evpr.demo import replay
+    from evpr.demo_replay import replay
     from index_builder.build import main as build_main
     from service.runner import start_server
 
