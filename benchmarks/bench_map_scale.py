@@ -137,6 +137,13 @@ def _interleaved_latency(indexes: dict[str, Path], models: Path, data: Path, n: 
     }
 
 
+def _previous_rows(path: Path) -> dict[str, dict]:
+    """The recall rows of an earlier run, by database name ({} without one)."""
+    if not path.is_file():
+        return {}
+    return {r["database"]: r for r in json.loads(path.read_text())}
+
+
 def _city(args, out: Path) -> Path:
     if args.city:
         return args.city
@@ -199,6 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequence", type=int, default=10)
     ap.add_argument("--out", type=Path, default=Path("bench-map-scale"))
     ap.add_argument("--latency-queries", type=int, default=120, help="per database")
+    ap.add_argument(
+        "--reuse-recall",
+        action="store_true",
+        help="take each database's recall from OUT/map_scale.json when it has it (latency only)",
+    )
     args = ap.parse_args(argv)
     data, models = args.demo / "data", args.demo / "models"
     out = args.out
@@ -214,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         name = f"city-{size}"
         csv_path = _write_csv(route + extra, out / f"{name}.csv")
         indexes[name] = _index(csv_path, models, out / f"index-{name}")
-    rows = [_measure(k, i, models, data, args.sequence) for k, i in indexes.items()]
+    old = _previous_rows(out / "map_scale.json") if args.reuse_recall else {}
+    rows = [old.get(k) or _measure(k, i, models, data, args.sequence) for k, i in indexes.items()]
     latency = _interleaved_latency(indexes, models, data, args.latency_queries)
     for r in rows:
         r.update(latency[r["database"]])

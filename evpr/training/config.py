@@ -23,6 +23,7 @@ class TrainConfig:
         n_candidates: random far-away pool images ranked per anchor when mining. NetVLAD ranks
             1000 random negatives of a ~10k-image database (10 %); 20 is ~10 % of the demo
             route's 181 daytime train images (the same hardness, not the very hardest).
+            0: every far-away pool image, the hardest negatives of the whole train stretch.
         refresh_every: steps between refreshes of the mining descriptor cache.
         margin: triplet margin alpha (paper: 0.1).
         retrieval_loss: ``"triplet"`` (the paper's) or ``"infonce"`` (in-batch InfoNCE over the
@@ -135,9 +136,13 @@ class TrainConfig:
                 "leaves the classifier untrained in this stage: use select='retrieval', or "
                 "cls_weight > 0"
             )
-        for name in ("batch_size", "n_neg", "n_candidates", "refresh_every", "epochs"):
+        for name in ("batch_size", "n_neg", "refresh_every", "epochs"):
             if int(getattr(self, name)) < 1:
                 raise EvprError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if int(self.n_candidates) < 0:
+            raise EvprError(
+                f"n_candidates must be >= 0 (0: the whole pool), got {self.n_candidates}"
+            )
         if not 0.1 <= self.min_crop <= 1.0:
             raise EvprError(f"min_crop must be in [0.1, 1], got {self.min_crop}")
         if self.val_split not in ("train", "val", "test"):
@@ -161,9 +166,14 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     # instead of the triplet loss: +0.05 test Recall@1 over three routes and two seeds at
     # equal steps (+0.12-0.17 in three runs of two routes, level in one, -0.04/-0.05 on the
     # third route; docs/training.md, "Loss")
+    # every far image a mining candidate (n_candidates 0): at equal steps, retrieval Recall@1
+    # against the whole route +0.040 / +0.025 on test and +0.044 / +0.034 on val (map-scale
+    # val: val queries against every daytime image), routes seed 0 / 2 (docs/results.md,
+    # "Map scale")
     "lite": {
         "batch_size": 8,
         "n_neg": 2,
+        "n_candidates": 0,
         "refresh_every": 100,
         "select": "last",
         "retrieval_loss": "infonce",

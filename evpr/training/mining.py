@@ -2,8 +2,9 @@
 
 A cache holds the retrieval descriptors of every pool image (database-modality train images),
 computed in eval mode and refreshed every ``refresh_every`` steps during training. For each
-anchor of a batch, ``n_candidates`` random far-away (> 35 m) pool images are drawn and the
-``n_neg`` nearest to the anchor's current descriptor are its hard negatives.
+anchor of a batch, ``n_candidates`` random far-away (> 35 m) pool images are drawn (0: all of
+them, the whole train stretch) and the ``n_neg`` nearest to the anchor's current descriptor are
+its hard negatives.
 """
 
 from __future__ import annotations
@@ -71,12 +72,13 @@ class DescriptorCache:
         n_candidates: int,
         rng: np.random.Generator,
     ) -> list[np.ndarray]:
-        """Hard negatives: for each anchor, pool indices (n_neg,) nearest among candidates."""
+        """Hard negatives: for each anchor, pool indices (n_neg,) nearest among candidates
+        (``n_candidates`` random far-away pool images; 0: all of them)."""
         out = []
         for a, q in zip(anchor_ids.tolist(), anchor_desc, strict=True):
             pname = self.triplets.anchor_pool[a]
             far = np.flatnonzero(self.triplets.far[a])
-            if len(far) > n_candidates:
+            if n_candidates and len(far) > n_candidates:
                 far = rng.choice(far, n_candidates, replace=False)
             d = ((self.desc[pname][far] - q[None]) ** 2).sum(1)
             k = min(n_neg, len(far))
