@@ -19,7 +19,9 @@ Ties keep the retrieval order (stable sorts).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +31,35 @@ DISTANCE_WEIGHTS: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0,
 #: edge check). Chosen a priori as doublings around the ratio of a typical gap in squared
 #: descriptor distance (~0.05) to one in edge cost (~0.1-0.3 px); docs/training.md.
 EDGE_WEIGHTS: tuple[float, ...] = (0.0, 0.16, 0.32, 0.64, 1.28)
+
+
+@dataclass(frozen=True)
+class RerankPolicy:
+    """How a shortlist is re-ranked: its first ``depth`` candidates by ``logit -
+    distance_weight * (distance + edge_weight * edge cost)`` (``distance_weight = 0``: the
+    paper's classifier order). What ``model.json``'s ``rerank_depth``,
+    ``rerank_distance_weight`` and ``rerank_edge_weight`` hold, what the service serves by
+    default and what the calibrators of ``p_correct`` are fitted for."""
+
+    depth: int
+    distance_weight: float = 0.0
+    edge_weight: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "depth": int(self.depth),
+            "distance_weight": float(self.distance_weight),
+            "edge_weight": float(self.edge_weight),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RerankPolicy:
+        """From :meth:`to_dict`'s keys (missing weights: 0)."""
+        return cls(
+            int(d["depth"]),
+            float(d.get("distance_weight") or 0.0),
+            float(d.get("edge_weight") or 0.0),
+        )
 
 
 def fused_scores(

@@ -61,3 +61,13 @@ def test_choose_fusion_ties_prefer_no_edge_check_then_the_smaller_weight():
     )
     assert (c["distance_weight"], c["edge_weight"]) == (8.0, 0.5)
     assert "edge_table" not in choose_fusion(lambda k, w, e: 0.1, [5], (0.0, 8.0))
+
+
+def test_rerank_policy_round_trips_and_is_the_confidence_policy():
+    from evpr.confidence.fitting import Policy
+    from evpr.scoring import RerankPolicy
+
+    p = RerankPolicy(10, 32.0, 1.28)
+    assert RerankPolicy.from_dict(p.to_dict()) == p
+    assert RerankPolicy.from_dict({"depth": 5}) == RerankPolicy(5, 0.0, 0.0)
+    assert Policy is RerankPolicy

@@ -38,7 +38,7 @@ from evpr.confidence.features import (
 )
 from evpr.confidence.location import estimate_location
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
-from evpr.scoring import fused_scores
+from evpr.scoring import RerankPolicy, fused_scores
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
@@ -105,20 +105,8 @@ class Database:
         return cls(np.asarray(latlon, dtype=np.float64).reshape(-1, 2), pos, group)
 
 
-@dataclass(frozen=True)
-class Policy:
-    """The served re-ranking the calibrators are fitted for."""
-
-    depth: int
-    distance_weight: float
-    edge_weight: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "depth": int(self.depth),
-            "distance_weight": float(self.distance_weight),
-            "edge_weight": float(self.edge_weight),
-        }
+#: The served re-ranking the calibrators are fitted for (one type: :class:`evpr.scoring.RerankPolicy`).
+Policy = RerankPolicy
 
 
 def _query_halves(sp: RankedSplit, db: Database) -> np.ndarray:

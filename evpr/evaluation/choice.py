@@ -19,6 +19,7 @@ import numpy as np
 from evpr.evaluation import methods
 from evpr.evaluation.runner import Runner, edge_config
 from evpr.evaluation.splits import Split, score
+from evpr.scoring import RerankPolicy
 
 log = logging.getLogger(__name__)
 
@@ -30,13 +31,10 @@ FALLBACK_RERANK_K = 30
 
 @dataclass(frozen=True)
 class Reordering:
-    """One re-ranked row: the top ``depth`` candidates by ``logit - distance_weight *
-    (distance + edge_weight * edge cost)`` (``distance_weight = 0``: the classifier order)."""
+    """One re-ranked row: the method key and its :class:`~evpr.scoring.RerankPolicy`."""
 
     key: str
-    depth: int
-    distance_weight: float = 0.0
-    edge_weight: float = 0.0
+    policy: RerankPolicy
 
 
 @dataclass
@@ -51,21 +49,14 @@ class RerankChoice:
 
     def reorderings(self) -> list[Reordering]:
         """The re-ranked rows, in table order."""
-        out = [Reordering("hybrid", self.k)]
+        out = [Reordering("hybrid", RerankPolicy(self.k))]
         if self.fusion is not None:
-            out.append(
-                Reordering("fused", int(self.fusion["depth"]), self.fusion["distance_weight"])
-            )
-        fe = self.fusion_edges
-        if fe is not None:
-            out.append(
-                Reordering(
-                    "fused_edges", int(fe["depth"]), fe["distance_weight"], fe["edge_weight"]
-                )
-            )
-        s = self.served
-        if s is not None:
-            out.append(Reordering("served", s["depth"], s["distance_weight"], s["edge_weight"]))
+            policy = RerankPolicy(int(self.fusion["depth"]), self.fusion["distance_weight"])
+            out.append(Reordering("fused", policy))
+        if self.fusion_edges is not None:
+            out.append(Reordering("fused_edges", RerankPolicy.from_dict(self.fusion_edges)))
+        if self.served is not None:
+            out.append(Reordering("served", RerankPolicy.from_dict(self.served)))
         return out
 
     def to_results(self) -> dict:

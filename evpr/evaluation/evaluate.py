@@ -270,25 +270,27 @@ def ranked_rows(
     """The retrieval row and one row per re-ordering: ``({key: method}, retrieved)``, with
     ``retrieved`` the traverses' int (Q, L) retrieval rankings (L: the deepest row's depth,
     at least the largest Recall@N)."""
-    depth = max(max(protocol.RECALL_NS), *(r.depth for r in reorderings))
+    policies = [r.policy for r in reorderings]
+    depth = max(max(protocol.RECALL_NS), *(p.depth for p in policies))
     retrieved = {t: methods.retrieve(q.retr, db.retr, depth) for t, q in qs.items()}
     edge = None
-    if any(r.edge_weight for r in reorderings):
-        top = max(r.depth for r in reorderings)
+    if any(p.edge_weight for p in policies):
+        top = max(p.depth for p in policies)
         edge = runner.edge_costs(ckpt, sp, {t: r[:, :top] for t, r in retrieved.items()})
     rows = {"retrieval": {"label": tables.METHOD_LABELS["retrieval"], **score(sp, retrieved)}}
     for ro in reorderings:
+        p, dev = ro.policy, runner.device
         ranked = {
             t: methods.hybrid_ranking(
                 model,
                 qs[t],
                 db,
                 r,
-                ro.depth,
-                runner.device,
-                ro.distance_weight,
+                p.depth,
+                dev,
+                p.distance_weight,
                 None if edge is None else edge[t],
-                ro.edge_weight,
+                p.edge_weight,
             )  # fmt: skip
             for t, r in retrieved.items()
         }
