@@ -81,6 +81,25 @@ def fused_scores(
     return s
 
 
+def fused_costs(
+    logits: np.ndarray,
+    sq_dist: np.ndarray,
+    distance_weight: float,
+    edge_cost: np.ndarray | None = None,
+    edge_weight: float = 0.0,
+) -> np.ndarray:
+    """The fused score in distance units, as a cost (lower = better): ``sq_dist + edge_weight
+    * edge_cost - logits / distance_weight`` (float64, same shape), i.e. :func:`fused_scores`
+    over ``-distance_weight``; what sequence matching ranks a re-ranked shortlist by
+    (docs/sequences.md, "Costs"). Needs ``distance_weight > 0``."""
+    if not distance_weight > 0:
+        raise ValueError(f"fused costs need a distance weight > 0, got {distance_weight}")
+    cost = np.asarray(sq_dist, dtype=np.float64)
+    if edge_weight and edge_cost is not None:
+        cost = cost + float(edge_weight) * np.asarray(edge_cost, dtype=np.float64)
+    return cost - np.asarray(logits, dtype=np.float64) / float(distance_weight)
+
+
 def rerank_order(
     logits: np.ndarray,
     sq_dist: np.ndarray,

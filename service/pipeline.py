@@ -29,7 +29,7 @@ from evpr.events.edges import edge_costs, frame_edges
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
-from evpr.scoring import rerank_order
+from evpr.scoring import fused_costs, rerank_order
 from service.resources import Resources
 from service.schemas import LocalizeOptions
 
@@ -320,8 +320,10 @@ def localize_with_shortlist(
     )
     short_cost = short_dist[:session_n].astype(np.float64)
     if fuse:
-        extra = 0.0 if scored.edge is None else float(edge_weight) * scored.edge[:session_n]
-        short_cost = short_cost + extra - scored.logits[:session_n] / float(distance_weight)
+        edge = None if scored.edge is None else scored.edge[:session_n]
+        short_cost = fused_costs(
+            scored.logits[:session_n], short_cost, distance_weight, edge, edge_weight
+        )
     order = _served_order(scored, short_dist, k, distance_weight, edge_weight)
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3

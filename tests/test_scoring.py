@@ -71,3 +71,19 @@ def test_rerank_policy_round_trips_and_is_the_confidence_policy():
     assert RerankPolicy.from_dict(p.to_dict()) == p
     assert RerankPolicy.from_dict({"depth": 5}) == RerankPolicy(5, 0.0, 0.0)
     assert Policy is RerankPolicy
+
+
+def test_fused_costs_are_the_fused_score_in_distance_units():
+    from evpr.scoring import fused_costs, fused_scores
+
+    rng = np.random.default_rng(0)
+    logits, d, e = rng.normal(size=(3, 4, 7))
+    for w, lam in ((2.0, 0.0), (32.0, 1.28)):
+        got = fused_costs(logits, d, w, e, lam)
+        assert np.allclose(got, -fused_scores(logits, d, w, e, lam) / w)
+        # the same order, reversed: lower cost = higher score
+        assert (
+            np.argsort(got, axis=1) == np.argsort(-fused_scores(logits, d, w, e, lam), axis=1)
+        ).all()
+    with pytest.raises(ValueError, match="distance weight"):
+        fused_costs(logits, d, 0.0)

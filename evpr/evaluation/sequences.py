@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from evpr.datasets.format import Sample
-from evpr.scoring import candidate_sq_distances
+from evpr.scoring import candidate_sq_distances, fused_costs
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Retrieval candidates per query that sequence matching sees (the service's default depth).
@@ -56,7 +56,7 @@ def sequence_costs(
         return cost
     if not distance_weight > 0:
         raise ValueError(f"fused sequence costs need a distance weight > 0, got {distance_weight}")
-    return cost - np.asarray(logits, dtype=np.float64) / float(distance_weight)
+    return fused_costs(logits, cost, distance_weight)
 
 
 def fused_queries(retr_by_window: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -111,9 +111,8 @@ def sequence_rankings(
         if spread is not None:
             cost = cost + spread[t][:, None]
         if logits is not None:
-            if edge_cost is not None and edge_weight:
-                cost = cost + float(edge_weight) * np.asarray(edge_cost[t], dtype=np.float64)
-            cost = sequence_costs(cost, logits[t], distance_weight)
+            edge = None if edge_cost is None else edge_cost[t]
+            cost = fused_costs(logits[t], cost, distance_weight, edge, edge_weight)
         order = np.argsort([s.t_us for s in samples], kind="stable")
         obs: list[Observation] = []
         ranked = np.empty_like(short)
