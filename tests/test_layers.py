@@ -128,3 +128,13 @@ def test_package_modules_import_no_cycle(package: str) -> None:
     for m in sorted(graph):
         if m not in state:
             visit(m, [m])
+
+
+def test_test_modules_have_unique_names() -> None:
+    """pytest imports the test folders (no ``__init__.py``) by basename: two files of one name
+    in two folders stop the whole run at collection."""
+    names: dict[str, list[str]] = {}
+    for p in (REPO / "tests").rglob("test_*.py"):
+        names.setdefault(p.name, []).append(str(p.relative_to(REPO)))
+    clashes = {n: ps for n, ps in names.items() if len(ps) > 1}
+    assert not clashes, f"test files sharing a name: {clashes}"
