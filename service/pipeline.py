@@ -252,6 +252,17 @@ def _served_order(
     return np.concatenate([order, np.arange(k, n)])
 
 
+def _window_info(stream: EventStream, t_end: int, lengths: list[int], n_events: int) -> dict:
+    """The answer's ``window`` block: the span (us) the frames covered and the events used."""
+    return {
+        "t_start_us": t_end - max(lengths),
+        "t_end_us": t_end,
+        "events": n_events,
+        "events_received": int(len(stream)),
+        "lengths_ms": [v / 1e3 for v in lengths],
+    }
+
+
 def localize_with_shortlist(
     res: Resources,
     stream: EventStream,
@@ -344,13 +355,7 @@ def localize_with_shortlist(
     timings["calibration"] = (time.perf_counter() - t5) * 1e3
     timings["pipeline"] = (time.perf_counter() - t0) * 1e3
 
-    window = {
-        "t_start_us": t_end - max(lengths),
-        "t_end_us": t_end,
-        "events": n_events,
-        "events_received": int(len(stream)),
-        "lengths_ms": [v / 1e3 for v in lengths],
-    }
+    window = _window_info(stream, t_end, lengths, n_events)
     out = {
         "matches": matches,
         "location": location,
