@@ -28,6 +28,7 @@ import argparse
 import csv
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -73,14 +74,10 @@ def _index(csv_path: Path, models: Path, out: Path) -> Path:
     return out
 
 
-def _mean(rep: dict, key: str) -> float:
-    return float(np.mean([t[key] for t in rep["traverses"].values()]))
-
-
 def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) -> dict:
     """Replay the demo's test queries against one index; mean Recall@1 and latency."""
     from evpr.demo_map_scale import index_size
-    from evpr.demo_replay import replay
+    from evpr.demo_replay import mean_over_traverses, replay
     from service.runner import start_server
 
     server = start_server(index, models)
@@ -92,9 +89,9 @@ def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) ->
         server.stop()
     row = {"database": name, "images": index_size(index)}
     for label, rep in (("retrieval", retr), ("hybrid", hyb), (f"sequence_{sequence}", seq)):
-        row[f"{label}_r1"] = _mean(rep, "recall@1")
+        row[f"{label}_r1"] = mean_over_traverses(rep)
         row[f"{label}_p50_ms"] = rep["latency_ms_p50"]
-        row[f"{label}_server_p50_ms"] = _mean(rep, "server_ms_p50")
+        row[f"{label}_server_p50_ms"] = mean_over_traverses(rep, "server_ms_p50")
     print(f"{name}: {json.dumps(row)}", flush=True)
     return row
 
@@ -103,7 +100,6 @@ def _interleaved_latency(indexes: dict[str, Path], models: Path, data: Path, n: 
     """Median server-side and HTTP time (ms) of a re-ranked request per index, every server
     up at once and each query window sent to each in turn (the machine's load drifts alike
     for all of them)."""
-    import time as _time
     from contextlib import ExitStack
 
     from evpr.client import Localizer
@@ -127,9 +123,9 @@ def _interleaved_latency(indexes: dict[str, Path], models: Path, data: Path, n: 
         for arch, s in windows:
             win = arch.event_window(s.t_us, 25_000)
             for k, c in clients.items():
-                t0 = _time.perf_counter()
+                t0 = time.perf_counter()
                 res = c.localize(win, top_k=10, t_end_us=s.t_us, rerank=True)
-                http[k].append((_time.perf_counter() - t0) * 1e3)
+                http[k].append((time.perf_counter() - t0) * 1e3)
                 server[k].append(res.timings_ms["total"])
     return {
         k: {"http_p50_ms": float(np.median(http[k])), "server_p50_ms": float(np.median(server[k]))}

@@ -26,10 +26,8 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from evpr.datasets.format import Dataset
-from evpr.demo_replay import RADIUS_M, RECALL_N, replay
+from evpr.demo_replay import RADIUS_M, RECALL_N, mean_over_traverses, replay
 from evpr.errors import EvprError
 
 __all__ = ["RADIUS_M", "RECALL_N", "chance_r1", "cli", "format_report", "main", "replay"]
@@ -103,10 +101,7 @@ def format_report(report: dict) -> str:
             f"| {trav} | {h['queries']} | {cells} | {h['latency_ms_p50'] or float('nan'):.1f} "
             f"| {h['latency_ms_p95'] or float('nan'):.1f} |"
         )
-    mean = {
-        name: float(np.mean([t["recall@1"] for t in rep["traverses"].values()]))
-        for name, rep in groups
-    }
+    mean = {name: mean_over_traverses(rep) for name, rep in groups}
     seq_txt = ""
     if seq:
         name = groups[-1][0]
@@ -173,7 +168,7 @@ def main(
     trained on a route of another seed; a checkpoint path; None: random weights); from an
     init, training fine-tunes at ``evpr.training.train.FINETUNE_LR``.
     """
-    from evpr.demo_map_scale import index_size, replay_map_scale
+    from evpr.demo_map_scale import replay_map_scale
     from service.runner import start_server
 
     out = Path(out)
@@ -192,9 +187,9 @@ def main(
         t = time.perf_counter()
         log.info("[map scale] the same queries against every daytime image (a second server)")
         report["map_scale"] = replay_map_scale(
-            data, models, out / "index-route", bool(report["default_rerank"])
-        )
-        report["map_scale"]["stretch_size"] = index_size(index)
+            data, models, out / "index-route", bool(report["default_rerank"]),
+            stretch_index=index, overwrite=overwrite,
+        )  # fmt: skip
         timings["map_scale_s"] = time.perf_counter() - t
         report["stage_seconds"] = timings
         path = out / "report.json"

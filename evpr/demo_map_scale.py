@@ -12,8 +12,6 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
-
 log = logging.getLogger("evpr.demo")
 
 #: The sequence length of the map-scale replay (issue 33's table: sequence 10).
@@ -21,16 +19,24 @@ MAP_SCALE_SEQUENCE = 10
 
 
 def replay_map_scale(
-    data: Path, models: Path, out: Path, rerank_default: bool, sequence: int = MAP_SCALE_SEQUENCE
+    data: Path,
+    models: Path,
+    out: Path,
+    rerank_default: bool,
+    sequence: int = MAP_SCALE_SEQUENCE,
+    *,
+    stretch_index: Path | None = None,
+    overwrite: bool = False,
 ) -> dict:
-    """Index every daytime image into ``out`` (kept when it exists), serve it, replay the
-    test-split queries; returns the ``map_scale`` block (``database_size``, ``retrieval``,
-    ``hybrid``, ``sequence``: :func:`evpr.demo.replay` reports)."""
+    """Index every daytime image into ``out`` (kept when it exists, unless ``overwrite``),
+    serve it, replay the test-split queries; returns the ``map_scale`` block
+    (``database_size``, ``retrieval``, ``hybrid``, ``sequence``: :func:`evpr.demo_replay.replay`
+    reports; ``stretch_size``: the images of ``stretch_index``, the paper's database)."""
     from evpr.demo_replay import replay
     from index_builder.build import main as build_main
     from service.runner import start_server
 
-    if not (out / "manifest.json").is_file():
+    if overwrite or not (out / "manifest.json").is_file():
         build_main(
             dataset=data, traverse="daytime", split="all", images="rgb", models=models,
             out=out, overwrite=True,
@@ -48,41 +54,31 @@ def replay_map_scale(
         }
     finally:
         server.stop()
+    if stretch_index is not None:
+        block["stretch_size"] = index_size(stretch_index)
     return block
 
 
 def index_size(index: Path) -> int:
     """The number of images in an index (its manifest's ``count``)."""
-    import json
+    from evpr.runtime.index_store import read_manifest
 
-    return int(json.loads((index / "manifest.json").read_text())["count"])
-
-
-def _mean_r1(rep: dict) -> float:
-    return float(np.mean([t["recall@1"] for t in rep["traverses"].values()]))
-
-
-def summary(report: dict) -> dict:
-    """Mean Recall@1 of each replay against the test stretch and against the whole route."""
-    block = report["map_scale"]
-    out = {}
-    for name in ("retrieval", "hybrid"):
-        out[name] = {"stretch": _mean_r1(report[name]), "route": _mean_r1(block[name])}
-    out["sequence"] = {"route": _mean_r1(block["sequence"]), "length": block["sequence"]["length"]}
-    return out
+    return int(read_manifest(index)["count"])
 
 
 def format_map_scale(report: dict) -> str:
-    """One line a replay: mean Recall@1 at the test stretch and at the whole route."""
+    """One line: each replay's mean Recall@1 at the test stretch and at the whole route."""
     block = report.get("map_scale")
     if not block:
         return ""
-    s = summary(report)
+    from evpr.demo_replay import mean_over_traverses as mean
+
     stretch = block.get("stretch_size")
     size = f"{stretch} -> " if stretch else ""
     return (
         f"map scale (the database {size}{block['database_size']} images, every daytime one): "
-        f"mean Recall@1 retrieval {s['retrieval']['stretch']:.2f} -> {s['retrieval']['route']:.2f}, "
-        f"hybrid {s['hybrid']['stretch']:.2f} -> {s['hybrid']['route']:.2f}, "
-        f"sequence {s['sequence']['length']} {s['sequence']['route']:.2f}"
+        f"mean Recall@1 retrieval {mean(report['retrieval']):.2f} -> "
+        f"{mean(block['retrieval']):.2f}, "
+        f"hybrid {mean(report['hybrid']):.2f} -> {mean(block['hybrid']):.2f}, "
+        f"sequence {block['sequence']['length']} {mean(block['sequence']):.2f}"
     )

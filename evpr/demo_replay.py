@@ -111,3 +111,9 @@ def _answer(res, sample, sequence: bool) -> dict:
         "fix": bool(fix.fix),
         "right": bool(distance_m(sample.lat, sample.lon, est.lat, est.lon) <= RADIUS_M),
     }
+
+
+def mean_over_traverses(report: dict, key: str = "recall@1") -> float:
+    """The mean of ``key`` over a :func:`replay` report's traverses (each traverse counts
+    once, as the demo's tables average them)."""
+    return float(np.mean([t[key] for t in report["traverses"].values()]))

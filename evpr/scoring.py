@@ -74,10 +74,7 @@ def fused_scores(
     ``edge_cost`` (:func:`evpr.events.edges.edge_costs`, pixels)."""
     s = np.asarray(logits, dtype=np.float64)
     if distance_weight:
-        d = np.asarray(sq_dist, dtype=np.float64)
-        if edge_weight and edge_cost is not None:
-            d = d + float(edge_weight) * np.asarray(edge_cost, dtype=np.float64)
-        s = s - float(distance_weight) * d
+        s = s - float(distance_weight) * _with_edges(sq_dist, edge_cost, edge_weight)
     return s
 
 
@@ -94,10 +91,19 @@ def fused_costs(
     (docs/sequences.md, "Costs"). Needs ``distance_weight > 0``."""
     if not distance_weight > 0:
         raise ValueError(f"fused costs need a distance weight > 0, got {distance_weight}")
-    cost = np.asarray(sq_dist, dtype=np.float64)
-    if edge_weight and edge_cost is not None:
-        cost = cost + float(edge_weight) * np.asarray(edge_cost, dtype=np.float64)
+    cost = _with_edges(sq_dist, edge_cost, edge_weight)
     return cost - np.asarray(logits, dtype=np.float64) / float(distance_weight)
+
+
+def _with_edges(
+    sq_dist: np.ndarray, edge_cost: np.ndarray | None, edge_weight: float
+) -> np.ndarray:
+    """float64 ``sq_dist + edge_weight * edge_cost`` (``sq_dist`` alone without an edge cost
+    or weight): the distance term of the fused score and of its cost."""
+    d = np.asarray(sq_dist, dtype=np.float64)
+    if edge_weight and edge_cost is not None:
+        d = d + float(edge_weight) * np.asarray(edge_cost, dtype=np.float64)
+    return d
 
 
 def rerank_order(

@@ -38,7 +38,7 @@ from evpr.confidence.features import (
 )
 from evpr.confidence.location import estimate_location
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
-from evpr.scoring import RerankPolicy, fused_scores
+from evpr.scoring import RerankPolicy, fused_costs
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).
@@ -178,8 +178,7 @@ def sequence_costs_of(sp: RankedSplit, policy: Policy, fused: bool) -> np.ndarra
     sessions when they re-rank)."""
     if not fused:
         return np.asarray(sp.sq_dist, dtype=np.float64)
-    w = policy.distance_weight  # the fused score over -w, in distance units
-    return -fused_scores(sp.logits, sp.sq_dist, w, sp.edge, policy.edge_weight) / w
+    return fused_costs(sp.logits, sp.sq_dist, policy.distance_weight, sp.edge, policy.edge_weight)
 
 
 def _session_times(t_s: np.ndarray) -> np.ndarray:

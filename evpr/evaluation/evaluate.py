@@ -64,19 +64,34 @@ class Options:
     sequence_costs: str = "auto"
     map_scale: bool = True
 
-    def check(self) -> None:
-        """Raise :class:`EvprError` naming the first bad option."""
-        k = self.rerank_k
-        if k != "auto" and (not str(k).isdigit() or int(k) < 1):
-            raise EvprError(f"rerank_k must be a positive integer or 'auto', got {k!r}")
-        if self.sequence_costs not in seq.COSTS:
+    @classmethod
+    def from_arguments(
+        cls, rerank_k, sequence, windows_ms, sequence_method, sequence_costs, map_scale
+    ) -> Options:
+        """The options of :func:`main`'s arguments; raises :class:`EvprError` naming the first
+        bad one (``sequence`` / ``windows_ms``: None for none, else non-empty)."""
+        if rerank_k != "auto" and (not str(rerank_k).isdigit() or int(rerank_k) < 1):
+            raise EvprError(f"rerank_k must be a positive integer or 'auto', got {rerank_k!r}")
+        if sequence is not None and (
+            not sequence or not all(is_int_at_least(v, 1) and v <= 1000 for v in sequence)
+        ):
+            raise EvprError(f"sequence lengths must be integers in 1..1000, got {sequence!r}")
+        if windows_ms is not None and (
+            not windows_ms
+            or len(windows_ms) > 8
+            or not all(isinstance(w, (int, float)) and 0 < w <= 10_000 for w in windows_ms)
+        ):
+            raise EvprError(f"windows_ms must be 1-8 lengths in (0, 10000] ms, got {windows_ms!r}")
+        if sequence_costs not in seq.COSTS:
+            raise EvprError(f"sequence_costs must be one of {seq.COSTS}, got {sequence_costs!r}")
+        if sequence_method not in ("auto", "hmm", "seqslam"):
             raise EvprError(
-                f"sequence_costs must be one of {seq.COSTS}, got {self.sequence_costs!r}"
+                f"sequence_method must be auto, hmm or seqslam, got {sequence_method!r}"
             )
-        if self.sequence_method not in ("auto", "hmm", "seqslam"):
-            raise EvprError(
-                f"sequence_method must be auto, hmm or seqslam, got {self.sequence_method!r}"
-            )
+        return cls(
+            rerank_k, tuple(sequence or ()), tuple(windows_ms or ()), sequence_method,
+            sequence_costs, bool(map_scale),
+        )  # fmt: skip
 
 
 def resolve_checkpoint(path: Path) -> Path:
@@ -143,12 +158,10 @@ def main(
         return out
     if isinstance(checkpoints, (str, os.PathLike)):
         checkpoints = {"cross_modal": Path(checkpoints)}
-    _check_arguments(checkpoints, batch_size, sequence, windows_ms)
-    opts = Options(
-        rerank_k, tuple(sequence or ()), tuple(windows_ms or ()), sequence_method,
-        sequence_costs, bool(map_scale),
-    )  # fmt: skip
-    opts.check()
+    _check_arguments(checkpoints, batch_size)
+    opts = Options.from_arguments(
+        rerank_k, sequence, windows_ms, sequence_method, sequence_costs, map_scale
+    )
     paths = {r: resolve_checkpoint(p) for r, p in checkpoints.items()}
 
     from evpr.model.device import select_device
@@ -177,8 +190,8 @@ def main(
     return _write(results, out)
 
 
-def _check_arguments(checkpoints: Mapping, batch_size, sequence, windows_ms) -> None:
-    """Raise :class:`EvprError` naming the first bad argument of :func:`main`."""
+def _check_arguments(checkpoints: Mapping, batch_size) -> None:
+    """Raise :class:`EvprError` naming the first bad checkpoint role or batch size."""
     unknown = [r for r in checkpoints if r not in ROLES]
     if unknown:
         raise EvprError(f"unknown checkpoint role(s) {unknown} (expected {', '.join(ROLES)})")
@@ -186,16 +199,6 @@ def _check_arguments(checkpoints: Mapping, batch_size, sequence, windows_ms) -> 
         raise EvprError("no checkpoint to evaluate")
     if not is_int_at_least(batch_size, 1):
         raise EvprError(f"batch_size must be an integer >= 1, got {batch_size!r}")
-    if sequence is not None and (
-        not sequence or not all(is_int_at_least(v, 1) and v <= 1000 for v in sequence)
-    ):
-        raise EvprError(f"sequence lengths must be integers in 1..1000, got {sequence!r}")
-    if windows_ms is not None and (
-        not windows_ms
-        or len(windows_ms) > 8
-        or not all(isinstance(w, (int, float)) and 0 < w <= 10_000 for w in windows_ms)
-    ):
-        raise EvprError(f"windows_ms must be 1-8 lengths in (0, 10000] ms, got {windows_ms!r}")
 
 
 def _paper_protocol(sp: Split) -> dict:

@@ -8,6 +8,7 @@ window lengths of an ensemble.
 from __future__ import annotations
 
 import copy
+import json
 from typing import Any
 
 import numpy as np
@@ -42,6 +43,7 @@ class Runner:
         self.device = device
         self.batch_size = batch_size
         self.loader = methods.InputLoader(ds)
+        self._edges: dict[tuple, np.ndarray] = {}
 
     def _embed(self, model, role: str, samples: list[Sample], modality: str, spec, desc: str):
         return methods.embed_samples(
@@ -86,14 +88,28 @@ class Runner:
         cfg = edge_config(ckpt)
         q_mod, d_mod = methods.checkpoint_modalities(ckpt)
         specs = [window_spec(ckpt, w) for w in windows_ms] if windows_ms else [ckpt["preprocess"]]
-        db = methods.edge_maps(self.loader, sp.db, d_mod, specs[0], cfg)
+        db = self.edge_maps(sp.db, d_mod, specs[0], cfg)
         out = {}
         for t, r in ranked.items():
             costs = [
-                shortlist_edge_costs(
-                    methods.edge_maps(self.loader, sp.queries[t], q_mod, spec, cfg), db, r, cfg
-                )
+                shortlist_edge_costs(self.edge_maps(sp.queries[t], q_mod, spec, cfg), db, r, cfg)
                 for spec in specs
             ]
             out[t] = np.mean(costs, axis=0).astype(np.float32)
         return out
+
+    def edge_maps(
+        self, samples: list[Sample], modality: str, spec: dict, cfg: EdgeConfig
+    ) -> np.ndarray:
+        """:func:`evpr.evaluation.methods.edge_maps`, computed once per samples, modality,
+        event spec and parameters (the evaluation asks again for the val choice, the rows of
+        both databases, the sequence rows and the confidence block)."""
+        key = (
+            modality,
+            tuple((s.traverse, s.index) for s in samples),
+            json.dumps(spec["event"], sort_keys=True),
+            cfg,
+        )
+        if key not in self._edges:
+            self._edges[key] = methods.edge_maps(self.loader, samples, modality, spec, cfg)
+        return self._edges[key]

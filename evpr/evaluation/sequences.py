@@ -51,12 +51,9 @@ def sequence_costs(
     """float64 (Q, S) costs of the shortlists: the squared descriptor distances, or with
     ``logits`` (Q, S) the fused costs ``distance - logit / distance_weight`` (the service's
     ``EVPR_SEQUENCE_RERANK``; the fused score ``logit - w * distance`` divided by ``-w``)."""
-    cost = np.asarray(sq_dist, dtype=np.float64)
     if logits is None:
-        return cost
-    if not distance_weight > 0:
-        raise ValueError(f"fused sequence costs need a distance weight > 0, got {distance_weight}")
-    return fused_costs(logits, cost, distance_weight)
+        return np.asarray(sq_dist, dtype=np.float64)
+    return fused_costs(logits, sq_dist, distance_weight)  # raises without a weight > 0
 
 
 def fused_queries(retr_by_window: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
