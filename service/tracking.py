@@ -12,7 +12,7 @@ from collections import deque
 import numpy as np
 
 from evpr.confidence import estimate_location, sequence_features
-from evpr.confidence.features import history_cost
+from evpr.confidence.features import history_cost, recent_belief
 from evpr.confidence.served import fix_decision
 from evpr.errors import EvprError
 from evpr.sequence import Observation, SequenceParams, rank_last
@@ -96,7 +96,7 @@ def sequence_step(
         pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
         loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
         past = history_cost([o.cost for o in history])
-        fix = _sequence_fix(res, obs, prob, len(history), past, method, costs, fix_threshold)
+        fix = _sequence_fix(res, history, prob, past, params, method, costs, fix_threshold)
         loc["p_correct"] = fix.pop("p_correct")
         if session.trail.maxlen != store.history:
             session.trail = deque(session.trail, maxlen=store.history)
@@ -134,20 +134,23 @@ def sequence_step(
 
 def _sequence_fix(
     res: Resources,
-    obs: Observation,
+    history: list[Observation],
     prob: np.ndarray,
-    length: int,
     past_cost: float,
+    params: SequenceParams,
     method: str,
     costs: str,
     fix_threshold: float | None,
 ) -> dict:
-    """:func:`~evpr.confidence.served.fix_decision` of a sequence estimate, its ``p_correct``
-    from the model's sequence calibrator of ``method`` on ``costs``."""
+    """:func:`~evpr.confidence.served.fix_decision` of a sequence estimate (``prob``: the
+    belief in the last query's candidates), its ``p_correct`` from the model's sequence
+    calibrator of ``method`` on ``costs``."""
     cal, why = res.models.calibration.session(method, costs)
     if cal is None:
         return fix_decision(None, None, why)
-    x = sequence_features(obs.latlon, prob, length, obs.cost, past_cost)
+    obs = history[-1]
+    recent = recent_belief(history, params, method)
+    x = sequence_features(obs.latlon, prob, len(history), obs.cost, past_cost, recent)
     return fix_decision(
         cal.predict(x), fix_threshold if fix_threshold is not None else cal.threshold, None
     )

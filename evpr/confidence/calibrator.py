@@ -141,6 +141,17 @@ def fit_logistic(
     )
 
 
+def stratified_folds(labels: np.ndarray, folds: int, seed: int = 0) -> np.ndarray:
+    """int (N,) fold of each example, ``0..folds-1``, dealt at random within each label."""
+    labels = np.asarray(labels)
+    rng = np.random.default_rng(seed)
+    fold = np.empty(len(labels), np.int64)
+    for label in np.unique(labels):
+        rows = np.flatnonzero(labels == label)
+        fold[rows] = rng.permutation(len(rows)) % folds
+    return fold
+
+
 def cross_fitted(
     x: np.ndarray,
     y: np.ndarray,
@@ -152,11 +163,7 @@ def cross_fitted(
     """Out-of-fold probabilities (N,): each fold predicted by a fit on the others (folds
     stratified by label, so each fit sees both; ``folds`` <= the rarer label's count)."""
     y = np.asarray(y, dtype=bool)
-    rng = np.random.default_rng(seed)
-    fold = np.empty(len(y), np.int64)
-    for label in (False, True):
-        rows = np.flatnonzero(y == label)
-        fold[rows] = rng.permutation(len(rows)) % folds
+    fold = stratified_folds(y.astype(np.int64), folds, seed)
     out = np.empty(len(y))
     for f in range(folds):
         test = fold == f

@@ -16,13 +16,18 @@ Single bursts (:func:`burst_features`), from the retrieval shortlist of one quer
   answer's, pixels; :mod:`evpr.events.edges`).
 
 Sequence answers (:func:`sequence_features`): the belief's mass within the radius of the
-estimate, its margin over the most believed far candidate, how many queries it rests on, and
-whether the last burst's own first answer agrees with it.
+estimate, its margin over the most believed far candidate, how many queries it rests on,
+whether the last burst's own first answer agrees with it, how well the matched queries match
+(``history_cost``), and the two kidnap checks: the belief of the last :data:`RECENT_N`
+queries alone at the estimate, and how much worse the estimate's place fits the last burst
+than its own best answer.
 
 The radius is the paper's 35 m (Ji et al., Sec. IV-C: a match is positive within it).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -30,6 +35,7 @@ from evpr.confidence.calibrator import sigmoid
 from evpr.confidence.location import estimate_location, match_weights
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
 from evpr.scoring import fused_scores, rerank_order
+from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: The retrieval shortlist the features read: its first this many candidates (the service
 #: searches at least this deep; the calibrators are fitted on shortlists of this length).
@@ -45,7 +51,17 @@ EDGE_CAP = 8.0
 
 BURST_RETRIEVAL = ("distance", "distance_gap", "support")
 BURST_RERANK = (*BURST_RETRIEVAL, "fused_gap", "logit", "edge_gap", "edge")
-SEQUENCE = ("belief_logit", "belief_margin", "log_length", "burst_agrees", "history_cost")
+SEQUENCE = (
+    "belief_logit",
+    "belief_margin",
+    "log_length",
+    "burst_agrees",
+    "history_cost",
+    "recent_logit",
+    "burst_gap",
+)
+#: Queries of the recent window whose own belief is set against the sequence's estimate.
+RECENT_N = 3
 
 
 def far_mask(latlon: np.ndarray, answer: int, radius_m: float = MATCH_RADIUS_M) -> np.ndarray:
@@ -171,19 +187,28 @@ def sequence_features(
     length: int,
     cost: np.ndarray,
     history_cost: float,
+    recent_prob: np.ndarray | None = None,
     radius_m: float = MATCH_RADIUS_M,
 ) -> np.ndarray:
-    """The calibrator's inputs of one sequence answer: float64 (5,) (:data:`SEQUENCE`).
+    """The calibrator's inputs of one sequence answer: float64 (7,) (:data:`SEQUENCE`).
 
     Args:
         latlon: (S, 2) the last query's shortlist positions (its candidates).
         prob: (S,) the sequence's belief in each (sums to 1; :func:`evpr.sequence.rank_last`).
         length: queries the estimate rests on (this one included).
         cost: (S,) the last query's own costs of its candidates (its own best answer is
-            their argmin: whether it agrees with the sequence is a feature).
+            their argmin: whether it agrees with the sequence is a feature, and so is how much
+            worse the estimate's place fits it, ``burst_gap``: the best cost within the radius
+            of the estimate minus the best of all, clipped to :data:`GAP_CAP`; right after a
+            kidnap the new burst fits the old place badly).
         history_cost: the mean over the queries matched of each one's best cost (squared
             descriptor distance, or fused cost): off the map no query matches well, however
             consistently the sequence lines up (:func:`history_cost`).
+        recent_prob: (S,) the belief of the last :data:`RECENT_N` queries alone in the same
+            candidates (None: the sequence is no longer than that, ``prob`` itself). Its mass
+            within the radius of the estimate, as log-odds, is the kidnap check: after a
+            jump the recent queries agree on the new place while the long history still
+            holds the old one.
     """
     ll = np.asarray(latlon, dtype=np.float64).reshape(-1, 2)
     p = np.asarray(prob, dtype=np.float64)
@@ -193,9 +218,32 @@ def sequence_features(
     far = dist > FAR_RADII * radius_m
     far_best = float(p[far].max()) if far.any() else 0.0
     margin = float(np.clip(np.log(mass) - np.log(far_best + 1e-9), -20.0, 20.0))
-    agrees = float(dist[int(np.argmin(cost))] <= radius_m)
+    c = np.asarray(cost, dtype=np.float64)
+    agrees = float(dist[int(np.argmin(c))] <= radius_m)
     log_n = np.log(max(1, int(length)))
-    return np.array([np.log(mass / (1 - mass)), margin, log_n, agrees, float(history_cost)])
+    rp = p if recent_prob is None else np.asarray(recent_prob, dtype=np.float64)
+    recent = float(np.clip(rp[dist <= radius_m].sum(), 1e-9, 1 - 1e-9))
+    return np.array(
+        [
+            np.log(mass / (1 - mass)),
+            margin,
+            log_n,
+            agrees,
+            float(history_cost),
+            np.log(recent / (1 - recent)),
+            _clip(c[dist <= radius_m].min() - c.min(), GAP_CAP),
+        ]
+    )
+
+
+def recent_belief(
+    history: Sequence[Observation], params: SequenceParams, method: str
+) -> np.ndarray | None:
+    """(S,) the belief of the last :data:`RECENT_N` of ``history`` (observations, oldest
+    first) in the last one's candidates, or None when ``history`` is no longer than that."""
+    if len(history) <= RECENT_N:
+        return None
+    return rank_last(history[-RECENT_N:], params, method)[1]
 
 
 def history_cost(costs: list[np.ndarray]) -> float:

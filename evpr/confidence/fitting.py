@@ -33,10 +33,12 @@ from evpr.confidence.features import (
     answer_estimate,
     burst_features,
     history_cost,
+    recent_belief,
     sequence_features,
     served_order,
 )
 from evpr.confidence.location import estimate_location
+from evpr.confidence.product import fit_product_with_threshold
 from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
 from evpr.scoring import RerankPolicy, fused_costs
 from evpr.sequence import Observation, SequenceParams, rank_last
@@ -52,6 +54,12 @@ TOP_K = 10
 #: at their full weight a single burst's p_correct is under-confident on the map (demo route:
 #: ECE 0.19 at 1/2, 0.08 at 1/5; docs/confidence.md).
 OFF_MAP_SHARE = 0.2
+#: The sequence calibrator's two factors (:mod:`evpr.confidence.product`), whether the robot
+#: is on the map at all and whether the estimate is the right place of it, each read every
+#: feature: splitting them (history cost and burst gap for the first, the belief for the
+#: second) gave 2-6x the off-map false fixes on the whole route (docs/confidence.md).
+SEQUENCE_ON_MAP = SEQUENCE
+SEQUENCE_PLACE = SEQUENCE
 
 
 @dataclass
@@ -129,6 +137,19 @@ def _positions(sp: RankedSplit, i: int, db: Database, left_out: int | None) -> n
 
 #: The databases each query meets: the whole one, then without either half.
 LEFT_OUT = (None, 0, 1)
+#: Kidnaps of a session on the whole database: it runs to ``a`` of the stretch (in time), then
+#: continues from ``b`` (the robot carried along the route between two queries).
+KIDNAPS = ((0.5, 0.0), (0.3, 0.8), (0.8, 0.3))
+
+
+def kidnapped_rows(by_time: list[int], a: float, b: float, length: int) -> tuple[list[int], int]:
+    """``(rows, cut)``: the queries ``by_time`` up to ``a`` of them, then from ``b`` on; ``cut``
+    is where the jump lands (rows empty when too short a run comes before it)."""
+    q = len(by_time)
+    cut, start = int(a * q), int(b * q)
+    if cut < length or start >= q:
+        return [], cut
+    return by_time[:cut] + by_time[start:], cut
 
 
 def _at_the_edge(sp: RankedSplit, db: Database, left_out: int) -> np.ndarray:
@@ -227,8 +248,9 @@ def run_session(
         )
         hist = obs[-length:]
         order, prob = rank_last(hist, params, method)
+        recent = recent_belief(hist, params, method)
         past = history_cost([o.cost for o in hist])
-        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], past))
+        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], past, recent))
         est = estimate_location(ll[order, 0], ll[order, 1], prob[order])
         right.append(distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M)
     return np.array(feats).reshape(-1, len(SEQUENCE)), np.array(right, bool)
@@ -242,8 +264,9 @@ def sequence_examples(
     fused: bool,
     params: SequenceParams = SequenceParams(),
     lengths: tuple[int, ...] = SEQUENCE_LENGTHS,
+    kidnaps: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(features (N, 5), right (N,), off_map (N,))`` of sequence answers: per traverse one
+    """``(features (N, 6), right (N,), off_map (N,))`` of sequence answers: per traverse one
     session on the whole database in time order, and per half one against the database
     without it, that half's queries (off the map) first, then the others; answers between
     one and two radii from the kept images (the map's edge) are not examples."""
@@ -268,6 +291,14 @@ def sequence_examples(
                 feats.append(x[use])
                 right.append(y[use])
                 off.append(is_off[use])
+        for length in lengths if kidnaps else ():
+            for a, b in KIDNAPS:  # on the map: every answer an example
+                rows, _ = kidnapped_rows(by_time, a, b, length)
+                if rows:
+                    x, y = run_session(sp, db, rows, cost, length, method, params)
+                    feats.append(x)
+                    right.append(y)
+                    off.append(np.zeros(len(y), bool))
     if not feats:
         return np.zeros((0, len(SEQUENCE))), np.zeros(0, bool), np.zeros(0, bool)
     return np.concatenate(feats), np.concatenate(right), np.concatenate(off)
@@ -290,7 +321,9 @@ def fit_calibration(
     sequence_methods: tuple[str, ...] = ("seqslam", "hmm"),
 ) -> dict[str, Any]:
     """``model.json``'s ``calibration`` block: ``{"retrieval", "rerank", "sequence": {"<method>_
-    <costs>": ...}}``, each a :class:`~evpr.confidence.calibrator.Calibrator` dict with its fix
+    <costs>": ...}}``, each a :class:`~evpr.confidence.calibrator.Calibrator` dict (the sequence
+    ones :class:`~evpr.confidence.product.ProductCalibrator`, when there are off-map examples
+    and both right and wrong answers on the map) with its fix
     threshold for ``target_precision`` and what it was fitted on (``where``), from the
     examples of every ``(splits, database)`` of ``maps`` (databases of several sizes); a
     calibrator whose answers were all right or all wrong is left out, and ``skipped`` says so."""
@@ -311,7 +344,12 @@ def fit_calibration(
         info.update(fitted_on=where, off_map=int(off.sum()), policy=policy.to_dict())
         info["off_map_share"] = OFF_MAP_SHARE
         weight = off_map_weight(off, OFF_MAP_SHARE)
-        cal = fit_with_threshold(x, y, names, target_precision, info, weight)
+        if names == SEQUENCE and off.any() and y[~off].any() and not y[~off].all():
+            cal = fit_product_with_threshold(
+                x, y, off, names, SEQUENCE_ON_MAP, SEQUENCE_PLACE, target_precision, info, weight
+            )
+        else:
+            cal = fit_with_threshold(x, y, names, target_precision, info, weight)
         target[key.rsplit("/", 1)[-1]] = cal.to_dict()
 
     def bursts(rerank: bool):

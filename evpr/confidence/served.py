@@ -9,8 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from evpr.confidence.calibrator import Calibrator
 from evpr.confidence.features import BURST_RERANK, BURST_RETRIEVAL, SEQUENCE
+from evpr.confidence.product import ProductCalibrator, columns, parse_calibrator
 from evpr.errors import EvprError
 
 NO_CALIBRATION = (
@@ -20,14 +23,34 @@ NO_CALIBRATION = (
 )
 
 
+class FeatureSubset:
+    """A calibrator fitted on some of the features this version computes (a model exported
+    by an earlier version, before features were added): fed its own columns of the full
+    vector ``names``, it answers as it did there."""
+
+    def __init__(self, cal: Calibrator | ProductCalibrator, names: tuple[str, ...]):
+        self.cal, self.features = cal, tuple(names)
+        self.cols = columns(cal.features, self.features)
+        self.info = cal.info
+
+    @property
+    def threshold(self) -> float | None:
+        return self.cal.threshold
+
+    def predict(self, x):
+        return self.cal.predict(np.asarray(x, dtype=np.float64)[..., self.cols])
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Parsed calibrators: ``retrieval``, ``rerank`` and ``sequence[f"{method}_{costs}"]``;
     ``reason`` says why one is missing (None: all there)."""
 
-    retrieval: Calibrator | None = None
-    rerank: Calibrator | None = None
-    sequence: dict[str, Calibrator] = field(default_factory=dict)
+    retrieval: Calibrator | FeatureSubset | None = None
+    rerank: Calibrator | FeatureSubset | None = None
+    sequence: dict[str, Calibrator | ProductCalibrator | FeatureSubset] = field(
+        default_factory=dict
+    )
     target_precision: float | None = None
     reason: str | None = NO_CALIBRATION
     skipped: dict[str, str] = field(default_factory=dict)
@@ -40,9 +63,9 @@ class Calibration:
         if not isinstance(block, dict):
             raise EvprError("'calibration' must be an object")
 
-        def one(name: str, d: Any) -> Calibrator:
+        def one(name: str, d: Any) -> Calibrator | ProductCalibrator:
             try:
-                return Calibrator.from_dict(d)
+                return parse_calibrator(d)
             except EvprError as exc:
                 raise EvprError(f"'calibration.{name}': {exc}") from None
 
@@ -50,12 +73,14 @@ class Calibration:
         if not isinstance(seq, dict):
             raise EvprError("'calibration.sequence' must be an object")
         skipped = {str(k): str(v) for k, v in (block.get("skipped") or {}).items()}
-        parsed: dict[str, Calibrator] = {}
+        parsed: dict[str, Any] = {}
         wanted = {"retrieval": BURST_RETRIEVAL, "rerank": BURST_RERANK}
         entries = [(k, block[k], wanted[k]) for k in wanted if k in block]
         entries += [(f"sequence/{k}", v, SEQUENCE) for k, v in seq.items()]
         for key, d, names in entries:
             cal = one(key.replace("/", "."), d)
+            if cal.features != names and set(cal.features) <= set(names):
+                cal = FeatureSubset(cal, names)  # an earlier version's: fewer features
             if cal.features != names:  # another version's features: not computed here
                 skipped[key] = (
                     f"fitted on the features {', '.join(cal.features)}; this version computes "

@@ -21,18 +21,17 @@ import numpy as np
 
 from evpr.confidence.calibrator import Calibrator
 from evpr.confidence.fitting import (
+    KIDNAPS,
     Database,
     Policy,
     RankedSplit,
     burst_examples,
+    kidnapped_rows,
     run_session,
     sequence_costs_of,
     sequence_examples,
 )
 from evpr.confidence.metrics import auroc, confidence_report
-
-#: Kidnaps per traverse: the session runs to ``a`` of the stretch, then continues from ``b``.
-KIDNAPS = ((0.5, 0.0), (0.3, 0.8), (0.8, 0.3))
 
 
 def _report(
@@ -80,12 +79,10 @@ def kidnap_recovery(
     after, false_fixes, answers, never = [], 0, 0, 0
     for sp in splits.values():
         by_time = [int(i) for i in np.argsort(sp.query_t_s, kind="stable")]
-        q = len(by_time)
         cost = sequence_costs_of(sp, policy, fused)
         for a, b in KIDNAPS:
-            cut, start = int(a * q), int(b * q)
-            rows = by_time[:cut] + by_time[start:]
-            if cut < length or start >= q:
+            rows, cut = kidnapped_rows(by_time, a, b, length)
+            if not rows:
                 continue
             x, y = run_session(sp, db, rows, cost, length, method)
             fix = cal.predict(x) >= cal.threshold
@@ -142,7 +139,7 @@ def confidence_results(
         policy = Policy(**cal.info["policy"])
         for length in lengths:
             per = [
-                sequence_examples([sp], db, policy, method, fused, lengths=(length,))
+                sequence_examples([sp], db, policy, method, fused, lengths=(length,), kidnaps=False)
                 for sp in listed
             ]
             x, y, off = (np.concatenate([e[i] for e in per]) for i in range(3))

@@ -8,14 +8,17 @@ from evpr.confidence.features import (
     BURST_RERANK,
     BURST_RETRIEVAL,
     GAP_CAP,
+    RECENT_N,
     SEQUENCE,
     answer_estimate,
     burst_features,
     competitor,
     history_cost,
+    recent_belief,
     sequence_features,
     served_order,
 )
+from evpr.sequence import Observation, SequenceParams, rank_last
 
 STEP = 10.0 / 111_195.0  # 10 m of latitude, in degrees
 
@@ -91,4 +94,35 @@ def test_sequence_features():
     assert x[2] == pytest.approx(np.log(10))
     assert x[3] == 0.0  # the last burst's own best (cost 0.05, 300 m away) disagrees
     assert x[4] == 0.4  # how well the queries matched, whatever the belief
+    assert x[5] == pytest.approx(x[0])  # no recent window: the belief itself
+    assert x[6] == pytest.approx(0.1 - 0.05)  # the estimate's place fits the burst 0.05 worse
     assert history_cost([np.array([0.3, 0.5]), np.array([0.1])]) == pytest.approx(0.2)
+
+
+def test_recent_window_sees_a_kidnap():
+    """The long belief holds the old place; the last queries' own belief moved to the new one:
+    ``recent_logit`` is low though ``belief_logit`` is high."""
+    ll = _route([0, 1, 30])
+    long, recent = np.array([0.9, 0.05, 0.05]), np.array([0.02, 0.02, 0.96])
+    x = sequence_features(ll, long, 10, np.array([0.3, 0.3, 0.1]), 0.3, recent_prob=recent)
+    assert x[0] > 2 and x[5] < -2 and x[6] == pytest.approx(0.2)
+
+
+def _observations(places, n):
+    """``n`` queries 1 s apart, each with candidates at ``places``; the first half best
+    matched at candidate 0, the rest at candidate 2 (a jump)."""
+    obs = []
+    for i in range(n):
+        cost = np.array([0.1, 0.5, 0.9]) if i < n // 2 else np.array([0.9, 0.5, 0.1])
+        ll = _route(places)
+        obs.append(Observation(t_s=float(i), ids=np.arange(3), latlon=ll, cost=cost))
+    return obs
+
+
+def test_recent_belief_is_the_last_queries_alone():
+    obs = _observations([0, 50, 100], 10)
+    params = SequenceParams()
+    assert recent_belief(obs[:RECENT_N], params, "hmm") is None
+    recent = recent_belief(obs, params, "hmm")
+    assert np.allclose(recent, rank_last(obs[-RECENT_N:], params, "hmm")[1])
+    assert np.argmax(recent) == 2

@@ -2,16 +2,20 @@
 threshold, and that off-map queries in a small fixture get no fix."""
 
 import numpy as np
+import pytest
 
-from evpr.confidence.calibrator import Calibrator
+from evpr.confidence.features import SEQUENCE
 from evpr.confidence.fitting import (
+    KIDNAPS,
     Database,
     Policy,
     RankedSplit,
     burst_examples,
     fit_calibration,
+    kidnapped_rows,
     sequence_examples,
 )
+from evpr.confidence.product import parse_calibrator
 
 STEP = 10.0 / 111_195.0  # 10 m
 M = 40  # database images, 10 m apart
@@ -60,9 +64,28 @@ def test_sequence_sessions_enter_the_map():
         "seqslam",
         fused=False,
         lengths=(5,),
+        kidnaps=False,
     )
-    assert x.shape[1] == 5 and 2.5 * M < len(y) < 3 * M and 0.7 * M <= off.sum() < M
+    assert x.shape[1] == len(SEQUENCE) and 2.5 * M < len(y) < 3 * M and 0.7 * M <= off.sum() < M
     assert y[~off].mean() > y[off].mean()
+
+
+def test_kidnapped_sessions_are_on_map_examples():
+    """With ``kidnaps`` each traverse adds one on-map session per kidnap of KIDNAPS."""
+    args = ([_split(1)], Database.of_stretch(_db()), Policy(5, 8.0, 0.0), "seqslam", False)
+    x0, y0, off0 = sequence_examples(*args, lengths=(5,), kidnaps=False)
+    x1, y1, off1 = sequence_examples(*args, lengths=(5,))
+    runs = [kidnapped_rows(list(range(M)), a, b, 5)[0] for a, b in KIDNAPS]
+    assert len(y1) - len(y0) == sum(len(r) for r in runs) and off1.sum() == off0.sum()
+
+
+@pytest.mark.parametrize(("a", "b", "length"), [(0.5, 0.0, 5), (0.3, 0.8, 5), (0.1, 0.5, 20)])
+def test_kidnapped_rows_jump_once(a, b, length):
+    rows, cut = kidnapped_rows(list(range(100)), a, b, length)
+    if int(a * 100) < length:
+        assert rows == []
+        return
+    assert rows[:cut] == list(range(cut)) and rows[cut:] == list(range(int(b * 100), 100))
 
 
 def test_fitted_calibrators_give_off_map_queries_no_fix():
@@ -74,13 +97,20 @@ def test_fitted_calibrators_give_off_map_queries_no_fix():
     )
     assert set(block) >= {"retrieval", "rerank", "sequence", "target_precision"}
     for order, rerank in (("retrieval", False), ("rerank", True)):
-        cal = Calibrator.from_dict(block[order])
+        cal = parse_calibrator(block[order])
         assert cal.info["policy"] == pol.to_dict() and cal.info["off_map"] > 0
         x, y, off = burst_examples([_split(4)], Database.of_stretch(_db()), pol, rerank)
         fix = cal.predict(x) >= cal.threshold
         assert (fix & off & ~y).sum() <= 1, order  # <= 1 of 40 off-map queries fixed wrongly
         assert fix.any() and y[fix].mean() >= 0.95
     assert {"seqslam_distance", "seqslam_fused", "hmm_distance"} <= set(block["sequence"])
+    seq = parse_calibrator(block["sequence"]["seqslam_distance"])
+    assert block["sequence"]["seqslam_distance"]["kind"] == "product"
+    x, y, off = sequence_examples(
+        [_split(4)], Database.of_stretch(_db()), pol, "seqslam", False, kidnaps=False
+    )
+    fix = seq.predict(x) >= seq.threshold
+    assert (fix & off & ~y).mean() <= 0.02 and fix.any() and y[fix].mean() >= 0.95
 
 
 def test_nothing_right_is_skipped_and_says_so():
