@@ -72,6 +72,7 @@ def simulate(
     seed: int = 0,
     overwrite: bool = False,
     workers: int | None = None,
+    randomise: str = "none",
 ) -> Path:
     """Generate the synthetic route into ``out`` (a dataset directory); returns ``out``.
 
@@ -83,19 +84,23 @@ def simulate(
         seed: everything is deterministic for a seed.
         overwrite: replace an existing dataset; otherwise an existing one is kept (skipped).
         workers: processes (default: the CPUs available).
+        randomise: domain randomisation of the sensors, a preset of
+            :data:`~evpr.datasets.simulate.randomise.RANDOMISATIONS` (``none``: today's look,
+            byte for byte; ``sensors``: the DVS and the cameras drawn per route).
 
     Raises:
-        DatasetError: unknown preset or traverse, too few places, a negative seed, fewer than
-            one worker.
+        DatasetError: unknown preset, traverse or randomisation, too few places, a negative
+            seed, fewer than one worker.
     """
     from evpr.datasets.format import DatasetWriter
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.cameras import CONSUMER
+    from evpr.datasets.simulate.randomise import draw, randomisation
     from evpr.datasets.simulate.worldgen import build_world
 
     out = Path(out)
     p, trav = _checked(preset, seed, workers, traverses)
+    rand = randomisation(randomise)
     n_places = int(places) if places is not None else p.places
     if (out / "dataset.json").is_file() and not overwrite:
         log.info("%s exists: skipped (pass overwrite=True / --overwrite to regenerate)", out)
@@ -107,9 +112,12 @@ def simulate(
     t_start = time.perf_counter()
     world = build_world(layout.length_m, seed)
     route = R.Route(layout.length_m, seed)
-    cfg = G.RenderConfig(seed=seed, traverses=trav, vehicles=p.vehicles)
+    look = draw(rand, seed, trav)
+    cfg = G.RenderConfig(seed=seed, traverses=trav, vehicles=p.vehicles, look=look)
     tasks = [(t, i, float(s)) for t in trav for i, s in enumerate(layout.s)]
     provenance = _provenance(preset, seed, n_places, p, layout, trav, cfg)
+    if rand.knobs():  # a plain route's dataset.json is unchanged
+        provenance["randomisation"] = {**rand.to_dict(), "drawn": look.drawn}
     split = {
         "method": "contiguous stretches along the route",
         "segments_m": {k: [round(a, 1), round(b, 1)] for k, (a, b) in layout.segments.items()},
@@ -120,7 +128,7 @@ def simulate(
 
     exts = (".jpg", ".png")  # images are encoded in the workers, the parent writes the bytes
     with DatasetWriter(
-        out, f"synthetic-{preset}", G.SENSOR, (CONSUMER.width, CONSUMER.height), provenance,
+        out, f"synthetic-{preset}", G.SENSOR, (look.rgb.width, look.rgb.height), provenance,
         split=split, overwrite=overwrite, rgb_ext=exts[0], aps_ext=exts[1],
     ) as w:  # fmt: skip
         bar = tqdm(total=len(tasks), desc="simulate", unit="sample", disable=len(tasks) < 50)
@@ -171,8 +179,8 @@ def _provenance(
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import illumination as IL
     from evpr.datasets.simulate import route as R
-    from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS
 
+    look = cfg.look
     return {
         "source": "synthetic",
         "synthetic": True,
@@ -196,5 +204,16 @@ def _provenance(
             f"simulated only around each sample: from {(G.WINDOW_US + cfg.margin_us) / 1000:g} ms "
             "before the sample time to it (the 25 ms window plus a margin)"
         ),
-        "cameras": {"rgb": asdict(CONSUMER), "aps": asdict(DAVIS_APS)},
+        "cameras": {"rgb": _camera(look.rgb), "aps": _camera(look.aps)},
     }
+
+
+def _camera(spec) -> dict:
+    """A camera spec for the provenance: the randomisation knobs only where they are set
+    (a plain route's provenance is the one it had before them)."""
+    d = asdict(spec)
+    knobs = {"wb": [1.0, 1.0, 1.0], "blur_px": 0.0, "k1": 0.0, "jpeg_quality": None}
+    for k, plain in knobs.items():
+        if d[k] == plain or (k == "wb" and list(d[k]) == plain):
+            del d[k]
+    return d

@@ -38,6 +38,14 @@ class CameraSpec:
         fpn_col, fpn_pix: column offset and pixel gain fixed-pattern noise (fractions).
         bloom: fraction of the clipped excess that spreads into the halo.
         gamma: tone-curve exponent.
+        wb: white-balance gains of the red, green and blue channels (1: neutral).
+        blur_px: optical blur, Gaussian sigma in pixels (0: none; motion blur is apart).
+        k1: radial lens distortion: the pixel at normalised radius ``r`` (1 at the corners)
+            shows the pinhole render at ``r (1 + k1 r^2)`` (0: none).
+        jpeg_quality: the camera's own JPEG compression (None: none).
+
+    The last four are the domain-randomisation knobs (:mod:`evpr.datasets.simulate.randomise`);
+    at their defaults the pipeline is the one every route before them was made with.
     """
 
     name: str
@@ -57,6 +65,10 @@ class CameraSpec:
     fpn_pix: float = 0.0
     bloom: float = 0.02
     gamma: float = 1 / 2.2
+    wb: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    blur_px: float = 0.0
+    k1: float = 0.0
+    jpeg_quality: int | None = None
 
 
 CONSUMER = CameraSpec(
@@ -118,6 +130,24 @@ class Camera:
         self._bank = rng.standard_normal(2 * h * w * 3 + 4096).astype(np.float32)
         self._y, self._x = (a.astype(np.float32) for a in np.mgrid[0:h, 0:w])
         self._u, self._v = self._x - np.float32((w - 1) / 2), self._y - np.float32((h - 1) / 2)
+        if spec.k1:
+            k = np.float32(1 + spec.k1 * r2)
+            self._lens = (
+                np.float32((w - 1) / 2) + self._u * k,
+                np.float32((h - 1) / 2) + self._v * k,
+            )
+
+    def optics(self, radiance: np.ndarray) -> np.ndarray:
+        """The radiance (H, W, 3) through the lens and the colour filter: distortion, optical
+        blur and white balance (each only where the spec asks for it)."""
+        s, L = self.spec, radiance
+        if s.k1:
+            L = cv2.remap(L, *self._lens, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if s.blur_px > 0:
+            L = cv2.GaussianBlur(L, (0, 0), float(s.blur_px))
+        if tuple(s.wb) != (1.0, 1.0, 1.0):
+            L = L * np.asarray(s.wb, dtype=np.float32)
+        return L
 
     def _noise(self, rng: np.random.Generator) -> np.ndarray:
         """A (H, W, 3) standard-normal field: a random window of the noise bank."""
@@ -177,6 +207,7 @@ class Camera:
         """uint8 BGR (H, W, 3) image of the linear RGB radiance (H, W, 3) over the exposure."""
         s = self.spec
         h, w = s.height, s.width
+        radiance = self.optics(radiance)
         e = radiance.reshape(h, w * 3) * self._gain_map  # electrons (vignetting, pixel FPN)
         e *= np.float32(s.sensitivity * exposure_us * 1e-6)
         fw = np.float32(s.full_well)
@@ -200,4 +231,8 @@ class Camera:
             dn = y + np.float32(s.saturation) * (dn - y)
         np.clip(dn, 0, 1, out=dn)
         out = cv2.pow(dn, s.gamma) * np.float32(255)
-        return cv2.cvtColor(out.astype(np.uint8), cv2.COLOR_RGB2BGR)
+        bgr = cv2.cvtColor(out.astype(np.uint8), cv2.COLOR_RGB2BGR)
+        if s.jpeg_quality is not None:  # the camera's own compression
+            ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(s.jpeg_quality)])
+            bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return bgr

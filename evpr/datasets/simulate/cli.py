@@ -20,6 +20,7 @@ def _simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         overwrite=args.overwrite,
         workers=args.workers,
+        randomise=args.randomise,
     )
     print(out)
     return 0
@@ -55,5 +56,13 @@ def register(subparsers) -> None:
     )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all CPUs)")
+    p.add_argument(
+        "--randomise",
+        default="none",
+        choices=["none", "sensors"],
+        help="domain randomisation: none (today's look, the default) or sensors (the DVS "
+        "thresholds, noise and bandwidth, and the cameras' optics, tone and colour drawn per "
+        "route; docs/simulator.md)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.set_defaults(func=_simulate)

@@ -23,8 +23,9 @@ import numpy as np
 
 from evpr.datasets.geo import EARTH_RADIUS_M
 from evpr.datasets.simulate import illumination as IL
-from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, Camera
+from evpr.datasets.simulate.cameras import Camera
 from evpr.datasets.simulate.dvs import DvsConfig, DvsSensor
+from evpr.datasets.simulate.randomise import Look
 from evpr.datasets.simulate.render import Intrinsics, Renderer
 from evpr.datasets.simulate.route import TRAVERSES, Route, Trajectory
 from evpr.datasets.simulate.world import World
@@ -46,7 +47,12 @@ class RenderConfig:
     jitter_m: float = 1.5
     gps_sigma_m: float = 1.0
     vehicles: bool = True
-    dvs: DvsConfig = DvsConfig()
+    look: Look = Look()
+
+    @property
+    def dvs(self) -> DvsConfig:
+        """The route's DVS parameters (its :class:`~evpr.datasets.simulate.randomise.Look`)."""
+        return self.look.dvs
 
 
 class SampleRenderer:
@@ -54,13 +60,17 @@ class SampleRenderer:
 
     def __init__(self, world: World, route: Route, cfg: RenderConfig):
         self.world, self.route, self.cfg = world, route, cfg
-        self.dvs_r = Renderer(world, Intrinsics.from_hfov(*SENSOR, DAVIS_APS.hfov_deg))
+        look = cfg.look
+        self.dvs_r = Renderer(world, Intrinsics.from_hfov(*SENSOR, look.aps.hfov_deg))
         self.rgb_r = Renderer(
-            world, Intrinsics.from_hfov(CONSUMER.width, CONSUMER.height, CONSUMER.hfov_deg)
+            world, Intrinsics.from_hfov(look.rgb.width, look.rgb.height, look.rgb.hfov_deg)
         )
         self.sensor = DvsSensor(*SENSOR, cfg.dvs, seed=cfg.seed)
-        self.aps = Camera(DAVIS_APS, seed=cfg.seed)
-        self.rgb = Camera(CONSUMER, seed=cfg.seed)
+        self.aps = Camera(look.aps, seed=cfg.seed)
+        self.rgb = Camera(look.rgb, seed=cfg.seed)
+        self.rgb_by_traverse = {  # the same camera in another white balance
+            t: Camera(look.rgb_for(t), seed=cfg.seed) for t in look.rgb_by_traverse
+        }
         self.traj = {n: Trajectory(TRAVERSES[n], route.length_m, cfg.seed) for n in cfg.traverses}
         self.veh = {
             n: (t.vehicles(route.length_m, cfg.seed) if cfg.vehicles else [])
@@ -102,7 +112,8 @@ class SampleRenderer:
         events = self.sensor.burst(frames(), rng)
         meter = metered(last[0])
         aps = self._frame(self.aps, self.dvs_r, traj, lit, veh, t_us, meter, rng)
-        rgb = self._frame(self.rgb, self.rgb_r, traj, lit, veh, t_us, meter, rng)
+        rgb_cam = self.rgb_by_traverse.get(traverse, self.rgb)
+        rgb = self._frame(rgb_cam, self.rgb_r, traj, lit, veh, t_us, meter, rng)
         p = self.route.latlon(float(traj.s_at(t_us)))[0]
         noise = rng.normal(0, cfg.gps_sigma_m, 2)
         lat = p[0] + math.degrees(noise[0] / EARTH_RADIUS_M)

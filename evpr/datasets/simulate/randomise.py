@@ -1,0 +1,210 @@
+"""Domain randomisation of the simulator's sensors: the event camera and the frame cameras.
+
+Weights trained on one renderer learn its look: its contrast thresholds, its noise, its
+camera's field of view, tone curve and colour. A real camera is one more draw only if the
+training routes were drawn from a wide enough family (Tobin et al., "Domain randomization for
+transferring deep neural networks from simulation to the real world", IROS 2017; the event
+simulators ESIM and v2e randomise the DVS parameters below the same way: Hu et al., v2e,
+CVPRW 2021).
+
+A :class:`Randomisation` is a set of knob ranges (:class:`Range`); :func:`draw` turns one and a
+route's seed into a :class:`Look`: the DVS parameters and the RGB and APS camera specs of that
+route. One sensor drives every traverse of a route, so the DVS and the optics are drawn per
+route; the RGB camera's white balance, a setting the camera picks in each light, per traverse.
+The draws use their own random stream, so a randomised route has the same world, route and
+sample times as the plain one of its seed.
+
+The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors``
+spans the ranges below (:data:`RANDOMISATIONS`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import numpy as np
+
+from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, CameraSpec
+from evpr.datasets.simulate.dvs import DvsConfig
+from evpr.errors import DatasetError
+
+
+@dataclass(frozen=True)
+class Range:
+    """A knob's range, ``low <= v <= high``: drawn uniformly, or log-uniformly (``log``),
+    rounded to an integer (``integer``)."""
+
+    low: float
+    high: float
+    log: bool = False
+    integer: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.low <= self.high):
+            raise DatasetError(f"a knob's range must be finite with low <= high: {self}")
+        if self.log and self.low <= 0:
+            raise DatasetError(f"a log-uniform knob needs low > 0: {self}")
+
+    def draw(self, rng: np.random.Generator) -> float:
+        if self.log:
+            v = math.exp(rng.uniform(math.log(self.low), math.log(self.high)))
+        else:
+            v = rng.uniform(self.low, self.high)
+        v = min(max(v, self.low), self.high)
+        return float(round(v)) if self.integer else float(v)
+
+
+@dataclass(frozen=True)
+class Randomisation:
+    """Knob ranges; a knob left None keeps today's value. Units as in
+    :class:`~evpr.datasets.simulate.dvs.DvsConfig` and
+    :class:`~evpr.datasets.simulate.cameras.CameraSpec`.
+
+    Attributes:
+        theta_on: DVS ON contrast threshold (log units; the DAVIS346 runs ~0.2-0.3).
+        theta_off_ratio: OFF threshold over ON (DAVIS346 datasheet: 22.5 % / 14.3 % ~ 1.6).
+        theta_sigma: pixel-to-pixel spread of the thresholds (log units).
+        refractory_us: DVS dead time after an event.
+        cutoff_hz: DVS photoreceptor bandwidth in bright light.
+        leak_hz, shot_hz: DVS leak events and dark shot noise, per pixel and second.
+        hot_pixels: DVS hot pixels.
+        rgb_hfov_deg: the RGB camera's horizontal field of view.
+        rgb_target: its auto-exposure target (mean signal, fraction of full scale).
+        rgb_gamma: its tone-curve exponent.
+        rgb_saturation: its colour saturation.
+        rgb_read_noise: its read noise, electrons.
+        rgb_blur_px: its optical blur (Gaussian sigma, pixels).
+        rgb_k1: its radial lens distortion (< 0: barrel).
+        rgb_jpeg_quality: the quality its own JPEG compression leaves.
+        rgb_wb: white balance: red and blue gains over green, each (per traverse).
+        aps_gamma, aps_read_noise: the DAVIS APS's tone curve and read noise.
+    """
+
+    name: str
+    theta_on: Range | None = None
+    theta_off_ratio: Range | None = None
+    theta_sigma: Range | None = None
+    refractory_us: Range | None = None
+    cutoff_hz: Range | None = None
+    leak_hz: Range | None = None
+    shot_hz: Range | None = None
+    hot_pixels: Range | None = None
+    rgb_hfov_deg: Range | None = None
+    rgb_target: Range | None = None
+    rgb_gamma: Range | None = None
+    rgb_saturation: Range | None = None
+    rgb_read_noise: Range | None = None
+    rgb_blur_px: Range | None = None
+    rgb_k1: Range | None = None
+    rgb_jpeg_quality: Range | None = None
+    rgb_wb: Range | None = None
+    aps_gamma: Range | None = None
+    aps_read_noise: Range | None = None
+
+    def knobs(self) -> dict[str, Range]:
+        """The knobs this preset draws, by name."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name != "name" and getattr(self, f.name) is not None
+        }
+
+    def to_dict(self) -> dict:
+        return {"preset": self.name, "ranges": {k: asdict(r) for k, r in self.knobs().items()}}
+
+
+RANDOMISATIONS: dict[str, Randomisation] = {
+    "none": Randomisation("none"),
+    "sensors": Randomisation(
+        "sensors",
+        theta_on=Range(0.15, 0.45),
+        theta_off_ratio=Range(0.9, 1.6),
+        theta_sigma=Range(0.01, 0.07),
+        refractory_us=Range(50.0, 1500.0, log=True),
+        cutoff_hz=Range(100.0, 1500.0, log=True),
+        leak_hz=Range(0.01, 1.0, log=True),
+        shot_hz=Range(0.2, 8.0, log=True),
+        hot_pixels=Range(0, 60, integer=True),
+        rgb_hfov_deg=Range(60.0, 90.0),
+        rgb_target=Range(0.12, 0.32),
+        rgb_gamma=Range(1 / 2.8, 1 / 1.8),
+        rgb_saturation=Range(0.6, 1.3),
+        rgb_read_noise=Range(1.5, 10.0, log=True),
+        rgb_blur_px=Range(0.0, 1.5),
+        rgb_k1=Range(-0.2, 0.05),
+        rgb_jpeg_quality=Range(35, 95, integer=True),
+        rgb_wb=Range(0.8, 1.25),
+        aps_gamma=Range(1 / 2.6, 1 / 1.9),
+        aps_read_noise=Range(6.0, 24.0, log=True),
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Look:
+    """One route's sensors: the DVS parameters, the APS spec, and the RGB spec of each
+    traverse (only the white balance differs between traverses)."""
+
+    dvs: DvsConfig = DvsConfig()
+    aps: CameraSpec = DAVIS_APS
+    rgb: CameraSpec = CONSUMER
+    rgb_by_traverse: dict[str, CameraSpec] = field(default_factory=dict)
+    drawn: dict[str, object] = field(default_factory=dict)
+
+    def rgb_for(self, traverse: str) -> CameraSpec:
+        return self.rgb_by_traverse.get(traverse, self.rgb)
+
+
+def randomisation(name: str) -> Randomisation:
+    """The preset ``name`` of :data:`RANDOMISATIONS`; :class:`DatasetError` naming the known."""
+    if name not in RANDOMISATIONS:
+        raise DatasetError(f"unknown randomisation {name!r} (have: {', '.join(RANDOMISATIONS)})")
+    return RANDOMISATIONS[name]
+
+
+def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
+    """The :class:`Look` of the route of ``seed`` under ``rand`` (``none``: today's)."""
+    knobs = rand.knobs()
+    if not knobs:
+        return Look()
+    rng = np.random.default_rng([seed, 0xD0, 0x3A])
+    v = {k: r.draw(rng) for k, r in knobs.items() if k != "rgb_wb"}
+    dvs = DvsConfig()
+    on = v.get("theta_on", dvs.theta_on)
+    ratio = v.get("theta_off_ratio", dvs.theta_off / dvs.theta_on)
+    dvs = replace(
+        dvs,
+        theta_on=on,
+        theta_off=on * ratio,
+        theta_sigma=v.get("theta_sigma", dvs.theta_sigma),
+        refractory_us=v.get("refractory_us", dvs.refractory_us),
+        cutoff_hz=v.get("cutoff_hz", dvs.cutoff_hz),
+        leak_hz=v.get("leak_hz", dvs.leak_hz),
+        shot_hz=v.get("shot_hz", dvs.shot_hz),
+        hot_pixels=int(v.get("hot_pixels", dvs.hot_pixels)),
+    )
+    rgb = _spec(CONSUMER, v, "rgb")
+    aps = _spec(DAVIS_APS, v, "aps")
+    by_traverse, wb_drawn = {}, {}
+    if "rgb_wb" in knobs:
+        for t in traverses:
+            wb_rng = np.random.default_rng([seed, 0xD0, 0x3B, *t.encode()])
+            red, blue = knobs["rgb_wb"].draw(wb_rng), knobs["rgb_wb"].draw(wb_rng)
+            by_traverse[t] = replace(rgb, wb=(red, 1.0, blue))
+            wb_drawn[t] = [round(red, 4), round(blue, 4)]
+    drawn: dict[str, object] = {k: round(x, 6) for k, x in v.items()}
+    if wb_drawn:
+        drawn["rgb_wb"] = wb_drawn
+    return Look(dvs, aps, rgb, by_traverse, drawn)
+
+
+def _spec(base: CameraSpec, v: dict[str, float], prefix: str) -> CameraSpec:
+    """``base`` with the knobs ``<prefix>_<field>`` of ``v`` that it has."""
+    names = {f.name for f in fields(CameraSpec)}
+    changes: dict[str, object] = {}
+    for k, x in v.items():
+        head, _, name = k.partition("_")
+        if head == prefix and name in names:
+            changes[name] = int(x) if name == "jpeg_quality" else x
+    return replace(base, **changes)
