@@ -1,4 +1,4 @@
-"""``evpr dataset {info,check,preview,import-brisbane}``.
+"""``evpr dataset {info,check,preview,import-brisbane,altworld}``.
 
 Thin CLI: each handler imports its stage module when run, so ``evpr --help`` stays fast.
 """
@@ -89,6 +89,21 @@ def _import_brisbane(args: argparse.Namespace) -> int:
     return 0
 
 
+def _altworld(args: argparse.Namespace) -> int:
+    from evpr.datasets.altworld import generate
+
+    out = generate(
+        args.out,
+        seed=args.seed,
+        places=args.places,
+        traverses=tuple(args.traverses) if args.traverses else None,
+        overwrite=args.overwrite,
+        workers=args.workers,
+    )
+    print(out)
+    return 0
+
+
 def register(subparsers) -> None:
     """Add ``dataset`` and its subcommands to the top-level parser."""
     p = subparsers.add_parser("dataset", help="inspect, check, preview and import datasets")
@@ -144,3 +159,20 @@ def register(subparsers) -> None:
     s.add_argument("--split-gap-m", type=float, default=0.0, help="route left out between splits")
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=_import_brisbane)
+
+    s = sub.add_parser(
+        "altworld",
+        help="generate a route of the second, independent synthetic world (validation only)",
+        description=(
+            "A winding street of box buildings, rasterised with its own facades, lights, cameras "
+            "and event model: another generator than `evpr simulate`, so that zero-shot transfer "
+            "to it says whether weights travel. Never train on it. docs/simulator.md."
+        ),
+    )
+    s.add_argument("--out", type=Path, required=True)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--places", type=int, default=160, help="places 10 m apart (default 160)")
+    s.add_argument("--traverses", nargs="+", default=None, help="default: all five")
+    s.add_argument("--workers", type=int, default=None, help="processes (default: the CPUs)")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=_altworld)
