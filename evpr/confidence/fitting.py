@@ -281,7 +281,9 @@ def sequence_examples(
                 rows = [i for i in by_time if q_half[i] == left_out]
                 rows += [i for i in by_time if q_half[i] != left_out]
             kept = [i for i in rows if len(_positions(sp, i, db, left_out)) >= 2]
-            is_off = np.array([left_out is not None and q_half[i] == left_out for i in kept])
+            is_off = np.array(
+                [left_out is not None and q_half[i] == left_out for i in kept], dtype=bool
+            )
             # the session runs through the map's edge; its answers there are not examples
             use = np.ones(len(kept), bool)
             if left_out is not None:
@@ -338,6 +340,7 @@ def fit_calibration(
 
     def fit(key: str, target: dict, examples, names, **info) -> None:
         x, y, off = examples
+        y, off = np.asarray(y, dtype=bool), np.asarray(off, dtype=bool)
         if not y.any() or y.all():
             skipped[key] = f"{int(y.sum())} right of {len(y)} answers: nothing to calibrate on"
             return

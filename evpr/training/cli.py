@@ -40,7 +40,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", type=Path, required=True, help="dataset directory")
     p.add_argument("--out", type=Path, required=True, help="run directory")
     p.add_argument("--preset", default="lite", choices=["lite", "paper", "tiny"])
-    p.add_argument("--max-steps", type=int, default=None, help="stop after N steps in all")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="stop after N steps in all (0: no training, the initial network validated and saved, e.g. the --init weights zero-shot)",
+    )
     p.add_argument("--max-minutes", type=float, default=None, help="wall-time budget")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda[:N]")

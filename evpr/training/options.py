@@ -91,10 +91,11 @@ def split_overrides(
 
 
 def check_limits(max_steps, max_minutes, threads) -> None:
-    """``max_steps`` and ``threads`` integers >= 1, ``max_minutes`` > 0 (each None: unset)."""
-    for name, v in (("max_steps", max_steps), ("threads", threads)):
-        if v is not None and not is_int_at_least(v, 1):
-            raise EvprError(f"{name} must be an integer >= 1, got {v!r}")
+    """``max_steps`` an integer >= 0 (0: no step, the initial network validated and saved:
+    zero-shot), ``threads`` one >= 1, ``max_minutes`` > 0 (each None: unset)."""
+    for name, v, low in (("max_steps", max_steps, 0), ("threads", threads, 1)):
+        if v is not None and not is_int_at_least(v, low):
+            raise EvprError(f"{name} must be an integer >= {low}, got {v!r}")
     if max_minutes is not None and not max_minutes > 0:
         raise EvprError(f"max_minutes must be positive, got {max_minutes!r}")
 

@@ -211,7 +211,7 @@ class RetrievalStage:
         trainer, o = self.trainer, self.opts
         if self.last is None:
             self.evaluate_and_save("init")
-        stop = False
+        stop = o.max_steps == 0  # zero-shot: the initial network is the result
         while trainer.epoch < self.n_epochs and not stop:
             stop = trainer.run_epoch(
                 max_steps=o.max_steps, deadline=o.deadline, on_step=self._on_step

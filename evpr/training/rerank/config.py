@@ -19,7 +19,8 @@ class RerankConfig:
     """The re-ranker stage: frozen retrieval, cached backbone features, BCE on shortlists.
 
     Attributes:
-        epochs: passes over the train queries.
+        epochs: passes over the train queries (0: none; the re-ranker the network carries
+            is validated, its depth and weights chosen on val, and calibrated: zero-shot).
         max_minutes: wall-time bound of the stage (None: ``epochs`` alone).
         batch_size: train queries per step.
         shortlist_k: shortlist length per query (spans the serving depths, 5-30).
@@ -125,9 +126,9 @@ class RerankConfig:
             "epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed",
             "select_window",
         ):  # fmt: skip
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise EvprError(f"rerank {name} must be an integer >= 1, got {v!r}")
+            v, low = getattr(self, name), 0 if name == "epochs" else 1
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise EvprError(f"rerank {name} must be an integer >= {low}, got {v!r}")
         if not isinstance(self.random_negatives, int) or self.random_negatives < 0:
             raise EvprError(f"rerank random_negatives must be >= 0, got {self.random_negatives!r}")
         if self.max_minutes is not None and not self.max_minutes > 0:
