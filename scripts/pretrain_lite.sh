@@ -13,7 +13,9 @@
 #    stage's heads and MLP (best.pt) -> the slim float16 init file, with its provenance
 #    (seeds, places, steps, minutes, val Recall@1, the re-ranker's val gain, commit) inside it.
 #
-# Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr).
+# Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr),
+# RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras per route,
+# docs/simulator.md), OUT (evpr/pretrained/lite-synthetic.pt: where the init file is written).
 # About 10 minutes of simulation, MINUTES of retrieval training and 6 of the re-ranker on 2 CPU
 # cores. Every stage skips work already done (delete WORK_DIR to redo it); the init file is
 # written atomically.
@@ -27,28 +29,31 @@ MINUTES=${MINUTES:-20}
 DEVICE=${DEVICE:-auto}
 EVPR=${EVPR:-.venv/bin/evpr}
 PY=$(dirname "$EVPR")/python
-OUT=evpr/pretrained/lite-synthetic.pt
+OUT=${OUT:-evpr/pretrained/lite-synthetic.pt}
+RANDOMISE=${RANDOMISE:-none}
 case " 0 1 2 " in *" $SEED "*)
     echo "SEED=$SEED is a route the project evaluates on: pick another" >&2
     exit 2
     ;;
 esac
 
-DATA="$WORK/route-$SEED"
+DATA="$WORK/route-$SEED-$RANDOMISE"
 RUN="$WORK/run"
 test -f "$DATA/dataset.json" ||
-    "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --out "$DATA"
+    "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --randomise "$RANDOMISE" \
+        --out "$DATA"
 "$EVPR" train --dataset "$DATA" --preset lite --max-minutes "$MINUTES" \
     --out "$RUN" --device "$DEVICE" --cache-dir "$WORK/cache"
 
 COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-"$PY" - "$RUN" "$OUT" "$SEED" "$PLACES" "$COMMIT" <<'EOF'
+"$PY" - "$RUN" "$OUT" "$SEED" "$PLACES" "$COMMIT" "$RANDOMISE" <<'EOF'
 import json, sys
 from pathlib import Path
 
 from evpr.model.init_weights import write_init
 
 run, out, seed, places, commit = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+randomise = sys.argv[6]
 done = json.loads((run / "done.json").read_text())
 last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
 rerank = json.loads((run / "rerank" / "done.json").read_text())
@@ -64,6 +69,7 @@ source = {
         "val_gain": round(float(rerank["rerank_gain"]), 3),
     },
     "commit": commit,
+    "randomise": randomise,
     "built_by": "scripts/pretrain_lite.sh",
 }
 path = write_init(run / "retrieval.pt", out, source, reranker=run / "best.pt")
