@@ -171,7 +171,7 @@ def register(subparsers) -> None:
     )
     s.add_argument("--out", type=Path, required=True)
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--places", type=int, default=160, help="places 10 m apart (default 160)")
+    s.add_argument("--places", type=int, default=300, help="places 10 m apart (default 300)")
     s.add_argument("--traverses", nargs="+", default=None, help="default: all five")
     s.add_argument("--workers", type=int, default=None, help="processes (default: the CPUs)")
     s.add_argument("--overwrite", action="store_true")

@@ -10,7 +10,7 @@ It writes the dataset format, like ``evpr simulate``, in another city (Melbourne
 Brisbane).
 
 >>> from evpr.datasets.altworld import generate
->>> generate("data/alt", seed=0, places=160)   # doctest: +SKIP
+>>> generate("data/alt", seed=0, places=300)   # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -30,7 +30,9 @@ TRAVERSES = ("daytime", "sunset1", "morning", "sunrise", "night")
 SPACING_M = 10.0
 #: Places left out between two splits (50 m: more than the 35 m radius).
 GAP_PLACES = 5
-SPLIT_SHARES = (("train", 0.55), ("val", 0.1), ("test", 0.35))
+#: Val is 15 %: the served depth is chosen on it, and a val stretch of a few places lets a
+#: depth spanning all of it win.
+SPLIT_SHARES = (("train", 0.5), ("val", 0.15), ("test", 0.35))
 
 
 def plan(places: int) -> list[tuple[int, str]]:
@@ -48,7 +50,7 @@ def generate(
     out: str | Path,
     *,
     seed: int = 0,
-    places: int = 160,
+    places: int = 300,
     traverses: tuple[str, ...] | None = None,
     overwrite: bool = False,
     workers: int | None = None,
