@@ -230,7 +230,7 @@ def test_stage_arguments_are_checked(tiny_checkpoint, tiny_dataset, tmp_path):
     with pytest.raises(EvprError, match="epochs"):
         train_main(
             dataset=tiny_dataset, out=tmp_path / "a", stage="rerank", from_checkpoint=ck,
-            rerank_epochs=0,
+            rerank_epochs=-1,
         )  # fmt: skip
     with pytest.raises(EvprError, match="rerank_nonsense"):
         train_main(dataset=tiny_dataset, out=tmp_path / "a", rerank_nonsense=1)

@@ -190,7 +190,7 @@ def test_bad_arguments(tiny_dataset, tmp_path):
     with pytest.raises(EvprError, match="no such dataset"):
         train_main(dataset=tmp_path / "missing", out=tmp_path / "c", preset="tiny")
     for kw, words in (
-        ({"max_steps": 0}, "max_steps"),
+        ({"max_steps": 1.5}, "max_steps"),
         ({"max_steps": -3}, "max_steps"),
         ({"max_minutes": -1.0}, "max_minutes"),
         ({"max_minutes": 0}, "max_minutes"),
