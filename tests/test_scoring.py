@@ -64,7 +64,7 @@ def test_choose_fusion_ties_prefer_no_edge_check_then_the_smaller_weight():
 
 
 def test_rerank_policy_round_trips_and_is_the_confidence_policy():
-    from evpr.confidence.fitting import Policy
+    from evpr.confidence.ranked import Policy
     from evpr.scoring import RerankPolicy
 
     p = RerankPolicy(10, 32.0, 1.28)

@@ -20,18 +20,16 @@ from typing import Any
 import numpy as np
 
 from evpr.confidence.calibrator import Calibrator
-from evpr.confidence.fitting import (
+from evpr.confidence.fitting import burst_examples
+from evpr.confidence.metrics import auroc, confidence_report
+from evpr.confidence.ranked import Database, Policy, RankedSplit
+from evpr.confidence.sessions import (
     KIDNAPS,
-    Database,
-    Policy,
-    RankedSplit,
-    burst_examples,
     kidnapped_rows,
     run_session,
     sequence_costs_of,
     sequence_examples,
 )
-from evpr.confidence.metrics import auroc, confidence_report
 
 
 def _report(

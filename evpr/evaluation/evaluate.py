@@ -325,7 +325,7 @@ def map_scale(
 def _confidence(runner: Runner, model, ckpt: dict, sp: Split, db, qs, lengths: list[int]) -> dict:
     """The ``confidence`` block (:mod:`evpr.evaluation.confidence`): the checkpoint's
     calibrators judged on this split's shortlists, the classifier scoring all of them."""
-    from evpr.confidence.fitting import RANKED_DEPTH, Database, RankedSplit
+    from evpr.confidence.ranked import RANKED_DEPTH, Database, RankedSplit
     from evpr.evaluation.confidence import confidence_results
 
     calibration = (ckpt.get("metrics") or {}).get("calibration")

@@ -5,17 +5,10 @@ import numpy as np
 import pytest
 
 from evpr.confidence.features import SEQUENCE
-from evpr.confidence.fitting import (
-    KIDNAPS,
-    Database,
-    Policy,
-    RankedSplit,
-    burst_examples,
-    fit_calibration,
-    kidnapped_rows,
-    sequence_examples,
-)
+from evpr.confidence.fitting import burst_examples, fit_calibration
 from evpr.confidence.product import parse_calibrator
+from evpr.confidence.ranked import Database, Policy, RankedSplit
+from evpr.confidence.sessions import KIDNAPS, kidnapped_rows, sequence_examples
 
 STEP = 10.0 / 111_195.0  # 10 m
 M = 40  # database images, 10 m apart

@@ -21,13 +21,8 @@ import numpy as np
 import torch
 
 from evpr.confidence.calibrator import TARGET_PRECISION
-from evpr.confidence.fitting import (
-    RANKED_DEPTH,
-    Database,
-    Policy,
-    RankedSplit,
-    fit_calibration,
-)
+from evpr.confidence.fitting import fit_calibration
+from evpr.confidence.ranked import RANKED_DEPTH, Database, Policy, RankedSplit
 from evpr.events.edges import shortlist_edge_costs
 from evpr.scoring import candidate_sq_distances
 from evpr.training.data import InputStore, latlon
