@@ -14,8 +14,9 @@
 #    (seeds, places, steps, minutes, val Recall@1, the re-ranker's val gain, commit) inside it.
 #
 # Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr),
-# RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras per route,
-# docs/simulator.md), OUT (evpr/pretrained/lite-synthetic.pt: where the init file is written).
+# RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras once for
+# the route: one other sensor, not a family; docs/simulator.md), OUT (evpr/pretrained/
+# lite-synthetic.pt: where the init file is written).
 # About 10 minutes of simulation, MINUTES of retrieval training and 6 of the re-ranker on 2 CPU
 # cores. Every stage skips work already done (delete WORK_DIR to redo it); the init file is
 # written atomically.
