@@ -32,6 +32,20 @@ def sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-np.clip(x, -60.0, 60.0)))
 
 
+def feature_rows(x: np.ndarray, names: tuple[str, ...]) -> tuple[np.ndarray, bool]:
+    """``(x as float64 (N, F), whether one row (F,) was given)``; :class:`EvprError` unless
+    ``x`` has one column per feature of ``names``."""
+    x = np.asarray(x, dtype=np.float64)
+    one = x.ndim == 1
+    x = np.atleast_2d(x)
+    if x.shape[1] != len(names):
+        raise EvprError(
+            f"calibrator: {x.shape[1]} features given, it was fitted on "
+            f"{len(names)} ({', '.join(names)})"
+        )
+    return x, one
+
+
 @dataclass(frozen=True)
 class Calibrator:
     """``p_correct = sigmoid(intercept + coef . (x - mean) / scale)`` over named features."""
@@ -45,14 +59,7 @@ class Calibrator:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """float64 (N,) probabilities of features ``x`` (N, F), or a float of one (F,)."""
-        x = np.asarray(x, dtype=np.float64)
-        one = x.ndim == 1
-        x = np.atleast_2d(x)
-        if x.shape[1] != len(self.features):
-            raise EvprError(
-                f"calibrator: {x.shape[1]} features given, it was fitted on "
-                f"{len(self.features)} ({', '.join(self.features)})"
-            )
+        x, one = feature_rows(x, self.features)
         z = (x - np.asarray(self.mean)) / np.asarray(self.scale)
         p = sigmoid(self.intercept + z @ np.asarray(self.coef))
         return float(p[0]) if one else p

@@ -30,6 +30,7 @@ from evpr.confidence.calibrator import (
     FORMAT,
     TARGET_PRECISION,
     Calibrator,
+    feature_rows,
     fit_logistic,
     stratified_folds,
     threshold_for_precision,
@@ -61,14 +62,7 @@ class ProductCalibrator:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """float64 (N,) probabilities of features ``x`` (N, F), or a float of one (F,)."""
-        x = np.asarray(x, dtype=np.float64)
-        one = x.ndim == 1
-        x = np.atleast_2d(x)
-        if x.shape[1] != len(self.features):
-            raise EvprError(
-                f"calibrator: {x.shape[1]} features given, it was fitted on "
-                f"{len(self.features)} ({', '.join(self.features)})"
-            )
+        x, one = feature_rows(x, self.features)
         on = self.on_map.predict(x[:, columns(self.on_map.features, self.features)])
         place = self.place.predict(x[:, columns(self.place.features, self.features)])
         p = on * place
