@@ -14,8 +14,9 @@ weaker colour (the DAVIS346 colour filter) and a lower gain ceiling than the con
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -136,6 +137,13 @@ class Camera:
                 np.float32((w - 1) / 2) + self._u * k,
                 np.float32((h - 1) / 2) + self._v * k,
             )
+
+    def with_white_balance(self, wb: tuple[float, float, float]) -> Camera:
+        """The same camera (its fixed pattern, noise bank and lens shared, not rebuilt) set to
+        another white balance."""
+        other = copy.copy(self)
+        other.spec = replace(self.spec, wb=tuple(wb))
+        return other
 
     def optics(self, radiance: np.ndarray) -> np.ndarray:
         """The radiance (H, W, 3) through the lens and the colour filter: distortion, optical

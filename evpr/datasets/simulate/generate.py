@@ -68,9 +68,7 @@ class SampleRenderer:
         self.sensor = DvsSensor(*SENSOR, cfg.dvs, seed=cfg.seed)
         self.aps = Camera(look.aps, seed=cfg.seed)
         self.rgb = Camera(look.rgb, seed=cfg.seed)
-        self.rgb_by_traverse = {  # the same camera in another white balance
-            t: Camera(look.rgb_for(t), seed=cfg.seed) for t in look.rgb_by_traverse
-        }
+        self.rgb_by_traverse = {t: self.rgb.with_white_balance(wb) for t, wb in look.rgb_wb.items()}
         self.traj = {n: Trajectory(TRAVERSES[n], route.length_m, cfg.seed) for n in cfg.traverses}
         self.veh = {
             n: (t.vehicles(route.length_m, cfg.seed) if cfg.vehicles else [])

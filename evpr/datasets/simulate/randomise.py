@@ -143,17 +143,20 @@ RANDOMISATIONS: dict[str, Randomisation] = {
 
 @dataclass(frozen=True)
 class Look:
-    """One route's sensors: the DVS parameters, the APS spec, and the RGB spec of each
-    traverse (only the white balance differs between traverses)."""
+    """One route's sensors: the DVS parameters, the APS and RGB specs, and the RGB white
+    balance of each traverse that has its own (``rgb_wb``: traverse -> red, green, blue
+    gains; the only thing that differs between traverses)."""
 
     dvs: DvsConfig = DvsConfig()
     aps: CameraSpec = DAVIS_APS
     rgb: CameraSpec = CONSUMER
-    rgb_by_traverse: dict[str, CameraSpec] = field(default_factory=dict)
+    rgb_wb: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     drawn: dict[str, object] = field(default_factory=dict)
 
     def rgb_for(self, traverse: str) -> CameraSpec:
-        return self.rgb_by_traverse.get(traverse, self.rgb)
+        """The RGB camera's spec in ``traverse`` (its white balance, if it has its own)."""
+        wb = self.rgb_wb.get(traverse)
+        return self.rgb if wb is None else replace(self.rgb, wb=wb)
 
 
 def randomisation(name: str) -> Randomisation:
@@ -186,17 +189,16 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
     )
     rgb = _spec(CONSUMER, v, "rgb")
     aps = _spec(DAVIS_APS, v, "aps")
-    by_traverse, wb_drawn = {}, {}
+    wb: dict[str, tuple[float, float, float]] = {}
     if "rgb_wb" in knobs:
         for t in traverses:
             wb_rng = np.random.default_rng([seed, 0xD0, 0x3B, *t.encode()])
             red, blue = knobs["rgb_wb"].draw(wb_rng), knobs["rgb_wb"].draw(wb_rng)
-            by_traverse[t] = replace(rgb, wb=(red, 1.0, blue))
-            wb_drawn[t] = [round(red, 4), round(blue, 4)]
+            wb[t] = (red, 1.0, blue)
     drawn: dict[str, object] = {k: round(x, 6) for k, x in v.items()}
-    if wb_drawn:
-        drawn["rgb_wb"] = wb_drawn
-    return Look(dvs, aps, rgb, by_traverse, drawn)
+    if wb:
+        drawn["rgb_wb"] = {t: [round(g[0], 4), round(g[2], 4)] for t, g in wb.items()}
+    return Look(dvs, aps, rgb, wb, drawn)
 
 
 def _spec(base: CameraSpec, v: dict[str, float], prefix: str) -> CameraSpec:
