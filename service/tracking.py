@@ -11,8 +11,8 @@ from collections import deque
 
 import numpy as np
 
-from evpr.confidence import estimate_location, sequence_features
-from evpr.confidence.features import history_cost, recent_belief
+from evpr.confidence import estimate_location
+from evpr.confidence.features import session_features
 from evpr.confidence.served import fix_decision
 from evpr.errors import EvprError
 from evpr.sequence import Observation, SequenceParams, rank_last
@@ -95,8 +95,7 @@ def sequence_step(
         ranked = obs.latlon[order]  # the belief pooled within 35 m of the most probable place
         pooled = estimate_location(ranked[:, 0], ranked[:, 1], prob[order], evidence=1.0)
         loc = {k: pooled[k] for k in ("lat", "lon", "confidence")}
-        past = history_cost([o.cost for o in history])
-        fix = _sequence_fix(res, history, prob, past, params, method, costs, fix_threshold)
+        fix = _sequence_fix(res, history, prob, params, method, costs, fix_threshold)
         loc["p_correct"] = fix.pop("p_correct")
         if session.trail.maxlen != store.history:
             session.trail = deque(session.trail, maxlen=store.history)
@@ -136,7 +135,6 @@ def _sequence_fix(
     res: Resources,
     history: list[Observation],
     prob: np.ndarray,
-    past_cost: float,
     params: SequenceParams,
     method: str,
     costs: str,
@@ -148,9 +146,7 @@ def _sequence_fix(
     cal, why = res.models.calibration.session(method, costs)
     if cal is None:
         return fix_decision(None, None, why)
-    obs = history[-1]
-    recent = recent_belief(history, params, method)
-    x = sequence_features(obs.latlon, prob, len(history), obs.cost, past_cost, recent)
+    x = session_features(history, prob, params, method)
     return fix_decision(
         cal.predict(x), fix_threshold if fix_threshold is not None else cal.threshold, None
     )

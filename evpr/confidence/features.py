@@ -246,6 +246,19 @@ def recent_belief(
     return rank_last(history[-RECENT_N:], params, method)[1]
 
 
+def session_features(
+    history: Sequence[Observation], prob: np.ndarray, params: SequenceParams, method: str
+) -> np.ndarray:
+    """:func:`sequence_features` of the last of ``history`` (the observations matched, oldest
+    first; ``prob``: their belief in its candidates), with the length, the history cost and the
+    recent window's belief taken from ``history`` itself: one function for the service's
+    sessions and the calibration's."""
+    last = history[-1]
+    past = history_cost([o.cost for o in history])
+    recent = recent_belief(history, params, method)
+    return sequence_features(last.latlon, prob, len(history), last.cost, past, recent)
+
+
 def history_cost(costs: list[np.ndarray]) -> float:
     """The mean of the best cost of each query matched (``costs``: their shortlists' costs)."""
     return float(np.mean([np.min(c) for c in costs])) if costs else 0.0

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evpr.confidence.features import SEQUENCE, history_cost, recent_belief, sequence_features
+from evpr.confidence.features import SEQUENCE, session_features
 from evpr.confidence.location import estimate_location
 from evpr.confidence.ranked import (
     LEFT_OUT,
@@ -74,8 +74,8 @@ def run_session(
     left_out: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One session: queries ``rows`` of ``sp`` in that order, each matched over its last
-    ``length`` (the database without half ``left_out``, if given); ``(features (N, 5), right
-    (N,))`` of each answer (N <= len(rows): queries with fewer than 2 candidates are skipped)."""
+    ``length`` (the database without half ``left_out``, if given); ``(features (N,
+    len(SEQUENCE)), right (N,))`` of each answer (N <= len(rows): queries with fewer than 2 candidates are skipped)."""
     t_s = _session_times(sp.query_t_s[np.asarray(rows, dtype=np.int64)])
     obs: list[Observation] = []
     feats, right = [], []
@@ -97,9 +97,7 @@ def run_session(
         )
         hist = obs[-length:]
         order, prob = rank_last(hist, params, method)
-        recent = recent_belief(hist, params, method)
-        past = history_cost([o.cost for o in hist])
-        feats.append(sequence_features(ll, prob, len(hist), cost[i, pos], past, recent))
+        feats.append(session_features(hist, prob, params, method))
         est = estimate_location(ll[order, 0], ll[order, 1], prob[order])
         right.append(distance_m(est["lat"], est["lon"], *sp.query_latlon[i]) <= MATCH_RADIUS_M)
     return np.array(feats).reshape(-1, len(SEQUENCE)), np.array(right, bool)
@@ -115,7 +113,8 @@ def sequence_examples(
     lengths: tuple[int, ...] = SEQUENCE_LENGTHS,
     kidnaps: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(features (N, 6), right (N,), off_map (N,))`` of sequence answers: per traverse one
+    """``(features (N, len(SEQUENCE)), right (N,), off_map (N,))`` of sequence answers: per
+    traverse one
     session on the whole database in time order, and per half one against the database
     without it, that half's queries (off the map) first, then the others; answers between
     one and two radii from the kept images (the map's edge) are not examples."""
