@@ -280,3 +280,16 @@ def test_evt21_files(tmp_path, seed):
     d.decode(b"\x00" * 12)
     with pytest.raises(EventFormatError, match="64-bit word"):
         d.finish()
+
+
+@pytest.mark.parametrize("version", ["evt2", "evt21", "evt3"])
+def test_a_header_t0_beyond_int64_is_a_format_error(version):
+    """A fuzzed header's ``% t0`` of 2**62 us or more was an OverflowError deep in the decoder."""
+    from evpr.events.readers.prophesee_raw import decode_raw_chunk, make_decoder
+
+    with pytest.raises(EventFormatError, match="out of range"):
+        make_decoder(version, 346, 260, 2**62)
+    body = f"% geometry 346x260\n% t0 {10**30}\n% end\n".encode() + bytes(64)
+    with pytest.raises(EventFormatError, match="out of range"):
+        decode_raw_chunk(version, body)
+    assert make_decoder(version, 346, 260, 2**61).t0 == 2**61

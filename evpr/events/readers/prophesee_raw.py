@@ -34,12 +34,18 @@ _HEADER_PROBE = 1 << 16
 _PROVISIONAL = (2048, 2048)
 DECODERS = {"evt2": Evt2Decoder, "evt21": Evt21Decoder, "evt3": Evt3Decoder}
 _NAMES = {"evt2": "EVT 2.0", "evt21": "EVT 2.1", "evt3": "EVT 3.0"}
+#: The largest header ``t0`` (µs): far beyond any clock, and with the decoded times (< 2**40
+#: µs after unwrapping) still inside int64.
+MAX_T0_US = 2**62
 
 
 def make_decoder(
     version: str, width: int, height: int, t0: int = 0
 ) -> Evt2Decoder | Evt21Decoder | Evt3Decoder:
-    """A stateful decoder for ``version`` (``"evt2"``, ``"evt21"`` or ``"evt3"``)."""
+    """A stateful decoder for ``version`` (``"evt2"``, ``"evt21"`` or ``"evt3"``); a ``t0``
+    whose timestamps would overflow int64 µs is a bad header (:class:`EventFormatError`)."""
+    if abs(int(t0)) >= MAX_T0_US:
+        raise EventFormatError(f"'% t0 {t0}' is out of range (|t0| < 2**62 us)")
     try:
         return DECODERS[version](width, height, t0)
     except KeyError:
