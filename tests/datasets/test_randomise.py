@@ -12,6 +12,7 @@ from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, Camera
 from evpr.datasets.simulate.dvs import DvsConfig
 from evpr.datasets.simulate.generate import RenderConfig
 from evpr.datasets.simulate.randomise import (
+    DVS_KNOBS,
     RANDOMISATIONS,
     Look,
     Randomisation,
@@ -74,12 +75,35 @@ def test_white_balance_differs_between_traverses_only():
     json.dumps(look.drawn)  # recorded in dataset.json as it is
 
 
+def test_a_fleet_draws_an_event_camera_per_traverse_and_the_rest_as_sensors():
+    fleet = RANDOMISATIONS["fleet"]
+    assert fleet.knobs() == SENSORS.knobs() and fleet.to_dict()["dvs_per_traverse"] is True
+    traverses = ("daytime", "night", "sunset1", "morning")
+    look, plain = draw(fleet, 5, traverses), draw(SENSORS, 5, traverses)
+    # the map's camera is one car's: the same optics and white balances as `sensors`
+    assert (look.rgb, look.aps, look.rgb_wb) == (plain.rgb, plain.aps, plain.rgb_wb)
+    cams = [look.dvs_for(t) for t in traverses]
+    assert len({c.theta_on for c in cams}) == len(traverses)  # each robot its own camera
+    assert look.dvs == DvsConfig()  # the route-wide one drives no traverse
+    for t, c in zip(traverses, cams, strict=True):
+        for knob in DVS_KNOBS:
+            r = fleet.knobs()[knob]
+            v = c.theta_off / c.theta_on if knob == "theta_off_ratio" else getattr(c, knob)
+            assert r.low - 1e-9 <= v <= r.high + 1e-9, (t, knob, v)
+        assert look.drawn["dvs_by_traverse"][t]["theta_on"] == pytest.approx(c.theta_on)
+    # a traverse's camera depends on its name, not on which others the route has
+    assert draw(fleet, 5, ("night",)).dvs_for("night") == look.dvs_for("night")
+    assert draw(fleet, 5, traverses) == look and draw(fleet, 6, traverses) != look
+    assert not (set(DVS_KNOBS) & set(look.drawn))  # no route-wide DVS draw recorded
+    json.dumps(look.drawn)
+
+
 def test_bad_ranges_and_unknown_presets():
     with pytest.raises(DatasetError, match="low <= high"):
         Range(2.0, 1.0)
     with pytest.raises(DatasetError, match="log-uniform"):
         Range(0.0, 1.0, log=True)
-    with pytest.raises(DatasetError, match="unknown randomisation 'x'.*none, sensors"):
+    with pytest.raises(DatasetError, match="unknown randomisation 'x'.*none, sensors, fleet"):
         randomisation("x")
 
 
@@ -120,6 +144,24 @@ def test_camera_knobs_do_what_they_say(knob):
         assert np.abs(b[:40, :40] - a[:40, :40]).mean() > 10
     else:  # blockier: differs from the plain image, not by much
         assert 0 < np.abs(b - a).mean() < 10
+
+
+@pytest.mark.slow
+def test_a_fleet_route_records_each_traverse_camera_and_its_events_differ(tmp_path):
+    from evpr.datasets.format import Dataset
+    from evpr.datasets.simulate import simulate
+
+    kw = dict(preset="tiny", seed=3, traverses=["daytime", "night"], workers=1)
+    fleet = simulate(tmp_path / "f", randomise="fleet", **kw)
+    sensors = simulate(tmp_path / "s", randomise="sensors", **kw)
+    meta = json.loads((fleet / "dataset.json").read_text())["provenance"]
+    look = draw(RANDOMISATIONS["fleet"], 3, ("daytime", "night"))
+    for t in ("daytime", "night"):
+        assert meta["dvs_by_traverse"][t]["theta_on"] == pytest.approx(look.dvs_for(t).theta_on)
+    a, b = Dataset.open(fleet), Dataset.open(sensors)
+    # the same world and sample times; other event cameras, so other events
+    assert [s.t_us for s in a.samples("night")] == [s.t_us for s in b.samples("night")]
+    assert len(a.events("night")) != len(b.events("night"))
 
 
 @pytest.mark.slow

@@ -86,7 +86,8 @@ def simulate(
         workers: processes (default: the CPUs available).
         randomise: domain randomisation of the sensors, a preset of
             :data:`~evpr.datasets.simulate.randomise.RANDOMISATIONS` (``none``: today's look,
-            byte for byte; ``sensors``: the DVS and the cameras drawn per route).
+            byte for byte; ``sensors``: the DVS and the cameras drawn per route; ``fleet``: the
+            same, but the DVS drawn per traverse).
 
     Raises:
         DatasetError: unknown preset, traverse or randomisation, too few places, a negative
@@ -205,6 +206,11 @@ def _provenance(
             "before the sample time to it (the 25 ms window plus a margin)"
         ),
         "cameras": {"rgb": _camera(look.rgb), "aps": _camera(look.aps)},
+        **(
+            {"dvs_by_traverse": {t: asdict(c) for t, c in look.dvs_by_traverse.items()}}
+            if look.dvs_by_traverse
+            else {}
+        ),
     }
 
 

@@ -59,10 +59,11 @@ def register(subparsers) -> None:
     p.add_argument(
         "--randomise",
         default="none",
-        choices=["none", "sensors"],
-        help="domain randomisation: none (today's look, the default) or sensors (the DVS "
+        choices=["none", "sensors", "fleet"],
+        help="domain randomisation: none (today's look, the default), sensors (the DVS "
         "thresholds, noise and bandwidth, and the cameras' optics, tone and colour drawn per "
-        "route; docs/simulator.md)",
+        "route) or fleet (the same, with the DVS drawn per traverse: each traverse another "
+        "robot's event camera); docs/simulator.md",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.set_defaults(func=_simulate)

@@ -66,6 +66,11 @@ class SampleRenderer:
             world, Intrinsics.from_hfov(look.rgb.width, look.rgb.height, look.rgb.hfov_deg)
         )
         self.sensor = DvsSensor(*SENSOR, cfg.dvs, seed=cfg.seed)
+        # a fleet: each traverse's own event camera (its own fixed pattern too)
+        self.sensor_by_traverse = {
+            t: DvsSensor(*SENSOR, c, seed=cfg.seed * 1000 + 1 + cfg.traverses.index(t))
+            for t, c in look.dvs_by_traverse.items()
+        }
         self.aps = Camera(look.aps, seed=cfg.seed)
         self.rgb = Camera(look.rgb, seed=cfg.seed)
         self.rgb_by_traverse = {t: self.rgb.with_white_balance(wb) for t, wb in look.rgb_wb.items()}
@@ -107,7 +112,8 @@ class SampleRenderer:
                 last[:] = [self.dvs_r.render(traj.pose(t), lit, vehicles=veh)]
                 yield t, last[0]
 
-        events = self.sensor.burst(frames(), rng)
+        sensor = self.sensor_by_traverse.get(traverse, self.sensor)
+        events = sensor.burst(frames(), rng)
         meter = metered(last[0])
         aps = self._frame(self.aps, self.dvs_r, traj, lit, veh, t_us, meter, rng)
         rgb_cam = self.rgb_by_traverse.get(traverse, self.rgb)

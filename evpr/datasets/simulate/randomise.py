@@ -9,13 +9,15 @@ CVPRW 2021).
 
 A :class:`Randomisation` is a set of knob ranges (:class:`Range`); :func:`draw` turns one and a
 route's seed into a :class:`Look`: the DVS parameters and the RGB and APS camera specs of that
-route. One sensor drives every traverse of a route, so the DVS and the optics are drawn per
-route; the RGB camera's white balance, a setting the camera picks in each light, per traverse.
-The draws use their own random stream, so a randomised route has the same world, route and
-sample times as the plain one of its seed.
+route. In ``sensors`` one sensor drives every traverse of a route, so the DVS and the optics
+are drawn per route; the RGB camera's white balance, a setting the camera picks in each light,
+per traverse. In ``fleet`` the map (the RGB camera) is one car's, but each traverse is driven by
+another robot with its own event camera: the DVS is drawn per traverse (same ranges), so one
+route trains on a family of event cameras, not one. The draws use their own random stream, so a
+randomised route has the same world, route and sample times as the plain one of its seed.
 
-The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors``
-spans the ranges below (:data:`RANDOMISATIONS`).
+The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors`` and
+``fleet`` span the ranges below (:data:`RANDOMISATIONS`).
 """
 
 from __future__ import annotations
@@ -79,9 +81,12 @@ class Randomisation:
         rgb_jpeg_quality: the quality its own JPEG compression leaves.
         rgb_wb: white balance: red and blue gains over green, each (per traverse).
         aps_gamma, aps_read_noise: the DAVIS APS's tone curve and read noise.
+        dvs_per_traverse: draw the DVS knobs anew for each traverse (a fleet of event cameras)
+            rather than once for the route.
     """
 
     name: str
+    dvs_per_traverse: bool = False
     theta_on: Range | None = None
     theta_off_ratio: Range | None = None
     theta_sigma: Range | None = None
@@ -107,51 +112,74 @@ class Randomisation:
         return {
             f.name: getattr(self, f.name)
             for f in fields(self)
-            if f.name != "name" and getattr(self, f.name) is not None
+            if f.name not in ("name", "dvs_per_traverse") and getattr(self, f.name) is not None
         }
 
     def to_dict(self) -> dict:
-        return {"preset": self.name, "ranges": {k: asdict(r) for k, r in self.knobs().items()}}
+        d = {"preset": self.name, "ranges": {k: asdict(r) for k, r in self.knobs().items()}}
+        if self.dvs_per_traverse:
+            d["dvs_per_traverse"] = True
+        return d
 
+
+#: The knobs of the event camera (drawn per traverse when ``dvs_per_traverse``).
+DVS_KNOBS = (
+    "theta_on",
+    "theta_off_ratio",
+    "theta_sigma",
+    "refractory_us",
+    "cutoff_hz",
+    "leak_hz",
+    "shot_hz",
+    "hot_pixels",
+)
+
+#: The ranges of the ``sensors`` and ``fleet`` presets.
+_SENSORS = dict(
+    theta_on=Range(0.15, 0.45),
+    theta_off_ratio=Range(0.9, 1.6),
+    theta_sigma=Range(0.01, 0.07),
+    refractory_us=Range(50.0, 1500.0, log=True),
+    cutoff_hz=Range(100.0, 1500.0, log=True),
+    leak_hz=Range(0.01, 1.0, log=True),
+    shot_hz=Range(0.2, 8.0, log=True),
+    hot_pixels=Range(0, 60, integer=True),
+    rgb_hfov_deg=Range(60.0, 90.0),
+    rgb_target=Range(0.12, 0.32),
+    rgb_gamma=Range(1 / 2.8, 1 / 1.8),
+    rgb_saturation=Range(0.6, 1.3),
+    rgb_read_noise=Range(1.5, 10.0, log=True),
+    rgb_blur_px=Range(0.0, 1.5),
+    rgb_k1=Range(-0.2, 0.05),
+    rgb_jpeg_quality=Range(35, 95, integer=True),
+    rgb_wb=Range(0.8, 1.25),
+    aps_gamma=Range(1 / 2.6, 1 / 1.9),
+    aps_read_noise=Range(6.0, 24.0, log=True),
+)
 
 RANDOMISATIONS: dict[str, Randomisation] = {
     "none": Randomisation("none"),
-    "sensors": Randomisation(
-        "sensors",
-        theta_on=Range(0.15, 0.45),
-        theta_off_ratio=Range(0.9, 1.6),
-        theta_sigma=Range(0.01, 0.07),
-        refractory_us=Range(50.0, 1500.0, log=True),
-        cutoff_hz=Range(100.0, 1500.0, log=True),
-        leak_hz=Range(0.01, 1.0, log=True),
-        shot_hz=Range(0.2, 8.0, log=True),
-        hot_pixels=Range(0, 60, integer=True),
-        rgb_hfov_deg=Range(60.0, 90.0),
-        rgb_target=Range(0.12, 0.32),
-        rgb_gamma=Range(1 / 2.8, 1 / 1.8),
-        rgb_saturation=Range(0.6, 1.3),
-        rgb_read_noise=Range(1.5, 10.0, log=True),
-        rgb_blur_px=Range(0.0, 1.5),
-        rgb_k1=Range(-0.2, 0.05),
-        rgb_jpeg_quality=Range(35, 95, integer=True),
-        rgb_wb=Range(0.8, 1.25),
-        aps_gamma=Range(1 / 2.6, 1 / 1.9),
-        aps_read_noise=Range(6.0, 24.0, log=True),
-    ),
+    "sensors": Randomisation("sensors", **_SENSORS),
+    "fleet": Randomisation("fleet", dvs_per_traverse=True, **_SENSORS),
 }
 
 
 @dataclass(frozen=True)
 class Look:
-    """One route's sensors: the DVS parameters, the APS and RGB specs, and the RGB white
-    balance of each traverse that has its own (``rgb_wb``: traverse -> red, green, blue
-    gains; the only thing that differs between traverses)."""
+    """One route's sensors: the DVS parameters, the APS and RGB specs, the RGB white balance
+    of each traverse that has its own (``rgb_wb``: traverse -> red, green, blue gains) and,
+    in a fleet, the DVS of each traverse (``dvs_by_traverse``; else ``dvs`` drives them all)."""
 
     dvs: DvsConfig = DvsConfig()
     aps: CameraSpec = DAVIS_APS
     rgb: CameraSpec = CONSUMER
     rgb_wb: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     drawn: dict[str, object] = field(default_factory=dict)
+    dvs_by_traverse: dict[str, DvsConfig] = field(default_factory=dict)
+
+    def dvs_for(self, traverse: str) -> DvsConfig:
+        """The event camera's parameters in ``traverse``."""
+        return self.dvs_by_traverse.get(traverse, self.dvs)
 
     def rgb_for(self, traverse: str) -> CameraSpec:
         """The RGB camera's spec in ``traverse`` (its white balance, if it has its own)."""
@@ -173,20 +201,16 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
         return Look()
     rng = np.random.default_rng([seed, 0xD0, 0x3A])
     v = {k: r.draw(rng) for k, r in knobs.items() if k != "rgb_wb"}
-    dvs = DvsConfig()
-    on = v.get("theta_on", dvs.theta_on)
-    ratio = v.get("theta_off_ratio", dvs.theta_off / dvs.theta_on)
-    dvs = replace(
-        dvs,
-        theta_on=on,
-        theta_off=on * ratio,
-        theta_sigma=v.get("theta_sigma", dvs.theta_sigma),
-        refractory_us=v.get("refractory_us", dvs.refractory_us),
-        cutoff_hz=v.get("cutoff_hz", dvs.cutoff_hz),
-        leak_hz=v.get("leak_hz", dvs.leak_hz),
-        shot_hz=v.get("shot_hz", dvs.shot_hz),
-        hot_pixels=int(v.get("hot_pixels", dvs.hot_pixels)),
-    )
+    by_traverse: dict[str, DvsConfig] = {}
+    drawn_dvs: dict[str, dict[str, float]] = {}
+    if rand.dvs_per_traverse:
+        for t in traverses:
+            t_rng = np.random.default_rng([seed, 0xD0, 0x3C, *t.encode()])
+            tv = {k: knobs[k].draw(t_rng) for k in DVS_KNOBS if k in knobs}
+            by_traverse[t] = _dvs(tv)
+            drawn_dvs[t] = {k: round(x, 6) for k, x in tv.items()}
+        v = {k: x for k, x in v.items() if k not in DVS_KNOBS}
+    dvs = _dvs(v)  # a fleet's route-wide DVS: today's, driving no traverse
     rgb = _spec(CONSUMER, v, "rgb")
     aps = _spec(DAVIS_APS, v, "aps")
     wb: dict[str, tuple[float, float, float]] = {}
@@ -198,7 +222,27 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
     drawn: dict[str, object] = {k: round(x, 6) for k, x in v.items()}
     if wb:
         drawn["rgb_wb"] = {t: [round(g[0], 4), round(g[2], 4)] for t, g in wb.items()}
-    return Look(dvs, aps, rgb, wb, drawn)
+    if drawn_dvs:
+        drawn["dvs_by_traverse"] = drawn_dvs
+    return Look(dvs, aps, rgb, wb, drawn, by_traverse)
+
+
+def _dvs(v: dict[str, float]) -> DvsConfig:
+    """Today's :class:`DvsConfig` with the DVS knobs of ``v`` that are drawn."""
+    dvs = DvsConfig()
+    on = v.get("theta_on", dvs.theta_on)
+    ratio = v.get("theta_off_ratio", dvs.theta_off / dvs.theta_on)
+    return replace(
+        dvs,
+        theta_on=on,
+        theta_off=on * ratio,
+        theta_sigma=v.get("theta_sigma", dvs.theta_sigma),
+        refractory_us=v.get("refractory_us", dvs.refractory_us),
+        cutoff_hz=v.get("cutoff_hz", dvs.cutoff_hz),
+        leak_hz=v.get("leak_hz", dvs.leak_hz),
+        shot_hz=v.get("shot_hz", dvs.shot_hz),
+        hot_pixels=int(v.get("hot_pixels", dvs.hot_pixels)),
+    )
 
 
 def _spec(base: CameraSpec, v: dict[str, float], prefix: str) -> CameraSpec:
