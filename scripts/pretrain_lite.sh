@@ -13,7 +13,9 @@
 #    stage's heads and MLP (best.pt) -> the slim float16 init file, with its provenance
 #    (seeds, places, steps, minutes, val Recall@1, the re-ranker's val gain, commit) inside it.
 #
-# Environment: SEED (default 100), PLACES (640), MINUTES (20), DEVICE (auto), EVPR (.venv/bin/evpr),
+# Environment: SEED (default 100), PLACES (640), MINUTES (20), STEPS (unset: a step budget,
+# `--max-steps`, instead of the time budget, so that a busy machine trains the same network;
+# the shipped file's provenance gives its steps), DEVICE (auto), EVPR (.venv/bin/evpr),
 # RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras once for
 # the route: one other sensor, not a family; docs/simulator.md), OUT (evpr/pretrained/
 # lite-synthetic.pt: where the init file is written).
@@ -32,6 +34,8 @@ EVPR=${EVPR:-.venv/bin/evpr}
 PY=$(dirname "$EVPR")/python
 OUT=${OUT:-evpr/pretrained/lite-synthetic.pt}
 RANDOMISE=${RANDOMISE:-none}
+BUDGET=(--max-minutes "$MINUTES")
+if [ -n "${STEPS:-}" ]; then BUDGET=(--max-steps "$STEPS"); fi
 case " 0 1 2 " in *" $SEED "*)
     echo "SEED=$SEED is a route the project evaluates on: pick another" >&2
     exit 2
@@ -43,7 +47,7 @@ RUN="$WORK/run"
 test -f "$DATA/dataset.json" ||
     "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --randomise "$RANDOMISE" \
         --out "$DATA"
-"$EVPR" train --dataset "$DATA" --preset lite --max-minutes "$MINUTES" \
+"$EVPR" train --dataset "$DATA" --preset lite "${BUDGET[@]}" \
     --out "$RUN" --device "$DEVICE" --cache-dir "$WORK/cache"
 
 COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
