@@ -41,8 +41,8 @@ CHUNK = 20_000
 
 # --- 1. embedding ---------------------------------------------------------------------------
 def _scratch_models(preset: str, scratch: Path) -> tuple[Path, Path]:
-    from evpr.model import CrossModalNet, get_preset
-    from evpr.model.checkpoint import save_checkpoint
+    from evpr.learning.model import CrossModalNet, get_preset
+    from evpr.learning.model.checkpoint import save_checkpoint
     from model_export.export import main as export_main
 
     ckpt = save_checkpoint(scratch / "random.pt", CrossModalNet(get_preset(preset)))
@@ -72,8 +72,8 @@ def bench_embedding(args: argparse.Namespace, scratch: Path) -> None:
     import onnxruntime as ort
     import torch
 
-    from evpr.model.checkpoint import load_checkpoint
-    from evpr.preprocess import preprocess_images
+    from evpr.core.preprocess import preprocess_images
+    from evpr.learning.model.checkpoint import load_checkpoint
     from evpr.runtime.models import read_model_json
 
     if args.checkpoint and args.models:
@@ -328,7 +328,7 @@ def main() -> None:
     args.factories = args.factories.split(";") if args.factories else None
     if args.dim is None or args.cls_dim is None:
         try:
-            from evpr.model import get_preset
+            from evpr.learning.model import get_preset
 
             lite = get_preset("lite")
             args.dim = args.dim or lite.retrieval_dim

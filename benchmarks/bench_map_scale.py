@@ -1,7 +1,7 @@
 """Recall@1 and latency as the database grows: the test stretch, the whole route, a city.
 
 The same queries at every size, the demo route's test split of every traverse, replayed over
-HTTP against the demo's models (``evpr.demo_replay.replay``): retrieval, hybrid (the service's
+HTTP against the demo's models (``evpr.demo.replay.replay``): retrieval, hybrid (the service's
 default re-ranking) and sequence matching over ``--sequence`` queries. The databases:
 
 - ``stretch``: the demo's index (the daytime test stretch: the paper's protocol);
@@ -76,8 +76,8 @@ def _index(csv_path: Path, models: Path, out: Path) -> Path:
 
 def _measure(name: str, index: Path, models: Path, data: Path, sequence: int) -> dict:
     """Replay the demo's test queries against one index; mean Recall@1 and latency."""
-    from evpr.demo_map_scale import index_size
-    from evpr.demo_replay import mean_over_traverses, replay
+    from evpr.demo.map_scale import index_size
+    from evpr.demo.replay import mean_over_traverses, replay
     from service.runner import start_server
 
     server = start_server(index, models)

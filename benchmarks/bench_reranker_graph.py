@@ -2,7 +2,7 @@
 
 One reranker (a checkpoint's, or a freshly initialised ``--preset`` one: the weights do not
 change the speed) is exported twice in this run: as the FFT module itself (``rfft``/``irfft`` ->
-``DFT`` nodes, what ``evpr export`` wrote before) and as :class:`evpr.model.cbp.DenseReranker`
+``DFT`` nodes, what ``evpr export`` wrote before) and as :class:`evpr.learning.model.cbp.DenseReranker`
 (what it writes now). Both are timed alternately, one query against K candidates (batch 1, the
 service's call), medians of ``--runs``; the table gives both times, their ratio and the largest
 logit difference between the two graphs.
@@ -39,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from torch import nn
 
-    from evpr.model import CrossModalNet, get_preset, load_checkpoint
-    from evpr.model.cbp import DenseReranker
+    from evpr.learning.model import CrossModalNet, get_preset, load_checkpoint
+    from evpr.learning.model.cbp import DenseReranker
     from model_export.graphs import _export
 
     if args.checkpoint is not None:

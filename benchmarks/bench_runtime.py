@@ -32,8 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _export(preset: str, dataset: Path, scratch: Path, threads: int, recall_q: int) -> Path:
-    from evpr.model import CrossModalNet, get_preset
-    from evpr.model.checkpoint import save_checkpoint
+    from evpr.learning.model import CrossModalNet, get_preset
+    from evpr.learning.model.checkpoint import save_checkpoint
     from model_export.export import main as export_main
 
     ckpt = save_checkpoint(scratch / f"{preset}.pt", CrossModalNet(get_preset(preset)))

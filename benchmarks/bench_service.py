@@ -43,8 +43,8 @@ STAGES = ("queue", "decode", "frame", "embed", "search", "rerank")
 def _scratch_artifacts(preset: str, db_size: int, scratch: Path) -> tuple[Path, Path]:
     import cv2
 
-    from evpr.model import CrossModalNet, get_preset
-    from evpr.model.checkpoint import save_checkpoint
+    from evpr.learning.model import CrossModalNet, get_preset
+    from evpr.learning.model.checkpoint import save_checkpoint
     from index_builder.build import main as build_index
     from model_export.export import main as export_main
 

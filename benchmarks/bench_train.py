@@ -1,11 +1,11 @@
 """Seconds per training iteration of each model preset on this machine.
 
-One iteration is what :meth:`evpr.training.loop.Trainer.train_step` computes: the query branch
+One iteration is what :meth:`evpr.learning.training.loop.Trainer.train_step` computes: the query branch
 over ``batch_size`` anchors, the database branch over their positives and ``n_neg`` mined
 negatives each, ``L_triplet`` over the in-batch negatives + ``L_cls`` (CBP + MLP) and one
 optimiser step (Adam). Inputs are random tensors of the preset's input size (data loading,
 preprocessing and mining are not included; they are a few per cent of a step on CPU). Batch
-sizes are the presets' training defaults (``evpr.training.config.TRAIN_DEFAULTS``) unless
+sizes are the presets' training defaults (``evpr.learning.training.config.TRAIN_DEFAULTS``) unless
 overridden.
 
     .venv/bin/python benchmarks/bench_train.py [--presets lite paper] [--iters 3] [--threads 1 2]
@@ -27,12 +27,12 @@ import time
 import numpy as np
 import torch
 
-from evpr.model.config import get_preset
-from evpr.model.device import select_device
-from evpr.model.network import CrossModalNet
-from evpr.training.config import train_config
-from evpr.training.loop import make_optimizer
-from evpr.training.losses import classification_loss, triplet_loss
+from evpr.learning.model.config import get_preset
+from evpr.learning.model.device import select_device
+from evpr.learning.model.network import CrossModalNet
+from evpr.learning.training.config import train_config
+from evpr.learning.training.loop import make_optimizer
+from evpr.learning.training.losses import classification_loss, triplet_loss
 
 
 def bench(

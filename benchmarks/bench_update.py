@@ -41,8 +41,8 @@ def main() -> int:
 
     import cv2
 
-    from evpr.model import CrossModalNet, get_preset
-    from evpr.model.checkpoint import save_checkpoint
+    from evpr.learning.model import CrossModalNet, get_preset
+    from evpr.learning.model.checkpoint import save_checkpoint
     from evpr.runtime.index_store import IndexStore
     from evpr.runtime.models import ModelBundle
     from index_builder.assemble import assemble, make_index, train_index

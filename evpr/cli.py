@@ -14,15 +14,15 @@ import logging
 import sys
 
 from evpr import __version__
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 # subcommand -> module defining register(subparsers)
 STAGES: dict[str, str] = {
     "events": "evpr.events.cli",
     "dataset": "evpr.datasets.cli",
     "simulate": "evpr.datasets.simulate.cli",
-    "train": "evpr.training.cli",
-    "evaluate": "evpr.evaluation.cli",
+    "train": "evpr.learning.training.cli",
+    "evaluate": "evpr.learning.evaluation.cli",
     "export": "model_export.cli",
     "index": "index_builder.cli",
     "serve": "service.cli",

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from evpr import __version__
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.runtime.index_store import (
     CLS_FILE,
     EDGES_FILE,

@@ -1,9 +1,9 @@
 """Atomic replacement of an index directory, and SIGTERM as a clean interruption.
 
 The index is written into a temporary sibling ``<out>.tmp-<pid>`` and only moved to ``<out>``
-once complete, by :func:`evpr.atomic.replace_dir` (re-exported here with
-:func:`~evpr.atomic.tmp_sibling`, :func:`~evpr.atomic.fsync_tree` and
-:func:`~evpr.atomic.cleanup_stale`, which restores the old index if a build died while
+once complete, by :func:`evpr.core.atomic.replace_dir` (re-exported here with
+:func:`~evpr.core.atomic.tmp_sibling`, :func:`~evpr.core.atomic.fsync_tree` and
+:func:`~evpr.core.atomic.cleanup_stale`, which restores the old index if a build died while
 swapping). :func:`staged_dir` looks ``replace_dir`` up in this module.
 """
 
@@ -16,7 +16,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from evpr.atomic import cleanup_stale, fsync_tree, replace_dir, tmp_sibling
+from evpr.core.atomic import cleanup_stale, fsync_tree, replace_dir, tmp_sibling
 
 __all__ = [
     "BuildInterrupted",

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexDirError, ModelError
+from evpr.core.errors import EvprError, IndexDirError, ModelError
 from evpr.events.edges import EdgeConfig
 from evpr.runtime.index_store import EdgeLayout, read_manifest, sha256_file
 from index_builder.assemble import assemble, make_index

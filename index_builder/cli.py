@@ -160,7 +160,7 @@ def _add(args: argparse.Namespace) -> int:
 
 
 def _remove(args: argparse.Namespace) -> int:
-    from evpr.errors import IndexDirError
+    from evpr.core.errors import IndexDirError
     from index_builder.update import read_ids, remove
 
     ids = read_ids(args.ids, args.ids_file)

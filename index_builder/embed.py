@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.events.edges import pack_edges
 from index_builder.shards import Shard, WorkDir
 from index_builder.sources import BadImageError, ImageRecord, read_image

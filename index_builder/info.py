@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.runtime.index_store import EdgeLayout, data_files, read_manifest
 
 

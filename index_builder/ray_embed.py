@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evpr.errors import EvprError, IndexDirError
+from evpr.core.errors import EvprError, IndexDirError
 from index_builder.embed import embed_shard, embedding_stats, shards_to_do
 from index_builder.shards import WorkDir
 from index_builder.sources import ImageRecord

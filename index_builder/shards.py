@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from evpr.atomic import atomic_open, atomic_write_json
-from evpr.errors import IndexDirError
+from evpr.core.atomic import atomic_open, atomic_write_json
+from evpr.core.errors import IndexDirError
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 IMAGE_KINDS = ("rgb", "aps")
 CSV_REQUIRED = ("path", "lat", "lon")

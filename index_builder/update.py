@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.runtime.index_store import META_FILE, EdgeLayout, IndexStore, import_faiss
 from index_builder.assemble import Part, assemble, faiss_message
 from index_builder.atomic import cleanup_stale, staged_dir

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexDirError
+from evpr.core.errors import EvprError, IndexDirError
 from evpr.runtime.index_store import IndexStore, checksum_problems, read_manifest, sha256_file
 
 log = logging.getLogger(__name__)

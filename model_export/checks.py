@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import ModelError
-from evpr.runtime.hashing import check_files, sha256_file
+from evpr.core.errors import ModelError
+from evpr.core.hashing import check_files, sha256_file
 from evpr.runtime.models import ModelBundle, read_model_json
 from evpr.runtime.selection import Runtime
 from model_export.inputs import InputSet, query_and_database, synthetic_inputs
@@ -144,7 +144,7 @@ def verify(model_dir: Path, dataset: Path | None = None, threads: int | None = N
     The dataset defaults to the one the export used (when it still exists); without any, the
     synthetic inputs. Raises :class:`ModelError` on any failure; returns the report.
     """
-    from evpr.model.checkpoint import load_checkpoint
+    from evpr.learning.model.checkpoint import load_checkpoint
 
     model_dir = Path(model_dir)
     if threads is not None and threads < 1:

@@ -12,7 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

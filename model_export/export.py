@@ -11,8 +11,8 @@ Layout of MODEL_DIR (see ``docs/export.md``)::
                              file, checkpoint path + sha256, parity and int8 reports, ...
 
 The directory is built in a temporary sibling ``<out>.tmp-<pid>`` and swapped into place
-(:func:`evpr.atomic.replace_dir`), so a failed or interrupted export leaves no MODEL_DIR (or the
-previous one); the next export removes what a killed one left (:func:`evpr.atomic.cleanup_stale`). An export that is
+(:func:`evpr.core.atomic.replace_dir`), so a failed or interrupted export leaves no MODEL_DIR (or the
+previous one); the next export removes what a killed one left (:func:`evpr.core.atomic.cleanup_stale`). An export that is
 already done (same checkpoint sha256) is skipped unless ``overwrite``; asking for ``quantize``
 on a done fp32 export adds the int8 graphs to it.
 """
@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 from evpr import __version__
-from evpr.atomic import atomic_write_json, cleanup_stale, replace_dir, tmp_sibling
-from evpr.errors import DatasetError, ModelError, is_int_at_least
+from evpr.core.atomic import atomic_write_json, cleanup_stale, replace_dir, tmp_sibling
+from evpr.core.errors import DatasetError, ModelError, is_int_at_least
+from evpr.core.hashing import check_files, sha256_file
 from evpr.events.edges import EdgeConfig
-from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.models import (
     FP32_FILES,
     INT8_FILES,
@@ -86,7 +86,7 @@ def _base_meta(ckpt: dict[str, Any], checkpoint: Path, ck_sha: str) -> dict[str,
         # and whether re-ranking beat the retrieval order there (the service's default)
         "rerank_depth": (ckpt.get("metrics") or {}).get("best_rerank_k"),
         "rerank": (ckpt.get("metrics") or {}).get("rerank_helps"),
-        # the fused-score weight chosen with it (0: the paper's classifier order; evpr.scoring)
+        # the fused-score weight chosen with it (0: the paper's classifier order; evpr.core.scoring)
         "rerank_distance_weight": float(
             (ckpt.get("metrics") or {}).get("rerank_distance_weight") or 0.0
         ),
@@ -229,7 +229,7 @@ def main(
     Raises:
         ModelError: bad checkpoint, ``out`` exists (without overwrite), parity failed.
     """
-    from evpr.model.checkpoint import load_checkpoint
+    from evpr.learning.model.checkpoint import load_checkpoint
     from model_export.checks import fp32_parity, parity_inputs
     from model_export.graphs import export_graphs, graph_metadata
     from model_export.runtimes import int8_recall

@@ -1,7 +1,7 @@
 """torch -> ONNX for the three graphs, with the torch.onnx dynamo exporter.
 
 The branches go through the dynamo exporter (``torch.onnx.export(..., dynamo=True)``). The
-reranker is exported as :class:`evpr.model.cbp.DenseReranker`: the compact bilinear pooling's
+reranker is exported as :class:`evpr.learning.model.cbp.DenseReranker`: the compact bilinear pooling's
 ``rfft`` / ``irfft`` folded into the Count Sketch and the MLP's first layer, so its graph has no
 ``DFT`` node (ONNX Runtime's DFT kernel made the ``lite`` reranker 5-10x slower at 5-60
 candidates). It is the same function up to float32 rounding, which the export's parity check
@@ -39,11 +39,11 @@ class _BranchGraph(nn.Module):
 
 class _RerankerGraph(nn.Module):
     """``query (B,F), candidates (B,K,F) -> scores (B,K)`` (logits), FFT-free
-    (:class:`evpr.model.cbp.DenseReranker`)."""
+    (:class:`evpr.learning.model.cbp.DenseReranker`)."""
 
     def __init__(self, reranker: nn.Module):
         super().__init__()
-        from evpr.model.cbp import DenseReranker, Reranker
+        from evpr.learning.model.cbp import DenseReranker, Reranker
 
         self.reranker = DenseReranker(reranker) if isinstance(reranker, Reranker) else reranker
 
@@ -112,7 +112,7 @@ def export_graphs(
     """Write ``event_branch.onnx``, ``image_branch.onnx`` and ``reranker.onnx`` into ``out_dir``.
 
     Args:
-        net: a :class:`evpr.model.network.CrossModalNet` in eval mode, on CPU.
+        net: a :class:`evpr.learning.model.network.CrossModalNet` in eval mode, on CPU.
         spec: the preprocessing spec (gives the example input sizes).
         metadata: ONNX ``metadata_props`` for every graph (the preprocessing spec among them).
         opset: ONNX opset; None lets the exporter choose.
@@ -167,7 +167,7 @@ def graph_metadata(meta: dict[str, Any]) -> dict[str, str]:
     """The ONNX metadata_props written into every graph (values are JSON strings)."""
     return {
         "evpr.format": meta["format"],
-        "evpr.preprocess": json.dumps(meta["preprocess"], sort_keys=True),
+        "evpr.core.preprocess": json.dumps(meta["preprocess"], sort_keys=True),
         "evpr.config": json.dumps(meta["config"], sort_keys=True),
         "evpr.modality": json.dumps(meta.get("modality") or {}, sort_keys=True),
         "evpr.checkpoint_sha256": meta["checkpoint"]["sha256"],

@@ -4,7 +4,7 @@ and the int8 Recall@1 check.
 The paper's protocol (Ji et al., Sec. IV-B): the database is the ``test`` split of ``daytime``;
 queries are the ``test`` samples of every traverse. Query event frames are built exactly as the
 service builds them: the 25 ms window ending at the sample's time, mapped onto the model's grid,
-through :func:`evpr.events.frame.event_frame`, then :mod:`evpr.preprocess`.
+through :func:`evpr.events.frame.event_frame`, then :mod:`evpr.core.preprocess`.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from evpr.errors import DatasetError, EmptyWindowError, ModelError
-from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
+from evpr.core.errors import DatasetError, EmptyWindowError, ModelError
+from evpr.core.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 
 log = logging.getLogger(__name__)
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import ModelError
+from evpr.core.errors import ModelError
 
 log = logging.getLogger(__name__)
 
@@ -210,10 +210,10 @@ def recall_at_1(
     q_retr: np.ndarray, q_latlon: np.ndarray, d_retr: np.ndarray, d_latlon: np.ndarray
 ) -> dict[str, Any]:
     """Retrieval-only Recall@1 within the paper's 35 m (Sec. IV-C), with
-    :mod:`evpr.training.recall`; queries without any database sample within the radius are
+    :mod:`evpr.core.recall`; queries without any database sample within the radius are
     excluded (and counted)."""
-    from evpr.datasets.geo import MATCH_RADIUS_M
-    from evpr.training.recall import rank_by_distance, recall_at_n
+    from evpr.core.geo import MATCH_RADIUS_M
+    from evpr.core.recall import rank_by_distance, recall_at_n
 
     r = recall_at_n(rank_by_distance(q_retr, d_retr, 1), q_latlon, d_latlon, ns=(1,))
     return {

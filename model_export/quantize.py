@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import ModelError
+from evpr.core.errors import ModelError
 
 log = logging.getLogger(__name__)
 

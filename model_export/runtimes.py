@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from evpr.core.hashing import sha256_bytes
 from evpr.runtime.backends import CHECK_INPUTS
-from evpr.runtime.hashing import sha256_bytes
 from evpr.runtime.selection import (
     MAX_RECALL_DROP,
     MAX_UNMEASURED_REL,

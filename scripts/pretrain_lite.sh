@@ -55,7 +55,7 @@ COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
 import json, sys
 from pathlib import Path
 
-from evpr.model.init_weights import write_init
+from evpr.learning.model.init_weights import write_init
 
 run, out, seed, places, commit = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
 randomise = sys.argv[6]

@@ -70,7 +70,7 @@ def settings_from_args(args: argparse.Namespace):
     }
     from pydantic import ValidationError
 
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
 
     try:
         return Settings(**{k: v for k, v in overrides.items() if v is not None})
@@ -88,7 +88,7 @@ def _run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
     from service.app import create_app
     from service.logs import log_config
     from service.resources import load_resources

@@ -18,7 +18,7 @@ import json
 import numpy as np
 from pydantic import ValidationError
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.types import EVENT_DTYPE, EventStream, from_columns, validate_events
 from service.schemas import LocalizeJsonIn
 

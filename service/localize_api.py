@@ -17,7 +17,7 @@ import anyio
 from fastapi import APIRouter, Depends, Request
 from starlette.exceptions import HTTPException
 
-from evpr.errors import EmptyWindowError, EvprError
+from evpr.core.errors import EmptyWindowError, EvprError
 from evpr.sequence import SequenceParams
 from service.decode import CONTENT_TYPES, DecodeError, decode_body
 from service.deps import AuthDep, MetricsDep, ResourcesDep, SequenceParamsDep, SettingsDep

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import anyio
 
-from evpr.atomic import atomic_write_json
+from evpr.core.atomic import atomic_write_json
 
 log = logging.getLogger(__name__)
 

@@ -23,13 +23,13 @@ from evpr.confidence import (
 from evpr.confidence.calibrator import sigmoid
 from evpr.confidence.features import SHORTLIST
 from evpr.confidence.served import fix_decision
-from evpr.datasets.geo import MATCH_RADIUS_M
-from evpr.errors import EvprError, IndexDirError
+from evpr.core.errors import EvprError, IndexDirError
+from evpr.core.geo import MATCH_RADIUS_M
+from evpr.core.scoring import fused_costs, rerank_order
 from evpr.events.edges import edge_costs, frame_edges
 from evpr.events.frame import event_frame
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
-from evpr.scoring import fused_costs, rerank_order
 from service.resources import Resources
 from service.schemas import LocalizeOptions
 
@@ -52,11 +52,11 @@ def localize(
     """Run the pipeline; returns the response dict (see ``service.schemas.LocalizeOut``).
 
     ``distance_weight``, ``edge_weight``: re-ranked candidates are ordered by ``logit - w *
-    (retrieval_distance + edge_weight * edge_cost)`` (:func:`evpr.scoring.rerank_order`; w =
+    (retrieval_distance + edge_weight * edge_cost)`` (:func:`evpr.core.scoring.rerank_order`; w =
     0: the classifier's order; the edge cost only where ``res.edges``).
 
     Raises:
-        evpr.errors.EmptyWindowError: the chosen window holds no usable events.
+        evpr.core.errors.EmptyWindowError: the chosen window holds no usable events.
     """
     return localize_with_shortlist(
         res,
@@ -241,7 +241,7 @@ def _served_order(
     scored, short_dist: np.ndarray, k: int, distance_weight: float, edge_weight: float
 ) -> np.ndarray:
     """Positions of the shortlist in the order served: its first ``k`` re-ranked
-    (:func:`evpr.scoring.rerank_order`; ``k = 0``: the retrieval order), then the rest."""
+    (:func:`evpr.core.scoring.rerank_order`; ``k = 0``: the retrieval order), then the rest."""
     n = len(short_dist)
     if not k:
         return np.arange(n)

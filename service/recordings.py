@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from evpr.atomic import atomic_open, atomic_write_json
-from evpr.errors import EvprError
+from evpr.core.atomic import atomic_open, atomic_write_json
+from evpr.core.errors import EvprError
 from evpr.events.types import EventStream
 
 log = logging.getLogger(__name__)

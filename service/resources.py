@@ -15,9 +15,9 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
+from evpr.core.preprocess import frame_grid
 from evpr.events.frame import FrameConfig
-from evpr.preprocess import frame_grid
 
 log = logging.getLogger(__name__)
 

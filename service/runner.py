@@ -17,7 +17,7 @@ from pathlib import Path
 
 import httpx
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 def free_port(host: str = "127.0.0.1") -> int:

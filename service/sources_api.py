@@ -22,7 +22,7 @@ import anyio
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import Response
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.types import parse_sensor
 from service.deps import AuthDep, SettingsDep
 from service.recordings import DatasetSamples, RecordingStore, SharedRecordingStore, packed_window

@@ -75,7 +75,7 @@ def run(processes: int, options: dict[str, Any]) -> int:
             ``timeout_graceful_shutdown``), the same for every child. ``port`` 0 is resolved
             here to one free port that all children share.
     """
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
 
     try:  # a port already taken is a CLI error before any process starts
         probe = listening_socket(options["host"], options["port"])

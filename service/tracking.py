@@ -14,7 +14,7 @@ import numpy as np
 from evpr.confidence import estimate_location
 from evpr.confidence.features import session_features
 from evpr.confidence.served import fix_decision
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.sequence import Observation, SequenceParams, rank_last
 from service.resources import Resources
 from service.sessions import SessionStore

@@ -35,7 +35,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tiny_dataset, tmp_path_factory) -> Path:
     """A checkpoint of the "tiny" preset trained for a few steps on ``tiny_dataset``."""
-    from evpr.training.train import main as train_main
+    from evpr.learning.training.train import main as train_main
 
     out = tmp_path_factory.mktemp("run")
     return train_main(dataset=tiny_dataset, out=out, preset="tiny", max_steps=30, device="cpu")

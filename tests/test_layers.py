@@ -1,4 +1,5 @@
-"""The serving side never imports torch, and each layer imports only the layers before it."""
+"""The serving side never imports torch, and each layer imports only the layers below it
+(docs/architecture.md)."""
 
 from __future__ import annotations
 
@@ -10,34 +11,19 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-# module -> top-level packages it must never pull in
+SERVING_NEVER = ["torch", "evpr.learning", "model_export"]
+
+# module -> what importing it must never load (what it imports, and what those import)
 FORBIDDEN = {
-    "evpr.atomic": [  # the bottom layer: standard library only
-        "numpy",
-        "torch",
-        "cv2",
-        "onnxruntime",
-        "faiss",
-        "fastapi",
-        "evpr.events",
-        "evpr.datasets",
-        "evpr.model",
-        "evpr.runtime",
-    ],
-    "evpr.events.readers": [
-        "torch",
-        "onnxruntime",
-        "faiss",
-        "fastapi",
-        "evpr.datasets",
-        "evpr.model",
-    ],
+    "evpr.core.atomic": ["numpy", "cv2", "torch", "onnxruntime", "faiss", "fastapi"],
+    "evpr.core.geo": ["cv2", "torch", "onnxruntime", "faiss", "fastapi"],
+    "evpr.events.readers": ["torch", "onnxruntime", "faiss", "fastapi", "evpr.datasets"],
     "evpr.events.frame": ["torch", "onnxruntime", "evpr.datasets"],
-    "evpr.datasets.format": ["torch", "onnxruntime", "evpr.model", "evpr.runtime"],
-    "evpr.runtime.models": ["torch", "evpr.model", "evpr.training", "model_export"],
-    "evpr.runtime.index_store": ["torch", "evpr.model", "evpr.training"],
-    "index_builder.build": ["torch", "evpr.model", "evpr.training", "model_export", "service"],
-    "service.app": ["torch", "evpr.model", "evpr.training", "model_export", "index_builder"],
+    "evpr.datasets.format": ["torch", "onnxruntime", "faiss", "evpr.runtime", *SERVING_NEVER],
+    "evpr.runtime.models": SERVING_NEVER,
+    "evpr.runtime.index_store": SERVING_NEVER,
+    "index_builder.build": [*SERVING_NEVER, "service"],
+    "service.app": [*SERVING_NEVER, "index_builder"],
     "evpr.client": ["torch", "onnxruntime", "faiss", "fastapi"],
     "evpr.sequence": ["torch", "onnxruntime", "faiss", "fastapi", "cv2", "evpr.runtime"],
     "evpr.confidence.fitting": [
@@ -47,8 +33,6 @@ FORBIDDEN = {
         "fastapi",
         "cv2",
         "evpr.runtime",
-        "evpr.model",
-        "evpr.training",
         "service",
     ],  # fmt: skip
 }
@@ -138,3 +122,65 @@ def test_test_modules_have_unique_names() -> None:
         names.setdefault(p.name, []).append(str(p.relative_to(REPO)))
     clashes = {n: ps for n, ps in names.items() if len(ps) > 1}
     assert not clashes, f"test files sharing a name: {clashes}"
+
+
+ROOTS = ("evpr", "service", "index_builder", "model_export")
+_UP_TO_RUNTIME = {"evpr.core", "evpr.events", "evpr.datasets", "evpr.sequence", "evpr.confidence"}
+_APPLICATION = _UP_TO_RUNTIME | {"evpr.runtime"}
+
+#: Each layer (a package, or a top-level module) -> the layers its modules may import: the
+#: table of docs/architecture.md. A layer always imports itself, and any may import ``evpr``
+#: (the package logger and the version).
+LAYERS: dict[str, set[str]] = {
+    "evpr.core": set(),
+    "evpr.events": {"evpr.core"},
+    "evpr.datasets": {"evpr.core", "evpr.events"},
+    "evpr.sequence": {"evpr.core"},
+    "evpr.confidence": {"evpr.core", "evpr.sequence"},
+    "evpr.runtime": _UP_TO_RUNTIME,
+    "index_builder": _APPLICATION,
+    "service": _APPLICATION,
+    "evpr.client": _APPLICATION,
+    "evpr.learning": _UP_TO_RUNTIME,  # beside the runtime, not on it
+    "model_export": _APPLICATION | {"evpr.learning"},
+    "evpr.demo": set(),  # the top: everything (below)
+    "evpr.cli": set(),  # the command: names each stage's CLI module, imports it when it runs
+}
+TOP = {"evpr.demo", "evpr.cli"}
+
+
+def _layer_of(module: str) -> str | None:
+    """The layer ``module`` belongs to (the longest matching key of LAYERS), or None."""
+    hits = [k for k in LAYERS if module == k or module.startswith(k + ".")]
+    return max(hits, key=len) if hits else None
+
+
+def _all_modules() -> dict[str, Path]:
+    out = {}
+    for top in ROOTS:
+        for p in (REPO / top).rglob("*.py"):
+            parts = p.relative_to(REPO).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    return out
+
+
+def test_every_module_has_a_layer() -> None:
+    """A new folder or top-level module gets a row in LAYERS (and docs/architecture.md)."""
+    homeless = sorted(m for m in _all_modules() if m != "evpr" and _layer_of(m) is None)
+    assert not homeless, f"modules in no layer: {homeless}"
+
+
+@pytest.mark.parametrize("layer", sorted(set(LAYERS) - TOP))
+def test_layer_imports_only_layers_below(layer: str) -> None:
+    """Every import of the project in the layer's modules, deferred ones included, lands in the
+    layer itself or one it may import."""
+    allowed = LAYERS[layer] | {layer}
+    bad = []
+    for module, path in sorted(_all_modules().items()):
+        if _layer_of(module) != layer:
+            continue
+        for name in sorted(set().union(*(_imported_modules(path, r) for r in ROOTS))):
+            target = _layer_of(name)
+            if target is not None and target not in allowed:
+                bad.append(f"{module} imports {name} ({target})")
+    assert not bad, "\n".join(bad)

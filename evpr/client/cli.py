@@ -10,7 +10,7 @@ from pathlib import Path
 
 def _sensor(text: str) -> tuple[int, int]:
     """``--sensor WxH`` (:func:`evpr.events.types.parse_sensor`), an argparse error if bad."""
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
     from evpr.events.types import parse_sensor
 
     try:
@@ -22,7 +22,7 @@ def _sensor(text: str) -> tuple[int, int]:
 @contextlib.contextmanager
 def _reaching(url: str):
     """Transport errors (httpx) as an :class:`EvprError` naming the service's URL."""
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
 
     try:
         yield
@@ -105,7 +105,7 @@ def _run(args: argparse.Namespace) -> int:
     import os
 
     from evpr.client.localizer import Localizer
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
     from evpr.events.readers import read_last_window, read_window
 
     if not args.window_ms > 0:
@@ -167,7 +167,7 @@ def _track(args: argparse.Namespace) -> int:
 
     from evpr.client.localizer import Localizer
     from evpr.client.track import track_file, write_csv, write_geojson
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
 
     every = args.every_ms if args.every_ms is not None else 100.0
     sequence = args.sequence if args.sequence is not None else 10

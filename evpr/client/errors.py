@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 class LocalizerError(EvprError):

@@ -16,7 +16,7 @@ import numpy as np
 
 from evpr.client.errors import LocalizerError
 from evpr.client.track import track
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.types import EVENT_DTYPE, EventStream, validate_events
 
 _OPTIONS = (

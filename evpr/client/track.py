@@ -17,9 +17,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from evpr.atomic import atomic_write_json, atomic_write_text
 from evpr.client.errors import LocalizerError
-from evpr.errors import EvprError
+from evpr.core.atomic import atomic_write_json, atomic_write_text
+from evpr.core.errors import EvprError
 from evpr.events.types import EventStream
 
 

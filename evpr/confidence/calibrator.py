@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 FORMAT = "evpr-calibrator/1"
 #: Ridge penalty on the standardised coefficients (per example: it fades as data grows).

@@ -11,7 +11,7 @@ Single bursts (:func:`burst_features`), from the retrieval shortlist of one quer
 - the share of the first :data:`SUPPORT_N` answers within the radius of the first (agreeing
   neighbours);
 - re-ranked answers also: the fused score's margin over the best far candidate (in descriptor
-  distance units: the fused score over the fused weight, :mod:`evpr.scoring`), the classifier's
+  distance units: the fused score over the fused weight, :mod:`evpr.core.scoring`), the classifier's
   logit of the answer, and the edge check's margin (far candidate's edge cost minus the
   answer's, pixels; :mod:`evpr.events.edges`).
 
@@ -33,8 +33,8 @@ import numpy as np
 
 from evpr.confidence.calibrator import sigmoid
 from evpr.confidence.location import estimate_location, match_weights
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
-from evpr.scoring import fused_scores, rerank_order
+from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.scoring import fused_scores, rerank_order
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: The retrieval shortlist the features read: its first this many candidates (the service
@@ -80,7 +80,7 @@ def served_order(
     edge_weight: float,
 ) -> np.ndarray:
     """int (S,) shortlist positions in the served order: the retrieval order, or its first
-    ``depth`` re-ordered by the fused score (:func:`evpr.scoring.rerank_order`, stable) and
+    ``depth`` re-ordered by the fused score (:func:`evpr.core.scoring.rerank_order`, stable) and
     the rest after them."""
     n = len(sq_dist)
     if logits is None:
@@ -145,7 +145,7 @@ def burst_features(
         logits: (S,) classifier logits, or None for the retrieval order; only the first
             ``depth`` and the :func:`competitor` need be finite (the rest may be NaN).
         depth: how many of the shortlist are re-ranked.
-        distance_weight, edge_weight: the fused score's weights (:mod:`evpr.scoring`); with
+        distance_weight, edge_weight: the fused score's weights (:mod:`evpr.core.scoring`); with
             ``distance_weight`` 0 (the paper's order) the fused margin is the logit margin.
         edge: (S,) edge costs (px) like ``logits``, or None (no edge check: its gap is 0).
     """

@@ -42,7 +42,7 @@ from evpr.confidence.ranked import (
     query_halves,
 )
 from evpr.confidence.sessions import SEQUENCE_LENGTHS, sequence_examples
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.geo import MATCH_RADIUS_M, distance_m
 
 #: Matches pooled into a single burst's estimate (the service's default ``top_k``).
 TOP_K = 10

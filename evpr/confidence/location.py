@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.geo import MATCH_RADIUS_M, distance_m
 
 #: Squared-descriptor-distance scale of the retrieval order's match weights
 #: ``exp(-(d_i - d_1) / scale)`` (unit descriptors: 0..4).

@@ -35,7 +35,7 @@ from evpr.confidence.calibrator import (
     stratified_folds,
     threshold_for_precision,
 )
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 def columns(wanted: tuple[str, ...], names: tuple[str, ...]) -> list[int]:

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from evpr.confidence.features import FAR_RADII, SHORTLIST
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
-from evpr.scoring import RerankPolicy
+from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.scoring import RerankPolicy
 
 #: How deep rankings are made: the database without a half still fills a shortlist.
 RANKED_DEPTH = 3 * SHORTLIST
@@ -72,7 +72,7 @@ class Database:
         return cls(np.asarray(latlon, dtype=np.float64).reshape(-1, 2), pos, group)
 
 
-#: The served re-ranking the calibrators are fitted for (one type: :class:`evpr.scoring.RerankPolicy`).
+#: The served re-ranking the calibrators are fitted for (one type: :class:`evpr.core.scoring.RerankPolicy`).
 Policy = RerankPolicy
 
 

@@ -14,7 +14,7 @@ import numpy as np
 from evpr.confidence.calibrator import Calibrator
 from evpr.confidence.features import BURST_RERANK, BURST_RETRIEVAL, SEQUENCE
 from evpr.confidence.product import ProductCalibrator, columns, parse_calibrator
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 NO_CALIBRATION = (
     "model.json has no 'calibration' (models exported before p_correct): answers carry "

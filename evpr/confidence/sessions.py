@@ -22,8 +22,8 @@ from evpr.confidence.ranked import (
     positions,
     query_halves,
 )
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m
-from evpr.scoring import fused_costs
+from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.scoring import fused_costs
 from evpr.sequence import Observation, SequenceParams, rank_last
 
 #: Sequence lengths the sequence calibrators are fitted over (the demo's 5, the service's 10).

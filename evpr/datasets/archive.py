@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from evpr.errors import DatasetError, EventValidationError
+from evpr.core.errors import DatasetError, EventValidationError
 from evpr.events.types import EVENT_DTYPE, EventStream
 
 BLOCK_EVENTS = 1 << 16  # events per HDF5 chunk and per t_index entry

@@ -26,11 +26,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from evpr.core.errors import DatasetError
+from evpr.core.geo import cumulative_m
 from evpr.datasets.format import DEFAULT_WINDOW_US, DatasetWriter, TraverseWriter
-from evpr.datasets.geo import cumulative_m
 from evpr.datasets.nmea import read_nmea
 from evpr.datasets.splits import TABLE_I_FRACTIONS, assign_splits
-from evpr.errors import DatasetError
 
 log = logging.getLogger(__name__)
 

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from evpr.core.errors import DatasetError
 from evpr.datasets.format import DEFAULT_WINDOW_US, SPLITS, Dataset, Sample
 from evpr.datasets.splits import inconsistent_samples
-from evpr.errors import DatasetError
 
 log = logging.getLogger(__name__)
 

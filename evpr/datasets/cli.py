@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -58,13 +58,11 @@ def _parse_offsets(items: list[str]) -> dict[str, float]:
 
 
 def _parse_size(text: str) -> tuple[int, int] | None:
-    if text.lower() == "native":
-        return None
-    w, sep, h = text.lower().partition("x")
-    try:
-        return int(w), int(h)
-    except ValueError:
-        raise EvprError(f"--rgb-size expects WxH or 'native', got {text!r}") from None
+    """``--rgb-size``: ``'native'`` (None) or a size in the one syntax of
+    :func:`evpr.events.types.parse_sensor`."""
+    from evpr.events.types import parse_sensor
+
+    return None if text.strip().lower() == "native" else parse_sensor(text, what="--rgb-size")
 
 
 def _import_brisbane(args: argparse.Namespace) -> int:

@@ -26,9 +26,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from evpr.atomic import replace_dir, tmp_sibling
+from evpr.core.atomic import replace_dir, tmp_sibling
+from evpr.core.errors import DatasetError
 from evpr.datasets.archive import BLOCK_EVENTS, EventArchive, EventArchiveWriter
-from evpr.errors import DatasetError
 
 log = logging.getLogger(__name__)
 

@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from evpr.core.errors import DatasetError
+from evpr.core.geo import MATCH_RADIUS_M, distance_m, pairwise_m
 from evpr.datasets.format import SPLITS, Dataset
-from evpr.datasets.geo import MATCH_RADIUS_M, distance_m, pairwise_m
-from evpr.errors import DatasetError
 
 
 def _stats(

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import DatasetError
+from evpr.core.errors import DatasetError
 
 log = logging.getLogger(__name__)
 

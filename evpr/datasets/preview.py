@@ -16,10 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from evpr.atomic import atomic_path
+from evpr.core.atomic import atomic_path
+from evpr.core.errors import DatasetError, EmptyWindowError, is_int_at_least
+from evpr.core.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.datasets.format import DEFAULT_WINDOW_US, Dataset, Sample
-from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
-from evpr.errors import DatasetError, EmptyWindowError, is_int_at_least
 from evpr.events.frame import FrameConfig, event_frame
 
 log = logging.getLogger(__name__)

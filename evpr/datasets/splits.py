@@ -15,8 +15,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from evpr.datasets.geo import EARTH_RADIUS_M
-from evpr.errors import DatasetError
+from evpr.core.errors import DatasetError
+from evpr.core.geo import EARTH_RADIUS_M
 
 SPLITS = ("train", "val", "test")
 

@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 class EdgeConfigError(EvprError):

@@ -30,7 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from evpr.errors import EmptyWindowError, EventValidationError, EvprError
+from evpr.core.errors import EmptyWindowError, EventValidationError, EvprError
 
 log = logging.getLogger(__name__)
 

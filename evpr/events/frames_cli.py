@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from evpr.atomic import atomic_write_bytes, atomic_write_json
-from evpr.errors import EmptyWindowError, EvprError
+from evpr.core.atomic import atomic_write_bytes, atomic_write_json
+from evpr.core.errors import EmptyWindowError, EvprError
 from evpr.events.frame import FORMULATIONS, FrameConfig, event_frame
 from evpr.events.types import EVENT_DTYPE, EventStream, parse_sensor
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evpr.errors import EventValidationError
+from evpr.core.errors import EventValidationError
 from evpr.events.types import EVENT_DTYPE
 
 

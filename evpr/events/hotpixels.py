@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from evpr.errors import EventValidationError, EvprError
+from evpr.core.errors import EventValidationError, EvprError
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from evpr.errors import ModelError
+from evpr.core.errors import ModelError
 
 log = logging.getLogger(__name__)
 

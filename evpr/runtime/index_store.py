@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import EvprError, IndexDirError
+from evpr.core.errors import EvprError, IndexDirError
+from evpr.core.hashing import sha256_file
 from evpr.events.edges import EdgeConfig, unpack_edges
 from evpr.runtime.backends import graphs_of
-from evpr.runtime.hashing import sha256_file
 
 log = logging.getLogger(__name__)
 

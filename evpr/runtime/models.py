@@ -3,7 +3,7 @@
 A ``MODEL_DIR`` (written by ``evpr export``, see ``docs/export.md``) holds three ONNX graphs and
 ``model.json``. :meth:`ModelBundle.load` checks the sha256 of every graph against ``model.json``
 before it opens a session, and applies the preprocessing recorded there (via
-:mod:`evpr.preprocess`), so the index builder and the service embed exactly as training did.
+:mod:`evpr.core.preprocess`), so the index builder and the service embed exactly as training did.
 
 Runtime: the branches run on the backend and precision :func:`evpr.runtime.selection.resolve`
 picks (``auto``: the fastest that passes the Recall@1 and parity gate, recorded in ``model.json``
@@ -25,9 +25,10 @@ import numpy as np
 import onnxruntime as ort
 
 from evpr.confidence.served import Calibration
-from evpr.errors import EvprError, ModelError
+from evpr.core.errors import EvprError, ModelError
+from evpr.core.hashing import check_files, sha256_file
+from evpr.core.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 from evpr.events.edges import EdgeConfig, image_edges
-from evpr.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 from evpr.runtime.backends import (  # noqa: F401  (the graph files, re-exported)
     FP32_FILES,
     INT8_FILES,
@@ -35,7 +36,6 @@ from evpr.runtime.backends import (  # noqa: F401  (the graph files, re-exported
     check_embedded_spec,
     open_runner,
 )
-from evpr.runtime.hashing import check_files, sha256_file
 from evpr.runtime.selection import MAX_RECALL_DROP as INT8_MAX_RECALL_DROP  # noqa: F401
 from evpr.runtime.selection import Runtime, resolve
 
@@ -186,7 +186,7 @@ class ModelBundle:
     # --- description ---------------------------------------------------------------------------
     @property
     def spec(self) -> dict[str, Any]:
-        """The preprocessing spec (``{"event": {...}, "image": {...}}``, see evpr.preprocess)."""
+        """The preprocessing spec (``{"event": {...}, "image": {...}}``, see evpr.core.preprocess)."""
         return self.meta["preprocess"]
 
     @property
@@ -213,7 +213,7 @@ class ModelBundle:
     @property
     def rerank_distance_weight(self) -> float:
         """The fused-score weight chosen on val with the depth (model.json
-        ``rerank_distance_weight``; :mod:`evpr.scoring`); 0 (the paper's classifier order)
+        ``rerank_distance_weight``; :mod:`evpr.core.scoring`); 0 (the paper's classifier order)
         when absent."""
         v = self.meta.get("rerank_distance_weight")
         return float(v) if isinstance(v, (int, float)) and v >= 0 else 0.0

@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from evpr.errors import ModelError
+from evpr.core.errors import ModelError
+from evpr.core.hashing import sha256_bytes
 from evpr.runtime.backends import (
     BACKENDS,
     CHECK_INPUTS,
@@ -49,7 +50,6 @@ from evpr.runtime.backends import (
     graphs_of,
     open_runner,
 )
-from evpr.runtime.hashing import sha256_bytes
 
 log = logging.getLogger(__name__)
 
@@ -281,7 +281,7 @@ def synthetic_inputs(
     spec: dict[str, Any], n_event: int = 2, n_image: int = 4
 ) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic random preprocessed inputs of the model's input sizes, for load-time checks."""
-    from evpr.preprocess import preprocess_event_frames, preprocess_images
+    from evpr.core.preprocess import preprocess_event_frames, preprocess_images
 
     rng = np.random.default_rng(0)
     ev, im = spec["event"], spec["image"]

@@ -8,8 +8,8 @@ from functools import cached_property
 
 import numpy as np
 
-from evpr.datasets.geo import EARTH_RADIUS_M
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
+from evpr.core.geo import EARTH_RADIUS_M
 
 _SHIFT = np.int64(1) << np.int64(40)
 

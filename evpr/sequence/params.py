@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 #: Sequence-matching methods: ``hmm`` (any index) and ``seqslam`` (an index with a route order).
 METHODS = ("hmm", "seqslam")

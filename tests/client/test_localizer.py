@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from evpr.client import AsyncLocalizer, Localizer, LocalizerError, LocalizeResult, Location, Match
-from evpr.errors import EventValidationError, EvprError
+from evpr.core.errors import EventValidationError, EvprError
 from evpr.events.types import EVENT_DTYPE, EventStream
 
 URL = "http://testserver"

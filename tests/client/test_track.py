@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from evpr.cli import main as evpr_main
 from evpr.client import Localizer, TrackPoint, write_csv, write_geojson
 from evpr.client.track import window_ends
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.readers import read_events
 
 URL = "http://testserver"

@@ -12,7 +12,7 @@ from evpr.confidence.calibrator import (
     threshold_for_precision,
 )
 from evpr.confidence.metrics import confidence_report, expected_calibration_error
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 
 def _draws(n: int, seed: int, coef=(2.0, -1.0), intercept=0.5):

@@ -16,7 +16,7 @@ from evpr.confidence.product import (
     parse_calibrator,
 )
 from evpr.confidence.served import Calibration
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 
 NAMES = ("match", "belief")
 

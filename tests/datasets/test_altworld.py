@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
+from evpr.core.errors import DatasetError
 from evpr.datasets.altworld import GAP_PLACES, SPACING_M, generate, plan
 from evpr.datasets.altworld.events import EventCamera, EventModel
 from evpr.datasets.altworld.raster import Light, View, render
 from evpr.datasets.altworld.scene import Quad, Street
-from evpr.errors import DatasetError
 
 DAY = Light(1.0, 0.0, 45, 0, (0.1, 0.1, 0.1), (0.1, 0.1, 0.1))  # the wall 1.0, the sky 0.1
 

@@ -14,11 +14,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from evpr.cli import main as cli_main
+from evpr.core.errors import DatasetError
 from evpr.datasets.brisbane import TRAVERSES, main, nearest_frames
 from evpr.datasets.check import check
 from evpr.datasets.format import Dataset
 from evpr.datasets.nmea import parse_line, read_nmea
-from evpr.errors import DatasetError
 
 W, H = 346, 260
 LAT0, LON0 = -27.4700, 153.0200
@@ -314,6 +314,8 @@ def test_cli_and_errors(release, tmp_path, capsys):
         ("--spacing-m", "-3", "--spacing-m must be > 0"),
         ("--split-gap-m", "-1", "--split-gap-m must be >= 0"),
         ("--rgb-size", "0x10", "--rgb-size"),
+        ("--rgb-size", "640x", "invalid --rgb-size '640x'"),
+        ("--rgb-size", "640x480x3", "expected WIDTHxHEIGHT"),
     ):
         assert cli_main([*args, "--out", str(tmp_path / "x"), flag, value]) == 2
         assert words in capsys.readouterr().err

@@ -11,10 +11,10 @@ import pytest
 from datasets_testutil import make_dataset
 
 from evpr.cli import main as cli_main
+from evpr.core.errors import DatasetError
 from evpr.datasets.check import check
 from evpr.datasets.check import main as check_main
 from evpr.datasets.splits import assign_splits, inconsistent_samples, project_to_route
-from evpr.errors import DatasetError
 
 
 @pytest.fixture()

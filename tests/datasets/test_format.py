@@ -7,10 +7,10 @@ import pickle
 import numpy as np
 import pytest
 
-from evpr.datasets import geo
+from evpr.core import geo
+from evpr.core.errors import DatasetError, EventValidationError
 from evpr.datasets.archive import BLOCK_EVENTS
 from evpr.datasets.format import Dataset, DatasetWriter, encode_image
-from evpr.errors import DatasetError, EventValidationError
 from evpr.events.types import EVENT_DTYPE, make_events
 
 W, H = 346, 260

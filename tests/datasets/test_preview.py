@@ -8,10 +8,10 @@ import pytest
 from datasets_testutil import H, W, make_dataset
 
 from evpr.cli import main as cli_main
+from evpr.core.errors import DatasetError
 from evpr.datasets.format import Dataset
 from evpr.datasets.preview import main as preview_main
 from evpr.datasets.preview import render
-from evpr.errors import DatasetError
 
 
 def test_preview(tmp_path):

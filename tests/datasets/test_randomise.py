@@ -8,6 +8,7 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
+from evpr.core.errors import DatasetError
 from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, Camera
 from evpr.datasets.simulate.dvs import DvsConfig
 from evpr.datasets.simulate.generate import RenderConfig
@@ -20,7 +21,6 @@ from evpr.datasets.simulate.randomise import (
     draw,
     randomisation,
 )
-from evpr.errors import DatasetError
 
 SENSORS = RANDOMISATIONS["sensors"]
 TRAVERSES = ("daytime", "night")

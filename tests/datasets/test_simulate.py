@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from evpr.core.errors import DatasetError
+from evpr.core.geo import pairwise_m
 from evpr.datasets.format import Dataset
-from evpr.datasets.geo import pairwise_m
 from evpr.datasets.simulate.dvs import DvsConfig, DvsSensor
-from evpr.errors import DatasetError
 
 QUIET = DvsConfig(leak_hz=0.0, shot_hz=0.0, hot_pixels=0)  # no background activity
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import distance_transform_edt
 
-from evpr.errors import EmptyWindowError, EventValidationError, EvprError
+from evpr.core.errors import EmptyWindowError, EventValidationError, EvprError
 from evpr.events.frame import (
     FORMULATIONS,
     FrameConfig,

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events import frames_cli
 from evpr.events.frame import FrameConfig, event_frame
 from evpr.events.types import EventStream, make_events

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evpr.errors import EventValidationError
+from evpr.core.errors import EventValidationError
 from evpr.events.frame import event_frame
 from evpr.events.geometry import grid_transform, map_to_grid
 from evpr.events.types import EVENT_DTYPE, make_events

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import median_filter
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.frame import event_frame
 from evpr.events.hotpixels import (
     HotPixelConfig,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from evpr.cli import main as cli_main
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers import detect_format, iter_windows, open_events, read_events
 from evpr.events.types import EVENT_DTYPE
 

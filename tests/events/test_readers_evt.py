@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers import (
     decode_evt2,
     decode_evt3,

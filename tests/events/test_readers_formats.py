@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from evpr.cli import main as cli_main
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers import (
     encode_evt2,
     encode_evt3,

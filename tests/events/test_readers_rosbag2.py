@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers import open_events, read_events
 from evpr.events.readers.rosbag1 import EVENT_ARRAY, EVENT_PACKET, LEGACY_PACKET
 from evpr.events.readers.rosbag2 import typestore

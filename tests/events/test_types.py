@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from evpr.errors import EventFormatError, EvprError
+from evpr.core.errors import EventFormatError, EvprError
 from evpr.events.types import MAX_SENSOR_SIDE, parse_sensor
 
 

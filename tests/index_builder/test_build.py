@@ -12,8 +12,8 @@ import pytest
 from index_testutil import CLS_DIM, RETR_DIM, image_db, small_dataset
 
 import index_builder.embed as embed_mod
-from evpr.errors import EvprError, IndexDirError
-from evpr.runtime.hashing import sha256_file
+from evpr.core.errors import EvprError, IndexDirError
+from evpr.core.hashing import sha256_file
 from evpr.runtime.index_store import IndexStore
 from evpr.runtime.models import ModelBundle
 from index_builder.build import main as build_main

@@ -14,8 +14,8 @@ import pytest
 from index_testutil import image_db, write_csv, write_images, write_toy_models
 
 import index_builder.embed as embed_mod
-from evpr.errors import IndexDirError
-from evpr.runtime.hashing import sha256_file
+from evpr.core.errors import IndexDirError
+from evpr.core.hashing import sha256_file
 from evpr.runtime.index_store import EDGES_FILE, IndexStore
 from evpr.runtime.models import ModelBundle
 from index_builder.build import main as build_main

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from index_testutil import image_db
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from index_builder.build import main as build_main
 
 ray = pytest.importorskip("ray")

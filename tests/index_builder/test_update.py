@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.runtime.index_store import IndexStore
 from index_builder.update import add, remove
 

@@ -13,11 +13,11 @@ import onnx
 import pytest
 import torch
 
-from evpr.errors import ModelError
-from evpr.model.checkpoint import load_checkpoint
-from evpr.preprocess import preprocess_event_frames, preprocess_images
+from evpr.core.errors import ModelError
+from evpr.core.hashing import sha256_file
+from evpr.core.preprocess import preprocess_event_frames, preprocess_images
+from evpr.learning.model.checkpoint import load_checkpoint
 from evpr.runtime.backends import CHECK_INPUTS
-from evpr.runtime.hashing import sha256_file
 from evpr.runtime.models import FP32_FILES, ModelBundle
 from model_export import checks
 from model_export.checks import verify
@@ -70,7 +70,7 @@ def test_graphs_have_metadata_and_dynamic_axes(tiny_models: Path) -> None:
     for name, (ins, outs) in expect.items():
         model = onnx.load(str(tiny_models / name))
         props = {p.key: p.value for p in model.metadata_props}
-        assert json.loads(props["evpr.preprocess"]) == meta["preprocess"]
+        assert json.loads(props["evpr.core.preprocess"]) == meta["preprocess"]
         assert props["evpr.checkpoint_sha256"] == meta["checkpoint"]["sha256"]
         assert [i.name for i in model.graph.input] == ins
         assert [o.name for o in model.graph.output] == outs
@@ -226,7 +226,7 @@ def test_killed_export_leaves_no_model_dir(tmp_path: Path, tiny_checkpoint: Path
     leftovers = list(tmp_path.glob("models.tmp-*"))
     assert not out.exists() and len(leftovers) == 1
     assert (leftovers[0] / "event_branch.onnx").is_file()
-    from evpr.atomic import cleanup_stale  # what the next export runs first
+    from evpr.core.atomic import cleanup_stale  # what the next export runs first
 
     time.sleep(0.1)
     cleanup_stale(out)

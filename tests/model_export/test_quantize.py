@@ -10,8 +10,8 @@ import numpy as np
 import onnx
 import pytest
 
-from evpr.errors import ModelError
-from evpr.runtime.hashing import sha256_file
+from evpr.core.errors import ModelError
+from evpr.core.hashing import sha256_file
 from evpr.runtime.models import INT8_FILES, INT8_MAX_RECALL_DROP, ModelBundle
 from evpr.runtime.selection import MIN_COSINE
 from model_export.export import main as export_main
@@ -36,7 +36,7 @@ def test_int8_files_and_report(int8_models: Path) -> None:
         ops = {n.op_type for n in model.graph.node}
         assert {"QuantizeLinear", "DequantizeLinear"} <= ops
         props = {p.key: p.value for p in model.metadata_props}
-        assert json.loads(props["evpr.preprocess"]) == meta["preprocess"]
+        assert json.loads(props["evpr.core.preprocess"]) == meta["preprocess"]
     q = meta["quantization"]
     assert q["calibration_split"] == "train"
     for g in q["graphs"].values():

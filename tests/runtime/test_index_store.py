@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evpr.errors import IndexDirError
+from evpr.core.errors import IndexDirError
 from evpr.events.edges import EdgeConfig, pack_edges
 from evpr.runtime.index_store import EDGES_FILE, EdgeLayout, IndexStore
 from index_builder.assemble import assemble

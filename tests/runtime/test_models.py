@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evpr.errors import ModelError
-from evpr.runtime.hashing import check_files, sha256_file, sha256_json
+from evpr.core.errors import ModelError
+from evpr.core.hashing import check_files, sha256_file, sha256_json
 from evpr.runtime.models import (
     ModelBundle,
     resolve_providers,
@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_runtime_does_not_import_torch() -> None:
     code = (
         "import sys\n"
-        "import evpr.runtime, evpr.runtime.models, evpr.runtime.hashing, evpr.runtime.selection\n"
+        "import evpr.runtime, evpr.runtime.models, evpr.core.hashing, evpr.runtime.selection\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'model_export')))\n"
     )
     out = subprocess.run(

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import evpr.runtime.backends as backends
-from evpr.errors import ModelError
+from evpr.core.errors import ModelError
 from evpr.runtime import selection
 from evpr.runtime.models import ModelBundle
 from evpr.runtime.selection import (
@@ -226,7 +226,7 @@ def test_another_cpu_gates_a_runtime_broken_there_on_real_inputs(
 
 
 def test_unusable_check_inputs_fall_back_to_random_ones(tiny_models, tmp_path, caplog) -> None:
-    from evpr.runtime.hashing import sha256_file
+    from evpr.core.hashing import sha256_file
 
     models = tmp_path / "models"
     shutil.copytree(tiny_models, models)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.sequence import (
     Observation,
     SequenceParams,

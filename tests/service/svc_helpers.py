@@ -120,10 +120,10 @@ def reference_ranking(
     """(image ids best first, scores or distances) computed in-process from the runtime API.
 
     Re-ranked candidates are ordered by ``logit - distance_weight * (squared distance +
-    edge_weight * edge cost)`` (:func:`evpr.scoring.rerank_order`), by default with the
+    edge_weight * edge cost)`` (:func:`evpr.core.scoring.rerank_order`), by default with the
     service's default weights."""
+    from evpr.core.scoring import rerank_order
     from evpr.events.edges import edge_costs, frame_edges
-    from evpr.scoring import rerank_order
 
     frame = reference_frame(res, stream, t_end_us)
     retr, cls = res.models.embed_event_frames(frame[None])

@@ -19,9 +19,9 @@ from svc_helpers import (
     served_edge_weight,
 )
 
+from evpr.core.scoring import fused_scores
 from evpr.events.geometry import map_to_grid
 from evpr.events.types import EventStream
-from evpr.scoring import fused_scores
 
 
 @pytest.fixture(scope="module")

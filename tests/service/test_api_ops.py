@@ -258,7 +258,7 @@ def test_rerank_order_follows_the_distance_weight(make_app, resources, window, m
     """Re-ranked matches are in the order of ``logit - w * retrieval_distance`` with model.json's
     ``rerank_distance_weight`` (chosen on val) unless EVPR_RERANK_DISTANCE_WEIGHT says
     otherwise: 0 is the classifier's order, a huge weight the retrieval order."""
-    from evpr.scoring import fused_scores
+    from evpr.core.scoring import fused_scores
 
     def order(c):
         return c.post("/localize", **octet(window, rerank="true", top_k="5")).json()["matches"]
@@ -455,8 +455,8 @@ def test_rerank_order_follows_the_edge_check(make_app, resources, window, monkey
     and the index's edge map; EVPR_RERANK_EDGE_WEIGHT=0 turns it off."""
     from svc_helpers import reference_frame
 
+    from evpr.core.scoring import fused_scores
     from evpr.events.edges import edge_costs, frame_edges
-    from evpr.scoring import fused_scores
 
     assert resources.edges and resources.index.has_edges  # a fresh index has edge maps
 

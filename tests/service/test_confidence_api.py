@@ -107,7 +107,7 @@ def test_models_without_a_calibrator_still_serve(models_dir, index_dir, window, 
 
 
 def test_a_malformed_calibrator_refuses_the_load(models_dir, index_dir, tmp_path):
-    from evpr.errors import EvprError
+    from evpr.core.errors import EvprError
     from service.resources import load_resources
 
     bad = tmp_path / "models"

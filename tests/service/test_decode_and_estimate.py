@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from evpr.confidence import estimate_location
-from evpr.datasets.geo import MATCH_RADIUS_M as RADIUS_M
-from evpr.datasets.geo import distance_m
+from evpr.core.geo import MATCH_RADIUS_M as RADIUS_M
+from evpr.core.geo import distance_m
 from evpr.events.readers import encode_evt3, parse_raw_header
 from evpr.events.readers.raw_header import header_geometry
 from evpr.events.types import EVENT_DTYPE, make_events

@@ -27,8 +27,8 @@ from svc_helpers import reference_ranking, served_depth
 
 from evpr.cli import main as evpr_main
 from evpr.client import Localizer
-from evpr.datasets.geo import MATCH_RADIUS_M as RADIUS_M
-from evpr.datasets.geo import distance_m
+from evpr.core.geo import MATCH_RADIUS_M as RADIUS_M
+from evpr.core.geo import distance_m
 from service.runner import start_server
 
 K = 5

@@ -7,7 +7,7 @@ import argparse
 import pytest
 
 from evpr.cli import main as evpr_main
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from service.cli import register, settings_from_args
 
 

@@ -39,7 +39,7 @@ with TestClient(app) as c:
     )
 heavy = sorted(
     m for m in sys.modules
-    if m.split(".")[0] in ("torch", "model_export") or m.startswith(("evpr.model", "evpr.training"))
+    if m.split(".")[0] in ("torch", "model_export") or m.startswith(("evpr.learning.model", "evpr.learning.training"))
 )
 print(json.dumps({
     "ready": ready.status_code, "status": r.status_code, "body": r.json(),

@@ -19,7 +19,7 @@ import logging
 from dataclasses import asdict
 from pathlib import Path
 
-from evpr.errors import DatasetError, is_int_at_least
+from evpr.core.errors import DatasetError, is_int_at_least
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from evpr.errors import DatasetError, is_int_at_least
+from evpr.core.errors import DatasetError, is_int_at_least
 
 log = logging.getLogger(__name__)
 

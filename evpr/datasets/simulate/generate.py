@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from evpr.datasets.geo import EARTH_RADIUS_M
+from evpr.core.geo import EARTH_RADIUS_M
 from evpr.datasets.simulate import illumination as IL
 from evpr.datasets.simulate.cameras import Camera
 from evpr.datasets.simulate.dvs import DvsConfig, DvsSensor

@@ -18,9 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from evpr.core.errors import EmptyWindowError
+from evpr.core.geo import MATCH_RADIUS_M, pairwise_m
 from evpr.datasets.format import Dataset
-from evpr.datasets.geo import MATCH_RADIUS_M, pairwise_m
-from evpr.errors import EmptyWindowError
 from evpr.events.frame import event_frame
 
 SIZE = (32, 24)

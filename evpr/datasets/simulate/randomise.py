@@ -27,9 +27,9 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
+from evpr.core.errors import DatasetError
 from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, CameraSpec
 from evpr.datasets.simulate.dvs import DvsConfig
-from evpr.errors import DatasetError
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from evpr.datasets.geo import EARTH_RADIUS_M
+from evpr.core.geo import EARTH_RADIUS_M
 from evpr.datasets.simulate.geometry import Pose
 from evpr.datasets.simulate.vehicles import Vehicle
 

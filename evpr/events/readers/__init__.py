@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers._common import (
     Sensor,
     Source,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.types import EVENT_DTYPE, Sensor, validate_events
 
 log = logging.getLogger(__name__)

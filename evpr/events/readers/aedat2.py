@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers._common import Sensor, Source, TimeUnwrapper, resolve_geometry
 from evpr.events.types import EVENT_DTYPE
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers._common import Sensor, Source, joined, resolve_geometry
 from evpr.events.readers.aedat2 import read_aedat_header
 from evpr.events.types import EVENT_DTYPE

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers._evtcommon import TRIGGER_DTYPE, last_before, running_max, steps, unwrap
 from evpr.events.types import EVENT_DTYPE
 

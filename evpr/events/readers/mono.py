@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.types import EVENT_DTYPE
 
 WORD_BYTES = 8

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers._common import (
     Sensor,
     Source,

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers._common import CorruptEventsError, Sensor, Source, resolve_geometry
 from evpr.events.readers.evt2 import Evt2Decoder
 from evpr.events.readers.evt3 import Evt3Decoder

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError, EventValidationError
+from evpr.core.errors import EventFormatError, EventValidationError
 from evpr.events.readers._common import Sensor, Source, joined, resolve_geometry
 from evpr.events.readers.prophesee_raw import make_decoder
 from evpr.events.types import EVENT_DTYPE, EventStream, validate_events

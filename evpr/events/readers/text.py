@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.errors import EventFormatError
+from evpr.core.errors import EventFormatError
 from evpr.events.readers._common import Sensor, Source, columns_to_events, resolve_geometry
 
 BLOCK_BYTES = 16 << 20

@@ -6,7 +6,7 @@ from collections.abc import Iterable, Iterator
 
 import numpy as np
 
-from evpr.errors import EvprError
+from evpr.core.errors import EvprError
 from evpr.events.readers._common import concat
 
 
