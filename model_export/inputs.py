@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from evpr.core.errors import DatasetError, EmptyWindowError, ModelError
+from evpr.core.geo import latlon_of
 from evpr.core.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 
 log = logging.getLogger(__name__)
@@ -142,7 +143,7 @@ def dataset_inputs(
     else:
         kept = samples
         out.paths = [getattr(s, modality) for s in kept]
-    out.latlon = np.array([[s.lat, s.lon] for s in kept], dtype=np.float64)
+    out.latlon = latlon_of(kept)
     out.traverses = [s.traverse for s in kept]
     return out
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from evpr.confidence.features import FAR_RADII, SHORTLIST
-from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.core.geo import MATCH_RADIUS_M, distance_m, latlon_of
 from evpr.core.scoring import RerankPolicy
 
 #: How deep rankings are made: the database without a half still fills a shortlist.
@@ -34,6 +34,30 @@ class RankedSplit:
     sq_dist: np.ndarray  # (Q, S)
     logits: np.ndarray | None  # (Q, S)
     edge: np.ndarray | None  # (Q, S)
+
+    @classmethod
+    def of_shortlists(
+        cls,
+        samples: list,
+        ranked: np.ndarray,
+        sq_dist: np.ndarray,
+        logits: np.ndarray | None,
+        edge: np.ndarray | None = None,
+    ) -> RankedSplit:
+        """The split of ``samples`` (anything with ``lat``, ``lon`` in degrees and ``t_us``,
+        e.g. :class:`evpr.datasets.format.Sample`) and their scored shortlists, as float64."""
+
+        def f64(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else np.asarray(a, dtype=np.float64)
+
+        return cls(
+            query_latlon=latlon_of(samples),
+            query_t_s=np.array([s.t_us / 1e6 for s in samples], dtype=np.float64),
+            ranked=np.asarray(ranked),
+            sq_dist=f64(sq_dist),
+            logits=f64(logits),
+            edge=f64(edge),
+        )
 
 
 @dataclass(frozen=True)

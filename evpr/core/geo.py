@@ -7,6 +7,8 @@ within 35 m of the query (:data:`MATCH_RADIUS_M`).
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 #: Mean Earth radius (IUGG), metres.
@@ -14,6 +16,12 @@ EARTH_RADIUS_M = 6_371_008.8
 
 #: A retrieval is correct within this distance of the query (Ji et al., Sec. IV-C, "Metrics").
 MATCH_RADIUS_M = 35.0
+
+
+def latlon_of(items: Iterable) -> np.ndarray:
+    """float64 (N, 2) latitude / longitude in degrees of ``items``: anything with ``lat`` and
+    ``lon`` (dataset samples, database entries, matches); (0, 2) for none."""
+    return np.array([(s.lat, s.lon) for s in items], dtype=np.float64).reshape(-1, 2)
 
 
 def distance_m(lat1, lon1, lat2, lon2):

@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from evpr.core.errors import DatasetError
+from evpr.core.geo import latlon_of
 from evpr.datasets.format import DEFAULT_WINDOW_US, SPLITS, Dataset, Sample
 from evpr.datasets.splits import inconsistent_samples
 
@@ -170,7 +171,7 @@ def check(
         rep.n_samples += len(samples)
         _check_events(rep, ds, trav, samples, window_us)
         good = [s for s in samples if -90 <= s.lat <= 90 and -180 <= s.lon <= 180]
-        positions[trav] = np.array([(s.lat, s.lon) for s in good]).reshape(-1, 2)
+        positions[trav] = latlon_of(good)
         labels[trav] = [s.split for s in good]
         rows[trav] = [s.index for s in good]
     flagged = inconsistent_samples(positions, labels, radius_m)

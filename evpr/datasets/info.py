@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from evpr.core.errors import DatasetError
-from evpr.core.geo import MATCH_RADIUS_M, distance_m, pairwise_m
+from evpr.core.geo import MATCH_RADIUS_M, distance_m, latlon_of, pairwise_m
 from evpr.datasets.format import SPLITS, Dataset
 
 
@@ -62,7 +62,7 @@ def chance_by_split(
     positions = {}
     for trav in ds.traverses:
         samples = ds.samples(trav)
-        ll = np.array([(s.lat, s.lon) for s in samples], dtype=np.float64).reshape(-1, 2)
+        ll = latlon_of(samples)
         positions[trav] = (ll, np.array([s.split for s in samples]))
     db_name = database if database in positions else (ds.traverses[0] if ds.traverses else None)
     chance: dict[str, float | None] = {}
@@ -88,7 +88,7 @@ def info(
     for trav in ds.traverses:
         samples = ds.samples(trav)
         t = np.array([s.t_us for s in samples], dtype=np.int64)
-        ll = np.array([(s.lat, s.lon) for s in samples], dtype=np.float64).reshape(-1, 2)
+        ll = latlon_of(samples)
         split = np.array([s.split for s in samples])
         try:
             ar = ds.events(trav)

@@ -18,7 +18,7 @@ import numpy as np
 
 from evpr.core.atomic import atomic_path
 from evpr.core.errors import DatasetError, EmptyWindowError, is_int_at_least
-from evpr.core.geo import MATCH_RADIUS_M, pairwise_m
+from evpr.core.geo import MATCH_RADIUS_M, latlon_of, pairwise_m
 from evpr.datasets.format import DEFAULT_WINDOW_US, Dataset, Sample
 from evpr.events.frame import FrameConfig, event_frame
 
@@ -94,7 +94,7 @@ def render(
     for c, trav in enumerate(traverses):
         _label(out, trav, (left + c * tile[0] + 6, 19), 0.6)
         samples = ds.samples(trav)
-        pos = np.array([(s.lat, s.lon) for s in samples]).reshape(-1, 2)
+        pos = latlon_of(samples)
         for r, anchor in enumerate(anchors):
             chosen = None
             if len(pos):

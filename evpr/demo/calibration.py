@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from evpr.confidence.metrics import auroc, confidence_report
-from evpr.datasets.format import Dataset
 from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.datasets.format import Dataset
 from evpr.events.types import EventStream
 
 log = logging.getLogger("evpr.demo")

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.datasets.format import Dataset
 from evpr.core.geo import MATCH_RADIUS_M, distance_m
+from evpr.datasets.format import Dataset
 
 log = logging.getLogger("evpr.demo")
 

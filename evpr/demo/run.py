@@ -26,9 +26,9 @@ import sys
 import time
 from pathlib import Path
 
+from evpr.core.errors import EvprError
 from evpr.datasets.format import Dataset
 from evpr.demo.replay import RADIUS_M, RECALL_N, mean_over_traverses, replay
-from evpr.core.errors import EvprError
 
 __all__ = ["RADIUS_M", "RECALL_N", "chance_r1", "cli", "format_report", "main", "replay"]
 

@@ -89,13 +89,13 @@ def test_the_calibration_block_over_http(tiny_dataset, tiny_models, tiny_index):
     """The demo's confidence checks against a live service: every replayed answer carries
     p_correct; off-map queries (train stretch to the test index) and the kidnap recovery are
     measured; the block and its printout hold the precision metrics."""
-    from evpr.demo.run import replay
     from evpr.demo.calibration import (
         calibration_block,
         format_calibration,
         replay_kidnap,
         replay_off_map,
     )
+    from evpr.demo.run import replay
     from service.runner import start_server
 
     data, models, index = tiny_dataset, tiny_models, tiny_index
@@ -122,8 +122,8 @@ def test_a_route_of_another_seed_is_not_reused(tmp_path):
     silently skips every stage on the wrong route; ``--overwrite`` or the same seed pass."""
     import json
 
-    from evpr.demo.run import _check_route_seed
     from evpr.core.errors import EvprError
+    from evpr.demo.run import _check_route_seed
 
     ds = tmp_path / "data" / "dataset.json"
     _check_route_seed(ds, 2, overwrite=False)  # nothing there yet

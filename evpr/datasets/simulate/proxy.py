@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from evpr.core.errors import EmptyWindowError
-from evpr.core.geo import MATCH_RADIUS_M, pairwise_m
+from evpr.core.geo import MATCH_RADIUS_M, latlon_of, pairwise_m
 from evpr.datasets.format import Dataset
 from evpr.events.frame import event_frame
 
@@ -59,7 +59,7 @@ def describe(
     else:
         for s in samples:
             out.append(descriptor(cv2.imread(str(getattr(s, modality)), cv2.IMREAD_GRAYSCALE)))
-    pos = np.array([[s.lat, s.lon] for s in samples])
+    pos = latlon_of(samples)
     return np.stack(out), pos
 
 

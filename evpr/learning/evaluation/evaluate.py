@@ -33,13 +33,14 @@ import numpy as np
 
 from evpr.core.atomic import replace_dir, tmp_sibling
 from evpr.core.errors import DatasetError, EvprError, ModelError, is_int_at_least
+from evpr.core.geo import latlon_of
 from evpr.datasets.format import Dataset
 from evpr.learning.evaluation import methods, protocol, tables
 from evpr.learning.evaluation import sequences as seq
 from evpr.learning.evaluation.choice import Reordering, RerankChoice, rerank_choice, served_choice
 from evpr.learning.evaluation.runner import Runner
 from evpr.learning.evaluation.sequence_rows import sequence_rows
-from evpr.learning.evaluation.splits import Split, chance, latlon, score
+from evpr.learning.evaluation.splits import Split, chance, score
 
 log = logging.getLogger(__name__)
 
@@ -335,21 +336,18 @@ def _confidence(runner: Runner, model, ckpt: dict, sp: Split, db, qs, lengths: l
     short = {t: methods.retrieve(q.retr, db.retr, RANKED_DEPTH) for t, q in qs.items()}
     edge = runner.edge_costs(ckpt, sp, short) if served.get("edge_weight") else None
     splits = {
-        t: RankedSplit(
-            query_latlon=sp.latlon[t],
-            query_t_s=np.array([s.t_us / 1e6 for s in sp.queries[t]]),
-            ranked=r,
-            sq_dist=methods.squared_distances(qs[t], db, r).astype(np.float64),
-            logits=methods.rerank_scores(model, qs[t].cls, db.cls[r], runner.device).astype(
-                np.float64
-            ),
-            edge=None if edge is None else edge[t].astype(np.float64),
+        t: RankedSplit.of_shortlists(
+            sp.queries[t],
+            r,
+            methods.squared_distances(qs[t], db, r),
+            methods.rerank_scores(model, qs[t].cls, db.cls[r], runner.device),
+            None if edge is None else edge[t],
         )
         for t, r in short.items()
     }
     fused = bool(served.get("helps")) and float(served.get("distance_weight") or 0.0) > 0
     db_order = np.array([s.index for s in sp.db], dtype=np.float64)  # the route order
-    database = Database.of_stretch(latlon(sp.db), db_order)
+    database = Database.of_stretch(latlon_of(sp.db), db_order)
     return confidence_results(
         calibration, splits, database, sp.scenario, sp.scenarios, lengths, fused=fused
     )

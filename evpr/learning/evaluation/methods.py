@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from evpr.core.errors import DatasetError, EmptyWindowError, ModelError
+from evpr.core.geo import latlon_of
 from evpr.core.preprocess import frame_grid, preprocess_event_frames, preprocess_images
 from evpr.core.scoring import candidate_sq_distances, reorder_top
 from evpr.datasets.format import Dataset, Sample
@@ -168,7 +169,7 @@ def embed_samples(
             r, c = branch(torch.from_numpy(x).to(device))
             retr.append(r.float().cpu().numpy())
             cls.append(c.float().cpu().numpy())
-    latlon = np.array([[s.lat, s.lon] for s in samples], dtype=np.float64).reshape(-1, 2)
+    latlon = latlon_of(samples)
     if not samples:
         return Embeddings(np.zeros((0, 0), np.float32), np.zeros((0, 0), np.float32), latlon)
     return Embeddings(

@@ -17,6 +17,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from evpr.core.geo import latlon_of
 from evpr.core.scoring import candidate_sq_distances, fused_costs
 from evpr.datasets.format import Sample
 from evpr.sequence import Observation, SequenceParams, rank_last
@@ -100,7 +101,7 @@ def sequence_rankings(
     routes: dict[str, int] = {}
     db_route = np.array([routes.setdefault(s.traverse, len(routes)) for s in db], np.int64)
     db_pos = np.array([s.index for s in db], np.float64)
-    db_ll = np.array([[s.lat, s.lon] for s in db], np.float64).reshape(-1, 2)
+    db_ll = latlon_of(db)
     out: dict[str, np.ndarray] = {}
     for t, samples in queries.items():
         short = np.asarray(retrieved[t], dtype=np.int64)

@@ -13,16 +13,12 @@ from __future__ import annotations
 import numpy as np
 
 from evpr.core.errors import DatasetError
-from evpr.datasets.format import Dataset, Sample
+from evpr.core.geo import latlon_of
+from evpr.datasets.format import Dataset
 from evpr.learning.evaluation import protocol
 
 #: The databases an evaluation can score against (see the module docstring).
 DATABASES = ("stretch", "route")
-
-
-def latlon(samples: list[Sample]) -> np.ndarray:
-    """float64 (N, 2) positions in degrees of ``samples``."""
-    return np.array([[s.lat, s.lon] for s in samples], dtype=np.float64).reshape(-1, 2)
 
 
 class Split:
@@ -51,7 +47,7 @@ class Split:
         self.db = ds.samples(protocol.DATABASE_TRAVERSE, db_split)
         self.queries = {t: ds.samples(t, split) for t in ds.traverses}
         self.queries = {t: q for t, q in self.queries.items() if q}
-        self.latlon = {t: latlon(q) for t, q in self.queries.items()}
+        self.latlon = {t: latlon_of(q) for t, q in self.queries.items()}
         self.scenario = {t: protocol.scenario_of(t) for t in self.queries}
         self.scenarios = protocol.order_scenarios(self.scenario.values())
 
@@ -75,7 +71,7 @@ def score(sp: Split, ranked: dict[str, np.ndarray]) -> dict[str, dict]:
     """Per-traverse and per-scenario (pooled) results of one method's rankings
     (traverse -> int (Q, K) database rows, best first)."""
     out: dict[str, dict] = {"traverses": {}, "scenarios": {}}
-    db_ll = latlon(sp.db)
+    db_ll = latlon_of(sp.db)
     for t, r in ranked.items():
         out["traverses"][t] = protocol.score_ranking(r, sp.latlon[t], db_ll).to_dict()
     for sc in sp.scenarios:
@@ -91,7 +87,7 @@ def score(sp: Split, ranked: dict[str, np.ndarray]) -> dict[str, dict]:
 
 def chance(sp: Split) -> dict[str, dict]:
     """Chance Recall@N per traverse and per scenario (pooled), keys as in the JSON."""
-    db_ll = latlon(sp.db)
+    db_ll = latlon_of(sp.db)
     trav = {t: protocol.chance_of(sp.latlon[t], db_ll) for t in sp.queries}
     scen = {}
     for sc in sp.scenarios:

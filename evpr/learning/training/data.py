@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from evpr.core.atomic import atomic_path
 from evpr.core.errors import EmptyWindowError, EvprError
-from evpr.core.geo import MATCH_RADIUS_M, pairwise_m
+from evpr.core.geo import MATCH_RADIUS_M, latlon_of, pairwise_m
 from evpr.core.preprocess import preprocess_event_frames, preprocess_images, resize_to_input
 from evpr.datasets.format import Dataset, Sample
 from evpr.events.edges import EdgeConfig, frame_edges, image_edges, pack_edges, unpack_edges
@@ -250,11 +250,6 @@ def random_crop(img: np.ndarray, rng: np.random.Generator, min_scale: float = 0.
     return img[y0 : y0 + ch, x0 : x0 + cw]
 
 
-def latlon(samples: list[Sample]) -> np.ndarray:
-    """(N, 2) float64 degrees."""
-    return np.array([[s.lat, s.lon] for s in samples], dtype=np.float64).reshape(-1, 2)
-
-
 @dataclass
 class TripletSet:
     """Anchors, their positive and their negative pool (database-modality images).
@@ -310,7 +305,7 @@ def build_triplets(
         pool = pools[pname]
         if not cand or not pool:
             continue
-        d = pairwise_m(latlon(cand), latlon(pool))  # (A, P)
+        d = pairwise_m(latlon_of(cand), latlon_of(pool))  # (A, P)
         if same_mod:
             for i, s in enumerate(cand):  # never the identical input
                 for j, p in enumerate(pool):

@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from evpr.core.geo import latlon_of
 from evpr.core.recall import DEFAULT_NS, rank_by_distance, recall_at_n, rerank
-from evpr.learning.training.data import EvalSplit, InputStore, latlon
+from evpr.learning.training.data import EvalSplit, InputStore
 from evpr.learning.training.mining import embed
 
 #: Re-ranking depths compared on val (as ``evpr evaluate --rerank-k auto`` compares them).
@@ -67,7 +68,7 @@ def validate(
     db_retr, db_cls = embed(
         model.image_branch, store, split.database, database_modality, device, batch_size, amp
     )
-    db_ll = latlon(split.database)
+    db_ll = latlon_of(split.database)
     res: dict[str, Any] = {"retrieval": {}, "hybrid": {}, "rerank_k": int(rerank_k)}
     ks = sorted({k for k in RERANK_KS if k <= len(split.database)} | {int(rerank_k)})
     r1_by_k: dict[int, list[float]] = {k: [] for k in ks}
@@ -75,7 +76,7 @@ def validate(
         q_retr, q_cls = embed(
             model.event_branch, store, qs, query_modality, device, batch_size, amp
         )
-        q_ll = latlon(qs)
+        q_ll = latlon_of(qs)
         ranked = rank_by_distance(q_retr, db_retr, max(max(ns), *ks))
         kmax = min(max(ks), ranked.shape[1])
         all_scores = rerank_logits(model, q_cls, db_cls[ranked[:, :kmax]], device, batch_size)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from evpr.core.errors import EvprError
-from evpr.core.geo import pairwise_m
+from evpr.core.geo import latlon_of, pairwise_m
 from evpr.core.preprocess import default_spec
 from evpr.datasets.format import Dataset
 from evpr.events.frame import FrameConfig
@@ -14,7 +14,6 @@ from evpr.learning.training.data import (
     InputStore,
     build_eval_split,
     build_triplets,
-    latlon,
     random_crop,
 )
 
@@ -33,7 +32,7 @@ def test_triplets_database_positives(store):
     assert {a.traverse for a in tr.anchors} == set(ds.traverses)  # anchors from every traverse
     assert all(a.split == "train" for a in tr.anchors)
     pool = tr.pools["daytime"]
-    d = pairwise_m(latlon(tr.anchors), latlon(pool))
+    d = pairwise_m(latlon_of(tr.anchors), latlon_of(pool))
     np.testing.assert_array_less(d[np.arange(len(tr)), tr.positive], 10.0 + 1e-6)
     for i in range(len(tr)):  # negatives are farther than the 35 m evaluation radius
         assert (d[i][tr.far[i]] > 35.0).all() and (d[i][~tr.far[i]] <= 35.0).all()

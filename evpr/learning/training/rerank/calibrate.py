@@ -23,10 +23,11 @@ import torch
 from evpr.confidence.calibrator import TARGET_PRECISION
 from evpr.confidence.fitting import fit_calibration
 from evpr.confidence.ranked import RANKED_DEPTH, Database, Policy, RankedSplit
+from evpr.core.geo import latlon_of
 from evpr.core.recall import rank_by_distance
 from evpr.core.scoring import candidate_sq_distances
 from evpr.events.edges import shortlist_edge_costs
-from evpr.learning.training.data import InputStore, latlon
+from evpr.learning.training.data import InputStore
 from evpr.learning.training.rerank.evaluate import ValSet, head_features, shortlist_logits
 from evpr.learning.training.rerank.features import FeatureCache
 
@@ -45,7 +46,7 @@ def _database(train_db: FeatureCache, keep: np.ndarray, val_db: FeatureCache) ->
     samples = [train_db.samples[i] for i in keep] + list(val_db.samples)
     in_val = np.r_[np.zeros(len(keep), bool), np.ones(len(val_db), bool)]
     pos = np.array([s.index for s in samples], dtype=np.float64)
-    return Database.around_stretch(latlon(samples), pos, in_val)
+    return Database.around_stretch(latlon_of(samples), pos, in_val)
 
 
 @torch.no_grad()
@@ -91,13 +92,12 @@ def calibration_maps(
             if db_edges is not None:
                 edge = shortlist_edge_costs(q_edges[rows], db_edges, ranked, store.edge_config)
             splits.append(
-                RankedSplit(
-                    query_latlon=latlon(qs),
-                    query_t_s=np.array([s.t_us / 1e6 for s in qs]),
-                    ranked=ranked,
-                    sq_dist=candidate_sq_distances(q_desc, desc, ranked).astype(np.float64),
-                    logits=shortlist_logits(reranker, q, d_cls, ranked).astype(np.float64),
-                    edge=None if edge is None else edge.astype(np.float64),
+                RankedSplit.of_shortlists(
+                    qs,
+                    ranked,
+                    candidate_sq_distances(q_desc, desc, ranked),
+                    shortlist_logits(reranker, q, d_cls, ranked),
+                    edge,
                 )
             )
         out.append((splits, _database(train_db, keep, val.db)))

@@ -17,11 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from evpr.core.geo import pairwise_m
+from evpr.core.geo import latlon_of, pairwise_m
 from evpr.core.recall import DEFAULT_NS, rank_by_distance, recall_at_n
 from evpr.core.scoring import candidate_sq_distances, choose_fusion, reorder_top, rerank_order
 from evpr.events.edges import EdgeConfig, shortlist_edge_costs
-from evpr.learning.training.data import latlon
 from evpr.learning.training.rerank.features import FeatureCache
 from evpr.learning.training.rerank.shortlists import near_far_auc
 
@@ -53,13 +52,13 @@ class ValSet:
         L = min(max(DEFAULT_NS), len(db))
         trav = np.array([s.traverse for s in queries.samples])
         rows, ranked, sq, gt = {}, {}, {}, {}
-        db_ll = latlon(db.samples)
+        db_ll = latlon_of(db.samples)
         for t in dict.fromkeys(trav.tolist()):
             r = np.flatnonzero(trav == t)
             rk = rank_by_distance(queries.desc[r], db.desc, L)
             rows[t], ranked[t] = r, rk
             sq[t] = candidate_sq_distances(queries.desc[r], db.desc, rk)
-            gt[t] = pairwise_m(latlon([queries.samples[i] for i in r]), db_ll) <= radius_m
+            gt[t] = pairwise_m(latlon_of([queries.samples[i] for i in r]), db_ll) <= radius_m
         edge = None
         if edges is not None:
             q_edges, db_edges = edges
@@ -132,7 +131,7 @@ def validate_rerank(
         edge_weights = (0.0,)
     q_cls = head_features(q_head, val.queries, device)
     d_cls = head_features(d_head, val.db, device)
-    db_ll = latlon(val.db.samples)
+    db_ll = latlon_of(val.db.samples)
     depths = sorted({min(int(k), len(val.db)) for k in depths})
     kmax = max(depths)
     logits, labels = {}, []
@@ -157,7 +156,7 @@ def validate_rerank(
     res: dict[str, Any] = {"retrieval": {}, "hybrid": {}}
     k, w, e = choice["depth"], choice["distance_weight"], choice["edge_weight"]
     for t, rows in val.rows.items():
-        q_ll = latlon([val.queries.samples[i] for i in rows])
+        q_ll = latlon_of([val.queries.samples[i] for i in rows])
         rk = val.ranked[t]
         hy = reorder_top(rk, logits[t][:, :k], val.sq_dist[t], w, edge(t, k), e)
         for name, ranking in (("retrieval", rk), ("hybrid", hy)):

@@ -19,10 +19,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from evpr.core.errors import EvprError
+from evpr.core.geo import latlon_of
 from evpr.core.scoring import DISTANCE_WEIGHTS, candidate_sq_distances
 from evpr.datasets.format import Dataset
 from evpr.learning.model.network import CrossModalNet, calibrate_batchnorm
-from evpr.learning.training.data import InputStore, latlon
+from evpr.learning.training.data import InputStore
 from evpr.learning.training.loop import warmup_cosine
 from evpr.learning.training.rerank.calibrate import calibrate
 from evpr.learning.training.rerank.config import RerankConfig
@@ -107,7 +108,7 @@ class RerankStage:
             pos = {(s.traverse, s.index): j for j, s in enumerate(pool)}
             exclude = np.array([pos.get((s.traverse, s.index), -1) for s in queries])
         self.short: Shortlists = mine_shortlists(
-            self.q.desc, self.db.desc, latlon(queries), latlon(pool), cfg.shortlist_k,
+            self.q.desc, self.db.desc, latlon_of(queries), latlon_of(pool), cfg.shortlist_k,
             cfg.radius_m, exclude, cfg.pos_radius_m,
         )  # fmt: skip
         log.info(
