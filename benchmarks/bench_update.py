@@ -46,7 +46,7 @@ def main() -> int:
     from evpr.runtime.index_store import IndexStore
     from evpr.runtime.models import ModelBundle
     from index_builder.assemble import assemble, make_index, train_index
-    from index_builder.build import model_identity
+    from index_builder.identity import model_identity
     from index_builder.sources import ImageRecord
     from index_builder.update import add, remove
     from model_export.export import main as export_main

@@ -9,7 +9,6 @@ the FAISS index on a sample if it needs training -> stream the shards into
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -17,13 +16,13 @@ from typing import Any
 
 import numpy as np
 
-from evpr.core.errors import EvprError, IndexDirError, ModelError
-from evpr.events.edges import EdgeConfig
-from evpr.runtime.index_store import EdgeLayout, read_manifest, sha256_file
+from evpr.core.errors import IndexDirError
+from evpr.runtime.index_store import EdgeLayout, sha256_file
 from index_builder.assemble import assemble, make_index
 from index_builder.atomic import cleanup_stale, sigterm_raises, staged_dir
 from index_builder.embed import SKIP_HINT, embed_all
-from index_builder.shards import WorkDir, default_work_dir
+from index_builder.identity import model_identity, up_to_date, work_key
+from index_builder.shards import WorkDir, default_work_dir, read_shards, train_sample
 from index_builder.sources import (
     BadImageError,
     ImageRecord,
@@ -42,34 +41,6 @@ DEFAULT_OUT = Path("demo/index")
 # PCA took 169 CPU s on 4096 vectors and did not finish in 13 CPU min on 8192 (bench_index.py).
 TRAIN_BYTES = 1 << 29
 TRAIN_MAX = 100_000
-
-
-def model_identity(models: Path) -> dict[str, Any]:
-    """model.json, its sha256 and the sha256 of each model file it lists (hashed here)."""
-    path = models / "model.json"
-    try:
-        model_json = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{path}: missing (not a MODEL_DIR written by 'evpr export')") from None
-    except (OSError, ValueError) as exc:
-        raise ModelError(f"{path}: unreadable JSON ({exc})") from None
-    listed = model_json.get("files") or {}
-    if "image_branch.onnx" not in listed:
-        raise ModelError(f"{path}: 'files' does not list image_branch.onnx")
-    files = {}
-    for name, recorded in sorted(listed.items()):
-        f = models / name
-        if not f.is_file():
-            raise ModelError(f"{f}: missing (listed in {path})")
-        files[name] = sha256_file(f)
-        if recorded and files[name] != recorded:
-            raise ModelError(f"{f}: sha256 differs from {path} (modified after export?)")
-    return {
-        "dir": str(models),
-        "model_json": model_json,
-        "model_json_sha256": sha256_file(path),
-        "files": files,
-    }
 
 
 def _records(
@@ -109,64 +80,6 @@ def _check_factory(factory: str, search_params: str | None, dim: int) -> None:
             raise IndexDirError(
                 f"bad --search-params {search_params!r} for {factory!r} ({msg})"
             ) from None
-
-
-def _up_to_date(
-    out: Path, ident: dict, source: dict, factory: str, search_params: str | None = None
-) -> bool:
-    """True when ``out`` is an index of these images, models and factory; raises when it is
-    something else (so that nothing is replaced without ``--overwrite``)."""
-    try:
-        m = read_manifest(out)
-    except IndexDirError as exc:
-        raise IndexDirError(
-            f"{out} exists and is not a valid index ({exc}); pass --overwrite"
-        ) from None
-    diffs = []
-    if (m.get("models") or {}).get("files") != ident["files"]:
-        diffs.append("models")
-    if (m.get("source") or {}).get("fingerprint") != source["fingerprint"]:
-        diffs.append("images")
-    if m.get("factory") != factory:
-        diffs.append(f"factory ({m.get('factory')!r})")
-    if search_params is not None and m.get("search_params") != search_params:
-        diffs.append(f"search parameters ({m.get('search_params')!r})")
-    if "edges" not in m:
-        log.warning(
-            "%s has no edge maps (built before the edge check): the edge check is unavailable "
-            "for it; pass --overwrite to rebuild it with them",
-            out,
-        )
-    elif (m["edges"] or {}).get("config") != _edge_config(ident["model_json"]):
-        diffs.append("edge-check parameters")
-    if diffs:
-        raise IndexDirError(
-            f"{out} exists, built with different {', '.join(diffs)}; pass --overwrite to rebuild"
-        )
-    return True
-
-
-def _edge_config(model_json: dict[str, Any]) -> dict[str, Any] | None:
-    """The edge-check parameters ``model.json`` gives (as ``ModelBundle.edge_config``, as a
-    dict), or None when its ``edge_check`` is invalid (loading the models says why)."""
-    d = model_json.get("edge_check")
-    try:
-        return (EdgeConfig.from_dict(d) if isinstance(d, dict) else EdgeConfig()).to_dict()
-    except (EvprError, TypeError):
-        return None
-
-
-def _train_sample(work: WorkDir, counts: list[int], n: int, seed: int) -> np.ndarray:
-    """``n`` descriptors drawn uniformly without replacement across the shards."""
-    total = sum(counts)
-    pick = np.sort(np.random.default_rng(seed).choice(total, size=n, replace=False))
-    starts = np.cumsum([0, *counts])
-    out = []
-    for i, c in enumerate(counts):
-        sel = pick[(pick >= starts[i]) & (pick < starts[i] + c)] - starts[i]
-        if len(sel):
-            out.append(np.asarray(work.read(i).retr[sel], dtype=np.float32))
-    return np.concatenate(out)
 
 
 def main(
@@ -227,7 +140,7 @@ def main(
     if retr_dim:
         _check_factory(factory, search_params, int(retr_dim))
     cleanup_stale(out)
-    if out.exists() and not overwrite and _up_to_date(out, ident, source, factory, search_params):
+    if out.exists() and not overwrite and up_to_date(out, ident, source, factory, search_params):
         log.info(
             "%s is up to date (same models, images and factory); pass --overwrite to rebuild", out
         )
@@ -252,7 +165,7 @@ def main(
         _check_factory(factory, search_params, bundle.retrieval_dim)
     bundle.batch_size = batch_size  # images per ONNX Runtime call
     edges = EdgeLayout.of_bundle(bundle)
-    key = _work_key(ident, bundle, precision, source, shard_size, edges)
+    key = work_key(ident, bundle, precision, source, shard_size, edges)
     with sigterm_raises():
         work = WorkDir(Path(work_dir) if work_dir else default_work_dir(out), key, resume)
         ok = False
@@ -261,13 +174,13 @@ def main(
                 bundle, models, records, work, shard_size, batch_size, skip_bad, ray, workers,
                 threads,
             )  # fmt: skip
-            counts, bad, dims = _read_shards(work, len(records), shard_size)
+            counts, bad, dims = read_shards(work, len(records), shard_size)
             n_train = min(
                 sum(counts), train_size or min(TRAIN_MAX, max(1000, TRAIN_BYTES // (4 * dims[0])))
             )
             sample = None
             if not make_index(factory, dims[0]).is_trained:
-                sample = _train_sample(work, counts, n_train, seed)
+                sample = train_sample(work, counts, n_train, seed)
             build = {"batch_size": batch_size, "shard_size": shard_size, "threads": threads}
             extra = _manifest_extra(ident, bundle, precision, source, bad, build, stats)
             manifest = _write_index(
@@ -281,26 +194,6 @@ def main(
         time.perf_counter() - t_start,
     )  # fmt: skip
     return out
-
-
-def _work_key(
-    ident: dict[str, Any],
-    bundle: Any,
-    precision: str,
-    source: dict[str, Any],
-    shard_size: int,
-    edges: EdgeLayout,
-) -> dict[str, Any]:
-    """What the shards of a work directory are valid for: the models, the runtime, the images,
-    the shard size and the edge maps' layout."""
-    return {
-        "models": ident["files"],
-        "precision": getattr(bundle, "precision", precision),
-        "backend": getattr(bundle, "backend", "onnxruntime"),
-        "source": source["fingerprint"],
-        "shard_size": shard_size,
-        "edges": edges.to_manifest(),  # model.json's edge_check is not in the graphs' hashes
-    }
 
 
 def _embed(
@@ -375,25 +268,6 @@ def _check_args(
         raise IndexDirError(
             "--workers sets the embedding actors of --ray; a local build is one process"
         )
-
-
-def _read_shards(
-    work: WorkDir, n_records: int, shard_size: int
-) -> tuple[list[int], list, tuple[int, int]]:
-    """(descriptors in each shard, the images skipped, (retrieval, classification) widths) of
-    the embedded shards; an error when none of the ``n_records`` images could be read."""
-    n_shards = (n_records + shard_size - 1) // shard_size
-    metas = [work.read_meta(i) for i in range(n_shards)]  # arrays stay closed
-    counts = [len(m["rows"]) for m in metas]
-    bad = [b for m in metas for b in m["bad"]]
-    if sum(counts) == 0:
-        raise IndexDirError(f"none of the {n_records} database images could be read")
-    if bad:
-        log.warning("skipped %d unreadable or missing images (listed in the manifest)", len(bad))
-    first = work.read(next(i for i, c in enumerate(counts) if c))
-    dims = (first.retr.shape[1], first.cls.shape[1])
-    del first
-    return counts, bad, dims
 
 
 def _write_index(

@@ -1,4 +1,4 @@
-"""``evpr index build|info|verify``. Nothing heavy is imported at module level."""
+"""``evpr index build|info|add|remove|verify``. Nothing heavy is imported at module level."""
 
 from __future__ import annotations
 
@@ -8,12 +8,20 @@ from pathlib import Path
 
 
 def register(subparsers) -> None:
-    """Add ``evpr index`` and its three subcommands to ``subparsers``."""
+    """Add ``evpr index`` and its subcommands to ``subparsers``."""
     p = subparsers.add_parser(
         "index", help="build, inspect, update (add, remove) and verify the database index"
     )
     sub = p.add_subparsers(dest="index_command", metavar="SUBCOMMAND", required=True)
+    _register_build(sub)
+    _register_updates(sub)
 
+
+CSV_HELP = "CSV: path,lat,lon[,id,timestamp,route,position] (a position needs a route)"
+
+
+def _register_build(sub) -> None:
+    """``evpr index build``: its sources, models and FAISS factory, runtime and resumption."""
     b = sub.add_parser(
         "build",
         help="embed a database of images and write an INDEX_DIR",
@@ -28,7 +36,7 @@ def register(subparsers) -> None:
         "--images-csv",
         type=Path,
         metavar="FILE",
-        help="CSV: path,lat,lon[,id,timestamp,route,position] (a position needs a route)",
+        help=CSV_HELP,
     )
     b.add_argument("--traverse", default="daytime", help="dataset traverse (default daytime)")
     b.add_argument("--split", default="test", help="train, val, test or all (default test)")
@@ -82,6 +90,9 @@ def register(subparsers) -> None:
     )
     b.set_defaults(func=_build)
 
+
+def _register_updates(sub) -> None:
+    """``evpr index info|add|remove|verify``: read an INDEX_DIR or write a new version of it."""
     i = sub.add_parser("info", help="summary of an INDEX_DIR")
     i.add_argument("index_dir", type=Path, metavar="INDEX_DIR")
     i.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -93,7 +104,7 @@ def register(subparsers) -> None:
         "--images-csv",
         type=Path,
         required=True,
-        help="CSV: path,lat,lon[,id,timestamp,route,position] (a position needs a route)",
+        help=CSV_HELP,
     )
     a.add_argument("--models", type=Path, required=True, metavar="MODEL_DIR")
     a.add_argument("--batch-size", type=int, default=16)

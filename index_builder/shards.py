@@ -124,3 +124,35 @@ class WorkDir:
         self._lock.close()
         if remove:
             shutil.rmtree(self.path, ignore_errors=True)
+
+
+def train_sample(work: WorkDir, counts: list[int], n: int, seed: int) -> np.ndarray:
+    """``n`` descriptors drawn uniformly without replacement across the shards."""
+    total = sum(counts)
+    pick = np.sort(np.random.default_rng(seed).choice(total, size=n, replace=False))
+    starts = np.cumsum([0, *counts])
+    out = []
+    for i, c in enumerate(counts):
+        sel = pick[(pick >= starts[i]) & (pick < starts[i] + c)] - starts[i]
+        if len(sel):
+            out.append(np.asarray(work.read(i).retr[sel], dtype=np.float32))
+    return np.concatenate(out)
+
+
+def read_shards(
+    work: WorkDir, n_records: int, shard_size: int
+) -> tuple[list[int], list, tuple[int, int]]:
+    """(descriptors in each shard, the images skipped, (retrieval, classification) widths) of
+    the embedded shards; an error when none of the ``n_records`` images could be read."""
+    n_shards = (n_records + shard_size - 1) // shard_size
+    metas = [work.read_meta(i) for i in range(n_shards)]  # arrays stay closed
+    counts = [len(m["rows"]) for m in metas]
+    bad = [b for m in metas for b in m["bad"]]
+    if sum(counts) == 0:
+        raise IndexDirError(f"none of the {n_records} database images could be read")
+    if bad:
+        log.warning("skipped %d unreadable or missing images (listed in the manifest)", len(bad))
+    first = work.read(next(i for i, c in enumerate(counts) if c))
+    dims = (first.retr.shape[1], first.cls.shape[1])
+    del first
+    return counts, bad, dims

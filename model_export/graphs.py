@@ -167,7 +167,7 @@ def graph_metadata(meta: dict[str, Any]) -> dict[str, str]:
     """The ONNX metadata_props written into every graph (values are JSON strings)."""
     return {
         "evpr.format": meta["format"],
-        "evpr.core.preprocess": json.dumps(meta["preprocess"], sort_keys=True),
+        "evpr.preprocess": json.dumps(meta["preprocess"], sort_keys=True),  # META_PREPROCESS
         "evpr.config": json.dumps(meta["config"], sort_keys=True),
         "evpr.modality": json.dumps(meta.get("modality") or {}, sort_keys=True),
         "evpr.checkpoint_sha256": meta["checkpoint"]["sha256"],

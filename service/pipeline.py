@@ -263,6 +263,37 @@ def _window_info(stream: EventStream, t_end: int, lengths: list[int], n_events: 
     }
 
 
+def _search_depths(
+    res: Resources, top_k: int, rerank_depth: int, shortlist: int
+) -> tuple[int, int]:
+    """``(depth, searched)``: the candidates ranking and a session need (the top-K, the re-ranked
+    depth, ``shortlist``), and how many to search for them and for ``p_correct``'s far
+    candidate (:data:`CALIBRATION_DEPTH`), each at most the index's size."""
+    n = len(res.index)
+    if n == 0:
+        raise IndexDirError(f"the index {res.index_dir} is empty")
+    depth = min(max(top_k, rerank_depth, shortlist), n)
+    return depth, min(max(depth, CALIBRATION_DEPTH), n)
+
+
+def _top_matches(
+    res: Resources,
+    short_ids: np.ndarray,
+    short_dist: np.ndarray,
+    scored: _Scored,
+    top: np.ndarray,
+    opts: LocalizeOptions,
+) -> tuple[list[dict], dict]:
+    """The served matches (shortlist rows ``top``, in the served order) and the location
+    estimate from them (:func:`evpr.confidence.location.estimate_location`)."""
+    matches = _matches(res, short_ids[top], short_dist[top], scored, top, bool(opts.rerank))
+    prob = sigmoid(scored.logits[top]) if opts.rerank else None
+    weights, evidence = match_weights(short_dist[top], prob)
+    lat = np.array([m["lat"] for m in matches])
+    lon = np.array([m["lon"] for m in matches])
+    return matches, estimate_location(lat, lon, weights, evidence)
+
+
 def localize_with_shortlist(
     res: Resources,
     stream: EventStream,
@@ -313,12 +344,7 @@ def localize_with_shortlist(
     t2 = time.perf_counter()
     timings["embed"] = (t2 - t1) * 1e3
 
-    n = len(res.index)
-    if n == 0:
-        raise IndexDirError(f"the index {res.index_dir} is empty")
-    depth = min(max(top_k, rerank_depth) if opts.rerank else top_k, n)
-    depth = min(max(depth, shortlist), n)  # what ranking and a session need
-    searched = min(max(depth, CALIBRATION_DEPTH), n)  # and p_correct's far candidate
+    depth, searched = _search_depths(res, top_k, rerank_depth if opts.rerank else 0, shortlist)
     short_dist, short_ids = _search(res, query, spread, searched)
     t3 = time.perf_counter()
     timings["search"] = (t3 - t2) * 1e3
@@ -339,13 +365,7 @@ def localize_with_shortlist(
     t4 = time.perf_counter()
     timings["rerank"] = (t4 - t3) * 1e3
 
-    top = order[:top_k]
-    matches = _matches(res, short_ids[top], short_dist[top], scored, top, bool(opts.rerank))
-    prob = sigmoid(scored.logits[top]) if opts.rerank else None
-    weights, evidence = match_weights(short_dist[top], prob)
-    lat = np.array([m["lat"] for m in matches])
-    lon = np.array([m["lon"] for m in matches])
-    location = estimate_location(lat, lon, weights, evidence)
+    matches, location = _top_matches(res, short_ids, short_dist, scored, order[:top_k], opts)
     t5 = time.perf_counter()
     answer = int(order[0])
     fix = _p_correct(

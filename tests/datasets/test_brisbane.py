@@ -15,7 +15,8 @@ import pytest
 
 from evpr.cli import main as cli_main
 from evpr.core.errors import DatasetError
-from evpr.datasets.brisbane import TRAVERSES, main, nearest_frames
+from evpr.datasets.brisbane import TRAVERSES, main
+from evpr.datasets.brisbane_frames import nearest_frames
 from evpr.datasets.check import check
 from evpr.datasets.format import Dataset
 from evpr.datasets.nmea import parse_line, read_nmea

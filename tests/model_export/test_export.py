@@ -70,7 +70,7 @@ def test_graphs_have_metadata_and_dynamic_axes(tiny_models: Path) -> None:
     for name, (ins, outs) in expect.items():
         model = onnx.load(str(tiny_models / name))
         props = {p.key: p.value for p in model.metadata_props}
-        assert json.loads(props["evpr.core.preprocess"]) == meta["preprocess"]
+        assert json.loads(props["evpr.preprocess"]) == meta["preprocess"]
         assert props["evpr.checkpoint_sha256"] == meta["checkpoint"]["sha256"]
         assert [i.name for i in model.graph.input] == ins
         assert [o.name for o in model.graph.output] == outs

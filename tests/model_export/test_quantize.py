@@ -36,7 +36,7 @@ def test_int8_files_and_report(int8_models: Path) -> None:
         ops = {n.op_type for n in model.graph.node}
         assert {"QuantizeLinear", "DequantizeLinear"} <= ops
         props = {p.key: p.value for p in model.metadata_props}
-        assert json.loads(props["evpr.core.preprocess"]) == meta["preprocess"]
+        assert json.loads(props["evpr.preprocess"]) == meta["preprocess"]
     q = meta["quantization"]
     assert q["calibration_split"] == "train"
     for g in q["graphs"].values():

@@ -105,7 +105,7 @@ def register(subparsers) -> None:
 def _run(args: argparse.Namespace) -> int:
     from evpr.core.errors import EvprError
     from evpr.learning.evaluation.evaluate import main
-    from evpr.learning.evaluation.tables import markdown_report
+    from evpr.learning.evaluation.report import markdown_report
 
     ckpts = {"cross_modal": args.cross_modal}
     for role in ("rgb", "aps", "events"):

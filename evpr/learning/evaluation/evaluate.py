@@ -35,7 +35,7 @@ from evpr.core.atomic import replace_dir, tmp_sibling
 from evpr.core.errors import DatasetError, EvprError, ModelError, is_int_at_least
 from evpr.core.geo import latlon_of
 from evpr.datasets.format import Dataset
-from evpr.learning.evaluation import methods, protocol, tables
+from evpr.learning.evaluation import methods, protocol, report, tables
 from evpr.learning.evaluation import sequences as seq
 from evpr.learning.evaluation.choice import Reordering, RerankChoice, rerank_choice, served_choice
 from evpr.learning.evaluation.runner import Runner
@@ -374,9 +374,9 @@ def _write(results: dict, out: Path) -> Path:
     tmp = tmp_sibling(out)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    tables.write_json(results, tmp / "results.json")
-    tables.write_markdown(results, tmp / "tables.md")
-    tables.plot_curves(results, tmp / "recall_curves.png")
+    report.write_json(results, tmp / "results.json")
+    report.write_markdown(results, tmp / "tables.md")
+    report.plot_curves(results, tmp / "recall_curves.png")
     replace_dir(tmp, out)
     log.info("wrote %s", out)
     return out

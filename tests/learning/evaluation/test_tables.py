@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from evpr.learning.evaluation import report as R
 from evpr.learning.evaluation import tables as T
 
 NS = [1, 5, 10, 15, 20, 30]
@@ -112,16 +113,16 @@ def test_missing_value_and_nan(results):
 
 
 def test_report_json_and_png_written(results, tmp_path):
-    md = T.markdown_report(results)
+    md = R.markdown_report(results)
     assert "sunset = sunset1 + sunset2" in md and "K = 20" in md
     assert "### Table II" in md and "### Table III" in md
-    j = T.write_json(results, tmp_path / "results.json")
+    j = R.write_json(results, tmp_path / "results.json")
     assert json.loads(j.read_text())["methods"]["hybrid"]["scenarios"]["night"]["recall"][
         "30"
     ] == pytest.approx(0.72)
-    m = T.write_markdown(results, tmp_path / "tables.md")
+    m = R.write_markdown(results, tmp_path / "tables.md")
     assert m.read_text().startswith("Database: the `test` split of `daytime` (123 samples)")
-    png = T.plot_curves(results, tmp_path / "curves.png")
+    png = R.plot_curves(results, tmp_path / "curves.png")
     import cv2
 
     img = cv2.imread(str(png))
@@ -132,7 +133,7 @@ def test_report_json_and_png_written(results, tmp_path):
 
 def test_error_table(results):
     assert T.error_table(results) is None  # results from before the error profile
-    assert "first answers are wrong" not in T.markdown_report(results)
+    assert "first answers are wrong" not in R.markdown_report(results)
     trav = results["methods"]["retrieval"]["traverses"]
     for i, c in enumerate(trav):
         trav[c].update(errors=3 + i, error_m=150.0 + i if i else float("nan"))
@@ -140,4 +141,4 @@ def test_error_table(results):
     assert rows[0] == ["Methods", "daytime", "sunset1", "sunset2", "night"]
     assert rows[2] == ["Ours (retrieval)", "3", "4 @ 151 m", "5 @ 152 m", "6 @ 153 m"]
     assert len(rows) == 3  # only the methods that have the fields
-    assert "### Where the first answers are wrong" in T.markdown_report(results)
+    assert "### Where the first answers are wrong" in R.markdown_report(results)
