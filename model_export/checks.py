@@ -68,16 +68,7 @@ def fp32_parity(
         ModelError: an output differs beyond the tolerance or the top-10 ranking changes.
     """
     bundle = ModelBundle.load(model_dir, threads=threads, precision="fp32")
-    rep = parity_report(
-        torch_embed(net.event_branch),
-        torch_embed(net.image_branch),
-        torch_rerank(net.reranker),
-        bundle.embed_event_inputs,
-        bundle.embed_image_inputs,
-        _bundle_rerank(bundle),
-        query.array(),
-        database.array(),
-    )
+    rep = _parity(net, bundle, query, database)
     if not rep["passed"]:
         raise ModelError(
             f"parity check of {model_dir} against its checkpoint failed: "
@@ -97,17 +88,7 @@ def int8_parity(
 ) -> dict[str, Any]:
     """The int8 branch graphs against PyTorch (figures only, nothing enforced)."""
     bundle = ModelBundle.load(model_dir, threads=threads, precision="int8")
-    return parity_report(
-        torch_embed(net.event_branch),
-        torch_embed(net.image_branch),
-        torch_rerank(net.reranker),
-        bundle.embed_event_inputs,
-        bundle.embed_image_inputs,
-        _bundle_rerank(bundle),
-        query.array(),
-        database.array(),
-        rtol=None,
-    )
+    return _parity(net, bundle, query, database, rtol=None)
 
 
 def _embed_all(bundle: ModelBundle, s: InputSet, role: str) -> np.ndarray:
@@ -178,3 +159,19 @@ def verify(model_dir: Path, dataset: Path | None = None, threads: int | None = N
     if meta.get("quantized"):
         rep["int8_parity"] = int8_parity(net, model_dir, q, d, threads)
     return rep
+
+
+def _parity(net: Any, bundle: Any, query: InputSet, database: InputSet, **kw: Any) -> dict:
+    """:func:`parity_report` of the checkpoint's branches and re-ranker against ``bundle``'s
+    graphs on the same inputs (``kw``: its tolerances)."""
+    return parity_report(
+        torch_embed(net.event_branch),
+        torch_embed(net.image_branch),
+        torch_rerank(net.reranker),
+        bundle.embed_event_inputs,
+        bundle.embed_image_inputs,
+        _bundle_rerank(bundle),
+        query.array(),
+        database.array(),
+        **kw,
+    )
