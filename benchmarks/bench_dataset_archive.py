@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.datasets.format import Dataset, DatasetWriter
+from evpr.datasets.format import Dataset
+from evpr.datasets.writer import DatasetWriter
 from evpr.events.types import make_events
 
 W, H = 346, 260

@@ -34,9 +34,10 @@ from evpr.datasets.brisbane_frames import (
     nearest_frames,
     video_frames,
 )
-from evpr.datasets.format import DEFAULT_WINDOW_US, DatasetWriter, TraverseWriter
+from evpr.datasets.format import DEFAULT_WINDOW_US
 from evpr.datasets.nmea import read_nmea
 from evpr.datasets.splits import TABLE_I_FRACTIONS, assign_splits
+from evpr.datasets.writer import DatasetWriter, TraverseWriter
 
 log = logging.getLogger(__name__)
 

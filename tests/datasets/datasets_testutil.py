@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.datasets.format import DatasetWriter
 from evpr.datasets.splits import split_by_distance
+from evpr.datasets.writer import DatasetWriter
 from evpr.events.types import make_events
 
 W, H = 346, 260

@@ -10,7 +10,8 @@ import pytest
 from evpr.core import geo
 from evpr.core.errors import DatasetError, EventValidationError
 from evpr.datasets.archive import BLOCK_EVENTS
-from evpr.datasets.format import Dataset, DatasetWriter, encode_image
+from evpr.datasets.format import Dataset
+from evpr.datasets.writer import DatasetWriter, encode_image
 from evpr.events.types import EVENT_DTYPE, make_events
 
 W, H = 346, 260

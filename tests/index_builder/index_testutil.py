@@ -14,7 +14,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from evpr.core.hashing import sha256_file
 from evpr.core.preprocess import default_spec
-from evpr.datasets.format import DatasetWriter
+from evpr.datasets.writer import DatasetWriter
 
 W, H = 32, 24  # toy network input
 GRID = 4  # average-pooled to GRID x GRID cells per channel

@@ -68,7 +68,7 @@ def generate(
 
     from evpr.datasets.altworld.events import EventModel
     from evpr.datasets.altworld.sample import LIGHTS, SampleMaker, render_traverses
-    from evpr.datasets.format import DatasetWriter
+    from evpr.datasets.writer import DatasetWriter
 
     out = Path(out)
     if not is_int_at_least(seed, 0):

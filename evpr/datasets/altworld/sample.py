@@ -98,7 +98,7 @@ def _expose(L: np.ndarray, rng: np.random.Generator, noise: float, gain_max: flo
 def _render_traverse(job: tuple) -> list[dict]:
     """Every sample of one traverse, images encoded (``.jpg`` RGB, ``.png`` APS): ``job`` =
     ``(seed, length_m, traverse index, name, [(place, split)], spacing_m)``."""
-    from evpr.datasets.format import encode_image
+    from evpr.datasets.writer import encode_image
 
     seed, length_m, ti, name, layout, spacing = job
     maker = SampleMaker(seed, length_m)

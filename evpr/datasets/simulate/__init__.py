@@ -93,11 +93,11 @@ def simulate(
         DatasetError: unknown preset, traverse or randomisation, too few places, a negative
             seed, fewer than one worker.
     """
-    from evpr.datasets.format import DatasetWriter
     from evpr.datasets.simulate import generate as G
     from evpr.datasets.simulate import route as R
     from evpr.datasets.simulate.randomise import draw, randomisation
     from evpr.datasets.simulate.worldgen import build_world
+    from evpr.datasets.writer import DatasetWriter
 
     out = Path(out)
     p, trav = _checked(preset, seed, workers, traverses)

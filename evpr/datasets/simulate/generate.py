@@ -156,7 +156,7 @@ def _render_chunk(chunk: list[tuple[str, int, float]]) -> list[dict]:
     r, exts = _SHARED["renderer"], _SHARED.get("encode")
     out = [r.sample(t, i, s) for t, i, s in chunk]
     if exts:  # encode in the worker: the parent only writes bytes (and the pipe carries less)
-        from evpr.datasets.format import encode_image
+        from evpr.datasets.writer import encode_image
 
         for res in out:
             res["rgb"], res["aps"] = (
