@@ -66,9 +66,10 @@ def test_cli_registers_every_stage() -> None:
         assert name in out.stdout
 
 
-def _imported_modules(path: Path, package: str) -> set[str]:
-    """The ``package.*`` modules that ``path`` imports anywhere: at the top, inside functions
-    and under ``TYPE_CHECKING`` alike (a deferred import hides a cycle, it does not remove it)."""
+def _imported_modules(path: Path, *packages: str) -> set[str]:
+    """The ``package.*`` modules of ``packages`` that ``path`` imports anywhere: at the top,
+    inside functions and under ``TYPE_CHECKING`` alike (a deferred import hides a cycle, it
+    does not remove it)."""
     import ast
 
     found: set[str] = set()
@@ -78,7 +79,8 @@ def _imported_modules(path: Path, package: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             found.add(node.module)
             found.update(f"{node.module}.{a.name}" for a in node.names)
-    return {m for m in found if m.startswith(package + ".")}
+    prefixes = tuple(p + "." for p in packages)
+    return {m for m in found if m.startswith(prefixes)}
 
 
 #: Every package of the project (a folder with an ``__init__.py``, tests aside).
@@ -179,7 +181,7 @@ def test_layer_imports_only_layers_below(layer: str) -> None:
     for module, path in sorted(_all_modules().items()):
         if _layer_of(module) != layer:
             continue
-        for name in sorted(set().union(*(_imported_modules(path, r) for r in ROOTS))):
+        for name in sorted(_imported_modules(path, *ROOTS)):
             target = _layer_of(name)
             if target is not None and target not in allowed:
                 bad.append(f"{module} imports {name} ({target})")
