@@ -8,7 +8,9 @@ without any learning library.
 
 :func:`fit_with_threshold` also chooses the fix threshold for a target precision, on
 cross-fitted probabilities (each fold's probability comes from a calibrator that did not see
-it), so the threshold is not chosen on the very fit it thresholds.
+it), so the threshold is not chosen on the very fit it thresholds; given the off-map
+examples and a budget (:data:`OFF_MAP_BUDGET`), it is raised until no more than that share of
+them would get a fix (:func:`fix_threshold`).
 """
 
 from __future__ import annotations
@@ -26,6 +28,9 @@ FORMAT = "evpr-calibrator/1"
 RIDGE = 1.0
 #: The precision a fix must reach on val unless told otherwise (issue: 0.99).
 TARGET_PRECISION = 0.99
+#: The most of the off-map examples a fix threshold may let through (issue: <= 1 % of the
+#: queries from off the map get a fix), besides the target precision.
+OFF_MAP_BUDGET = 0.01
 
 
 def sigmoid(x: np.ndarray) -> np.ndarray:
@@ -199,6 +204,38 @@ def threshold_for_precision(
     return float(max(0.5, ps[ok[-1]]))
 
 
+def threshold_for_off_map(p_off: np.ndarray, budget: float) -> float:
+    """The lowest threshold that lets at most ``budget`` (a share, 0..1) of the off-map
+    examples' probabilities ``p_off`` through (``p >= t``); 0 when there are none."""
+    p = np.sort(np.asarray(p_off, dtype=np.float64))[::-1]
+    allowed = int(np.floor(float(budget) * len(p) + 1e-9))
+    if allowed >= len(p):
+        return 0.0
+    return float(min(1.0, np.nextafter(p[allowed], np.inf)))
+
+
+def fix_threshold(
+    p: np.ndarray,
+    y: np.ndarray,
+    target: float,
+    weight: np.ndarray | None = None,
+    off_map: np.ndarray | None = None,
+    off_map_budget: float | None = None,
+) -> dict[str, float]:
+    """``{"threshold", "threshold_precision", "threshold_off_map"}``: the fix threshold of
+    cross-fitted probabilities ``p``, the higher of :func:`threshold_for_precision` (``target``
+    over every example, ``weight``-ed) and :func:`threshold_for_off_map` (at most
+    ``off_map_budget`` of the examples ``off_map`` fixed; none: no such bound)."""
+    t_prec = threshold_for_precision(p, y, target, weight)
+    t_off = 0.0
+    if off_map is not None and off_map_budget is not None and np.any(off_map):
+        t_off = threshold_for_off_map(
+            np.asarray(p)[np.asarray(off_map, dtype=bool)], off_map_budget
+        )
+    return {"threshold": max(t_prec, t_off), "threshold_precision": t_prec,
+            "threshold_off_map": t_off}  # fmt: skip
+
+
 def fit_with_threshold(
     x: np.ndarray,
     y: np.ndarray,
@@ -206,21 +243,26 @@ def fit_with_threshold(
     target_precision: float = TARGET_PRECISION,
     info: dict[str, Any] | None = None,
     weight: np.ndarray | None = None,
+    off_map: np.ndarray | None = None,
+    off_map_budget: float | None = None,
 ) -> Calibrator:
     """:func:`fit_logistic` on everything (``weight``: per-example weights, of the fit and of
-    the precision), with the fix threshold for ``target_precision`` chosen on cross-fitted
-    probabilities (:func:`cross_fitted`); ``info`` is kept with it (what it was fitted on)."""
+    the precision), with the fix threshold for ``target_precision`` (and at most
+    ``off_map_budget`` of the examples ``off_map`` fixed) chosen on cross-fitted probabilities
+    (:func:`cross_fitted`, :func:`fix_threshold`); ``info`` is kept with it (what it was
+    fitted on)."""
     y = np.asarray(y, dtype=bool)
     folds = int(min(5, y.sum(), (~y).sum()))
     if folds >= 2:
         oof = cross_fitted(x, y, names, folds, weight=weight)
     else:
         oof = fit_logistic(x, y, names, weight=weight).predict(x)
-    t = threshold_for_precision(oof, y, target_precision, weight)
+    chosen = fix_threshold(oof, y, target_precision, weight, off_map, off_map_budget)
     cal = fit_logistic(x, y, names, weight=weight)
     extra = {
-        "threshold": t,
+        **chosen,
         "target_precision": float(target_precision),
+        **({"off_map_budget": float(off_map_budget)} if off_map_budget is not None else {}),
         "examples": int(len(y)),
         "right": int(y.sum()),
         **(info or {}),

@@ -15,6 +15,14 @@ traverse on the whole database, and per half one without it: the off-map queries
 the rest of the stretch (the robot enters the map, or is carried from its end to its start);
 the sequence estimate is labelled the same way (:mod:`evpr.confidence.sessions`; the
 rankings and databases: :mod:`evpr.confidence.ranked`). Nothing here looks at the test split.
+
+The fix threshold of a calibrator is the lowest that reaches the target precision; a sequence
+calibrator's is also raised until at most :data:`~evpr.confidence.calibrator.OFF_MAP_BUDGET`
+(1 %) of its off-map examples would get a fix. Single bursts get no such bound: their off-map
+examples are too few to estimate a 1 % tail from, and on the demo route the bound cut the test
+fixes from 224 to 14 of 600 to spare 2 of 554 off-map fixes, already under 1 %
+(docs/confidence.md,
+"The off-map budget").
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from evpr.confidence.calibrator import TARGET_PRECISION, fit_with_threshold
+from evpr.confidence.calibrator import OFF_MAP_BUDGET, TARGET_PRECISION, fit_with_threshold
 from evpr.confidence.features import (
     BURST_RERANK,
     BURST_RETRIEVAL,
@@ -51,9 +59,9 @@ TOP_K = 10
 #: at their full weight a single burst's p_correct is under-confident on the map (demo route:
 #: ECE 0.19 at 1/2, 0.08 at 1/5; docs/confidence.md).
 OFF_MAP_SHARE = 0.2
-#: The sequence calibrator's two factors (:mod:`evpr.confidence.product`), whether the robot
-#: is on the map at all and whether the estimate is the right place of it, each read every
-#: feature: splitting them (history cost and burst gap for the first, the belief for the
+#: The sequence calibrators have two factors (:mod:`evpr.confidence.product`), whether the
+#: robot is on the map at all and whether the estimate is the right place of it, each read
+#: every feature: splitting them (history cost and burst gap for the first, the belief for the
 #: second) gave 2-6x the off-map false fixes on the whole route (docs/confidence.md).
 SEQUENCE_ON_MAP = SEQUENCE
 SEQUENCE_PLACE = SEQUENCE
@@ -106,15 +114,20 @@ def fit_calibration(
     where: str,
     target_precision: float = TARGET_PRECISION,
     sequence_methods: tuple[str, ...] = ("seqslam", "hmm"),
+    off_map_budget: float | None = OFF_MAP_BUDGET,
 ) -> dict[str, Any]:
     """``model.json``'s ``calibration`` block: ``{"retrieval", "rerank", "sequence": {"<method>_
-    <costs>": ...}}``, each a :class:`~evpr.confidence.calibrator.Calibrator` dict (the sequence
-    ones :class:`~evpr.confidence.product.ProductCalibrator`, when there are off-map examples
-    and both right and wrong answers on the map) with its fix
-    threshold for ``target_precision`` and what it was fitted on (``where``), from the
+    <costs>": ...}}``, each a :class:`~evpr.confidence.calibrator.Calibrator` dict (a
+    sequence one a :class:`~evpr.confidence.product.ProductCalibrator` when there are off-map
+    examples and both right and wrong answers on the map) with its fix threshold for
+    ``target_precision`` (the sequence ones also for ``off_map_budget``: the most of the
+    off-map examples they may fix; None: no bound), and what it was fitted on (``where``),
+    from the
     examples of every ``(splits, database)`` of ``maps`` (databases of several sizes); a
     calibrator whose answers were all right or all wrong is left out, and ``skipped`` says so."""
     out: dict[str, Any] = {"target_precision": float(target_precision), "fitted_on": where}
+    if off_map_budget is not None:
+        out["off_map_budget"] = float(off_map_budget)
     sequence: dict[str, Any] = {}
     skipped: dict[str, str] = {}
     scored = all(sp.logits is not None for splits, _ in maps for sp in splits)
@@ -134,9 +147,10 @@ def fit_calibration(
         weight = off_map_weight(off, OFF_MAP_SHARE)
         if names == SEQUENCE and off.any() and y[~off].any() and not y[~off].all():
             cal = fit_product_with_threshold(
-                x, y, off, names, SEQUENCE_ON_MAP, SEQUENCE_PLACE, target_precision, info, weight
-            )
-        else:
+                x, y, off, names, SEQUENCE_ON_MAP, SEQUENCE_PLACE, target_precision, info,
+                weight, off_map_budget,
+            )  # fmt: skip
+        else:  # single bursts: one logistic, its threshold for the precision alone (module doc)
             cal = fit_with_threshold(x, y, names, target_precision, info, weight)
         target[key.rsplit("/", 1)[-1]] = cal.to_dict()
 

@@ -32,8 +32,8 @@ from evpr.confidence.calibrator import (
     Calibrator,
     feature_rows,
     fit_logistic,
+    fix_threshold,
     stratified_folds,
-    threshold_for_precision,
 )
 from evpr.core.errors import EvprError
 
@@ -136,10 +136,12 @@ def fit_product_with_threshold(
     target_precision: float = TARGET_PRECISION,
     info: dict[str, Any] | None = None,
     weight: np.ndarray | None = None,
+    off_map_budget: float | None = None,
 ) -> ProductCalibrator:
-    """:func:`fit_product` on everything, with the fix threshold for ``target_precision``
-    chosen on cross-fitted probabilities (folds stratified by right and off the map, so each
-    fit sees all of them), as :func:`~evpr.confidence.calibrator.fit_with_threshold` does."""
+    """:func:`fit_product` on everything, with the fix threshold for ``target_precision`` (and
+    at most ``off_map_budget`` of the off-map examples fixed) chosen on cross-fitted
+    probabilities (folds stratified by right and off the map, so each fit sees all of them),
+    as :func:`~evpr.confidence.calibrator.fit_with_threshold` does."""
     y = np.asarray(right, dtype=bool)
     off = np.asarray(off_map, dtype=bool)
     w = np.ones(len(y)) if weight is None else np.asarray(weight, dtype=np.float64)
@@ -158,8 +160,9 @@ def fit_product_with_threshold(
         oof = fit_product(x, y, off, names, on_map_names, place_names, w).predict(x)
     cal = fit_product(x, y, off, names, on_map_names, place_names, w)
     extra = {
-        "threshold": threshold_for_precision(oof, y, target_precision, w),
+        **fix_threshold(oof, y, target_precision, w, off, off_map_budget),
         "target_precision": float(target_precision),
+        **({"off_map_budget": float(off_map_budget)} if off_map_budget is not None else {}),
         "examples": int(len(y)),
         "right": int(y.sum()),
         **(info or {}),

@@ -9,6 +9,8 @@ from evpr.confidence.calibrator import (
     Calibrator,
     fit_logistic,
     fit_with_threshold,
+    fix_threshold,
+    threshold_for_off_map,
     threshold_for_precision,
 )
 from evpr.confidence.metrics import confidence_report, expected_calibration_error
@@ -74,3 +76,46 @@ def test_fit_with_threshold_holds_its_precision_out_of_sample():
     cal = fit_with_threshold(x[:3000], y[:3000], ("a", "b"), target_precision=0.95)
     rep = confidence_report(cal.predict(x[3000:]), y[3000:], cal.threshold)
     assert rep["fix_precision"] >= 0.93 and rep["fixes"] > 500
+
+
+def test_threshold_for_off_map_lets_at_most_the_budget_through():
+    p_off = np.array([0.99, 0.97, 0.95, 0.9, 0.5, 0.4, 0.3, 0.2, 0.1, 0.0])
+    t = threshold_for_off_map(p_off, 0.1)  # one of ten may pass: the 0.99 one, not the 0.97
+    assert 0.97 < t <= 0.99 and (p_off >= t).sum() == 1
+    assert (p_off >= threshold_for_off_map(p_off, 0.0)).sum() == 0
+    assert threshold_for_off_map(p_off, 1.0) == 0.0  # no bound
+    assert threshold_for_off_map(np.zeros(0), 0.01) == 0.0
+    assert threshold_for_off_map(np.ones(3), 0.0) == 1.0  # nothing can pass: never above 1
+
+
+def test_fix_threshold_is_the_higher_of_precision_and_off_map_budget():
+    p = np.array([0.99, 0.98, 0.97, 0.96, 0.9, 0.8])
+    y = np.array([1, 0, 1, 1, 1, 0], bool)
+    off = np.array([0, 1, 0, 0, 0, 1], bool)  # the wrong 0.98 is an off-map example
+    loose = fix_threshold(p, y, 0.75)
+    assert loose["threshold"] == loose["threshold_precision"] == 0.9
+    tight = fix_threshold(p, y, 0.75, off_map=off, off_map_budget=0.0)
+    assert tight["threshold_precision"] == 0.9 and tight["threshold"] == tight["threshold_off_map"]
+    assert 0.98 < tight["threshold"] <= 0.99  # the off-map 0.98 no longer passes
+
+
+def test_off_map_budget_holds_out_of_sample():
+    """Off-map draws that score like on-map ones (only the first feature, shifted, tells them
+    apart): at a loose precision target nearly half of new off-map draws get a fix; with a
+    budget of 1 % about that share does."""
+    rng = np.random.default_rng(7)
+
+    def draws(n):
+        off = rng.random(n) < 0.2
+        x = rng.normal(size=(n, 2)) + np.where(off[:, None], [0.0, 0.0], [1.0, 0.0])
+        y = ~off & (rng.random(n) < 1 / (1 + np.exp(-(4 * x[:, 1] + 3))))
+        return x, y, off
+
+    x, y, off = draws(6000)
+    xt, _, offt = draws(6000)
+    free = fit_with_threshold(x, y, ("a", "b"), 0.8)
+    capped = fit_with_threshold(x, y, ("a", "b"), 0.8, off_map=off, off_map_budget=0.01)
+    assert capped.info["off_map_budget"] == 0.01
+    assert capped.threshold > free.threshold == free.info["threshold_precision"]
+    rate = lambda cal: (cal.predict(xt[offt]) >= cal.threshold).mean()  # noqa: E731
+    assert rate(free) > 0.3 and rate(capped) <= 0.02

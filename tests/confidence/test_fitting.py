@@ -89,9 +89,11 @@ def test_fitted_calibrators_give_off_map_queries_no_fix():
         [([_split(2), _split(3)], Database.of_stretch(_db()))], pol, "synthetic"
     )
     assert set(block) >= {"retrieval", "rerank", "sequence", "target_precision"}
+    assert block["off_map_budget"] == 0.01
     for order, rerank in (("retrieval", False), ("rerank", True)):
         cal = parse_calibrator(block[order])
         assert cal.info["policy"] == pol.to_dict() and cal.info["off_map"] > 0
+        assert "off_map_budget" not in cal.info  # single bursts: the precision alone
         x, y, off = burst_examples([_split(4)], Database.of_stretch(_db()), pol, rerank)
         fix = cal.predict(x) >= cal.threshold
         assert (fix & off & ~y).sum() <= 1, order  # <= 1 of 40 off-map queries fixed wrongly
@@ -99,6 +101,7 @@ def test_fitted_calibrators_give_off_map_queries_no_fix():
     assert {"seqslam_distance", "seqslam_fused", "hmm_distance"} <= set(block["sequence"])
     seq = parse_calibrator(block["sequence"]["seqslam_distance"])
     assert block["sequence"]["seqslam_distance"]["kind"] == "product"
+    assert seq.info["off_map_budget"] == 0.01 and seq.threshold >= seq.info["threshold_off_map"]
     x, y, off = sequence_examples(
         [_split(4)], Database.of_stretch(_db()), pol, "seqslam", False, kidnaps=False
     )
