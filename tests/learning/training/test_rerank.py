@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from evpr.core.errors import EvprError
+from evpr.core.scoring import EDGE_WEIGHTS
 from evpr.datasets.format import Dataset
 from evpr.events.edges import EdgeConfig
 from evpr.learning.model import load_checkpoint
@@ -455,9 +456,9 @@ def test_val_chooses_the_edge_weight_with_the_fused_weight(tiny_checkpoint, tiny
     ``rerank_edge_weights=[0]`` turns the check off."""
     _stage(tiny_checkpoint, tiny_dataset, tmp_path / "on", rerank_epochs=1)
     m = _metrics(tmp_path / "on" / "metrics.jsonl")[-1]
-    assert set(m["fusion"]["edge_table"]) == {"0.16", "0.32", "0.64", "1.28"}
+    assert set(m["fusion"]["edge_table"]) == {str(e) for e in EDGE_WEIGHTS if e}
     assert "0.0" not in m["fusion"]["edge_table"]["0.32"]  # not with the classifier's order
-    assert m["rerank_edge_weight"] in (0.0, 0.16, 0.32, 0.64, 1.28)
+    assert m["rerank_edge_weight"] in EDGE_WEIGHTS
     assert EdgeConfig.from_dict(m["edge_check"]) == EdgeConfig()
     if m["rerank_edge_weight"]:
         assert m["rerank_distance_weight"] > 0
