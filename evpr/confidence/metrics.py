@@ -86,18 +86,23 @@ def auroc(score: np.ndarray, right: np.ndarray) -> float:
     return float(u / (len(pos) * len(neg)))
 
 
-def expected_calibration_error(p: np.ndarray, right: np.ndarray, bins: int = ECE_BINS) -> float:
-    """Sum over equal-width probability bins of ``|mean p - share right| x bin share``."""
+def expected_calibration_error(
+    p: np.ndarray, right: np.ndarray, bins: int = ECE_BINS, weight: np.ndarray | None = None
+) -> float:
+    """Sum over equal-width probability bins of ``|mean p - share right| x bin share``
+    (``weight``: (N,) what each answer counts in the means and the shares, default 1)."""
     p = np.asarray(p, dtype=np.float64)
     y = np.asarray(right, dtype=np.float64)
     if not len(p):
         return float("nan")
+    w = np.ones(len(p)) if weight is None else np.asarray(weight, dtype=np.float64)
     b = np.minimum((p * bins).astype(int), bins - 1)
     err = 0.0
     for k in range(bins):
         m = b == k
-        if m.any():
-            err += abs(p[m].mean() - y[m].mean()) * m.mean()
+        if m.any() and w[m].sum() > 0:
+            gap = np.average(p[m], weights=w[m]) - np.average(y[m], weights=w[m])
+            err += abs(gap) * w[m].sum() / w.sum()
     return float(err)
 
 

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from evpr.confidence.metrics import auroc, confidence_report
+from evpr.confidence.fitting import OFF_MAP_SHARE, off_map_weight
+from evpr.confidence.metrics import auroc, confidence_report, expected_calibration_error
 from evpr.core.geo import MATCH_RADIUS_M, distance_m
 from evpr.datasets.format import Dataset
 from evpr.events.types import EventStream
@@ -158,6 +159,12 @@ def calibration_block(report: dict, off_map: dict[str, list[dict]], kidnap: dict
                 "p_correct_median": float(np.median(op)),
             }
             r["auroc_with_off_map"] = auroc(np.concatenate([p, op]), np.concatenate([y, oy]))
+            is_off = np.r_[np.zeros(len(p), bool), np.ones(len(op), bool)]
+            r["ece_with_off_map"] = expected_calibration_error(
+                np.concatenate([p, op]),
+                np.concatenate([y, oy]),
+                weight=off_map_weight(is_off, OFF_MAP_SHARE),
+            )
             # the old confidence on the same answers, for comparison
             conf = [a["confidence"] for t in report[name]["traverses"].values()
                     for a in t["answers"]] + [a["confidence"] for a in off]  # fmt: skip
@@ -184,7 +191,9 @@ def format_calibration(block: dict) -> str:
         lines.append(
             f"{name}: p_correct AUROC {r['auroc']:.3f}, recall at 99 % precision "
             f"{r['recall_at_p99']:.2f} (100 %: {r['recall_at_p100']:.2f}), PR-AUC "
-            f"{r['pr_auc']:.3f}, ECE {r['ece']:.3f}, Brier {r['brier']:.3f}; {r['fixes']} fixes "
+            f"{r['pr_auc']:.3f}, ECE {r['ece']:.3f}"
+            + (f" ({r['ece_with_off_map']:.3f} with off-map)" if "ece_with_off_map" in r else "")
+            + f", Brier {r['brier']:.3f}; {r['fixes']} fixes "
             f"at precision {r['fix_precision'] if r['fix_precision'] is not None else float('nan'):.3f}"
             + off_txt
         )

@@ -63,6 +63,16 @@ def test_ece_and_brier_by_hand():
     assert brier(p, y) == pytest.approx((0.05**2 + 0.95**2 + 2 * 0.15**2) / 4)
 
 
+def test_weighted_ece_by_hand():
+    """Weights count in the bins' means and in their shares; all ones: the plain ECE."""
+    p = np.array([0.95, 0.95, 0.15, 0.15])
+    y = np.array([1, 0, 0, 0], bool)
+    w = np.array([3.0, 1.0, 1.0, 1.0])
+    # bin 9: mean p 0.95, share right 3/4, weight 4/6; bin 1: 0.15 vs 0, weight 2/6
+    assert expected_calibration_error(p, y, weight=w) == pytest.approx(0.2 * 4 / 6 + 0.15 * 2 / 6)
+    assert expected_calibration_error(p, y, weight=np.ones(4)) == pytest.approx(0.3)
+
+
 def test_report_at_a_threshold():
     r = confidence_report(SCORES, RIGHT, threshold=0.75, curve=True)
     assert (r["fixes"], r["fix_precision"], r["fix_recall"]) == (2, 1.0, pytest.approx(0.4))

@@ -112,6 +112,7 @@ def test_the_calibration_block_over_http(tiny_dataset, tiny_models, tiny_index):
         r = block["methods"][name]
         assert 0 <= r["pr_auc"] <= 1 and 0 <= r["ece"] <= 1 and "recall_at_p99" in r
     assert block["methods"]["retrieval"]["off_map"]["queries"] == len(off["retrieval"]) > 0
+    assert 0 <= block["methods"]["retrieval"]["ece_with_off_map"] <= 1
     assert kidnap["sessions"] >= 1 and kidnap["queries_to_fix_median"] >= 1
     text = format_calibration(block)
     assert "recall at 99 % precision" in text and "kidnap" in text

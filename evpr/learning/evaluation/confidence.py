@@ -8,7 +8,11 @@ sequence L) and per scenario:
   recall at 99 % and 100 % precision, ECE, Brier; :func:`evpr.confidence.confidence_report`);
 - **off the map**: every query against the database without the half of the stretch it lies
   in (:mod:`evpr.confidence.fitting`), and the share of them that still get a fix at the
-  served threshold; the AUROC of right answers against wrong or off-map ones;
+  served threshold; the AUROC of right answers against wrong or off-map ones; and the ECE over
+  the queries on and off the map, the off-map ones weighted to the prior share the
+  calibrator was fitted for (``p_correct`` is the probability of a right answer when that
+  share of the queries come from off the map: on the map alone it is under-confident by
+  design);
 - **kidnap recovery** (sequences): sessions that jump along the route between two queries;
   how many queries until the fix is right again, and the false fixes on the way.
 """
@@ -20,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from evpr.confidence.calibrator import Calibrator
-from evpr.confidence.fitting import burst_examples
-from evpr.confidence.metrics import auroc, confidence_report
+from evpr.confidence.fitting import OFF_MAP_SHARE, burst_examples, off_map_weight
+from evpr.confidence.metrics import auroc, confidence_report, expected_calibration_error
 from evpr.confidence.ranked import Database, Policy, RankedSplit
 from evpr.confidence.sessions import (
     KIDNAPS,
@@ -53,6 +57,10 @@ def _report(
             "false_fix_rate": float((fixed & ~y[offm]).mean()) if offm.any() else float("nan"),
         }
         r["auroc_with_off_map"] = auroc(p[m], y[m] & ~off[m])
+        share = float(cal.info.get("off_map_share", OFF_MAP_SHARE))
+        r["ece_with_off_map"] = expected_calibration_error(
+            p[m], y[m] & ~off[m], weight=off_map_weight(off[m], share)
+        )
         out["scenarios"][name] = r
     return out
 

@@ -97,7 +97,8 @@ def _confidence_section(results: dict[str, Any]) -> list[str]:
         "",
         "The checkpoint's calibrators (fitted on val) on this split: PR-AUC, recall at 99 % "
         "and 100 % precision (of all queries), ECE and Brier of p_correct on the queries "
-        "on the map; AUROC of right answers against wrong or off-map ones (each query "
+        "on the map, and the ECE with the off-map queries weighted to the prior share the "
+        "calibrators were fitted for; AUROC of right answers against wrong or off-map ones (each query "
         "against the database without its half of the stretch); the off-map queries that "
         "get a fix at the served threshold (of them wrong); kidnapped sessions' queries "
         "until the sequence fix is right again (docs/confidence.md).",

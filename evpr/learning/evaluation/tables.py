@@ -187,9 +187,9 @@ def confidence_table(results: dict[str, Any]) -> str | None:
     if not block:
         return None
     lines = [
-        "| Methods | scenario | queries | right | PR-AUC | R@P99 | R@P100 | ECE | Brier | "
-        "AUROC (+ off-map) | off-map fixes (wrong) | kidnap: queries to fix (median, p90) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| Methods | scenario | queries | right | PR-AUC | R@P99 | R@P100 | ECE | ECE (+ off-map) | "
+        "Brier | AUROC (+ off-map) | off-map fixes (wrong) | kidnap: queries to fix (median, p90) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for key, m in block.items():
         label = CONFIDENCE_LABELS.get(key, f"Ours (sequence {key.rsplit('_', 1)[-1]})")
@@ -204,6 +204,7 @@ def confidence_table(results: dict[str, Any]) -> str | None:
             lines.append(
                 f"| {label} | {sc} | {r['queries']} | {r['right']} | {_fmt(r['pr_auc'])} | "
                 f"{_fmt(r['recall_at_p99'])} | {_fmt(r['recall_at_p100'])} | {_fmt(r['ece'])} | "
+                f"{_fmt(r.get('ece_with_off_map', float('nan')))} | "
                 f"{_fmt(r['brier'])} | {_fmt(r['auroc_with_off_map'])} | "
                 f"{off['fixes']}/{off['queries']} ({off['false_fixes']}) | "
                 f"{kid if sc == 'all' else ''} |"

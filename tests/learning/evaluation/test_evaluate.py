@@ -284,6 +284,7 @@ def test_the_confidence_block(evaluated):
         every = m["scenarios"]["all"]
         for name in ("pr_auc", "recall_at_p99", "recall_at_p100", "ece", "brier"):
             assert 0.0 <= every[name] <= 1.0, (key, name)
+        assert 0.0 <= every["ece_with_off_map"] <= 1.0, key
         assert every["pr_auc"] <= every["right"] / every["queries"] + 1e-9
         assert every["off_map"]["queries"] > 0 and "pr_curve" in every
         assert set(m["scenarios"]) - {"all"} <= set(res["protocol"]["scenarios"])
