@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from evpr.confidence.calibrator import TARGET_PRECISION
+from evpr.confidence.calibrator import OFF_MAP_BUDGET, TARGET_PRECISION
 from evpr.confidence.fitting import fit_calibration
 from evpr.confidence.ranked import RANKED_DEPTH, Database, Policy, RankedSplit
 from evpr.core.geo import latlon_of
@@ -112,10 +112,11 @@ def calibrate(
     device: torch.device,
     metrics: dict[str, Any],
     target_precision: float = TARGET_PRECISION,
+    off_map_budget: float | None = OFF_MAP_BUDGET,
 ) -> dict[str, Any]:
     """The ``calibration`` block for the checkpoint's ``metrics`` (its chosen depth, fused
     weight and edge weight: ``best_rerank_k``, ``rerank_distance_weight``,
-    ``rerank_edge_weight``)."""
+    ``rerank_edge_weight``), the sequence thresholds held to ``off_map_budget``."""
     policy = Policy(
         depth=int(metrics.get("best_rerank_k") or 10),
         distance_weight=float(metrics.get("rerank_distance_weight") or 0.0),
@@ -128,7 +129,7 @@ def calibrate(
         f"against databases of {sizes} daytime images (the val ones, and a share of the "
         "train ones), and off the map without their half of the val stretch"
     )
-    cal = fit_calibration(maps, policy, where, target_precision)
+    cal = fit_calibration(maps, policy, where, target_precision, off_map_budget=off_map_budget)
     thresholds = {k: round(cal[k]["threshold"], 3) for k in ("retrieval", "rerank") if k in cal}
     log.info(
         "calibration on val: fix thresholds %s (target precision %g)%s", thresholds,

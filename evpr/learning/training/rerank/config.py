@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from evpr.confidence.calibrator import OFF_MAP_BUDGET
 from evpr.core.errors import EvprError
 from evpr.core.scoring import EDGE_WEIGHTS
 from evpr.learning.model.config import RERANKER_FIELDS
@@ -86,6 +87,9 @@ class RerankConfig:
             the checkpoint's classification features).
         target_precision: the precision the fix thresholds of ``p_correct`` are chosen for on
             val (:mod:`evpr.confidence`; docs/confidence.md), in (0.5, 1].
+        off_map_budget: the most of val's off-map examples a sequence calibrator's fix
+            threshold may let through, in [0, 1) (None: no bound; docs/confidence.md, "The
+            off-map budget").
     """
 
     epochs: int = 30
@@ -117,11 +121,17 @@ class RerankConfig:
     heads: dict[str, Any] = dataclasses.field(default_factory=dict)
     train_heads: bool = True
     target_precision: float = 0.99
+    off_map_budget: float | None = OFF_MAP_BUDGET
 
     def __post_init__(self) -> None:
         tp = self.target_precision
         if not isinstance(tp, (int, float)) or isinstance(tp, bool) or not 0.5 < tp <= 1:
             raise EvprError(f"rerank target_precision must be a number in (0.5, 1], got {tp!r}")
+        ob = self.off_map_budget
+        if ob is not None and (
+            not isinstance(ob, (int, float)) or isinstance(ob, bool) or not 0 <= ob < 1
+        ):
+            raise EvprError(f"rerank off_map_budget must be a number in [0, 1) or null, got {ob!r}")
         for name in (
             "epochs", "batch_size", "shortlist_k", "views", "val_every", "batch_embed",
             "select_window",

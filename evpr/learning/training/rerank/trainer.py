@@ -259,8 +259,9 @@ class RerankStage:
             cfg = self.model.config
             edge_maps = (self.store, cfg.query_modality, cfg.database_modality)
         return calibrate(
-            heads, self.val, self.db, edge_maps, self.device, metrics, self.cfg.target_precision
-        )
+            heads, self.val, self.db, edge_maps, self.device, metrics,
+            self.cfg.target_precision, self.cfg.off_map_budget,
+        )  # fmt: skip
 
     # --- resume -----------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:
