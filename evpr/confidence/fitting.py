@@ -20,7 +20,7 @@ The fix threshold of a calibrator is the lowest that reaches the target precisio
 calibrator's is also raised until at most :data:`~evpr.confidence.calibrator.OFF_MAP_BUDGET`
 (1 %) of its off-map examples would get a fix. Single bursts get no such bound: their off-map
 examples are too few to estimate a 1 % tail from, and on the demo route the bound cut the test
-fixes from 224 to 14 of 600 to spare 2 of 554 off-map fixes, already under 1 %
+fixes from 194 to 14 of 600 to spare 1 of 554 off-map fixes, already under 1 %
 (docs/confidence.md, "The off-map budget").
 """
 
