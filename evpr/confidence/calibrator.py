@@ -221,16 +221,21 @@ def fix_threshold(
     weight: np.ndarray | None = None,
     off_map: np.ndarray | None = None,
     off_map_budget: float | None = None,
+    groups: np.ndarray | None = None,
 ) -> dict[str, float]:
     """``{"threshold", "threshold_precision", "threshold_off_map"}``: the fix threshold of
     cross-fitted probabilities ``p``, the higher of :func:`threshold_for_precision` (``target``
     over every example, ``weight``-ed) and :func:`threshold_for_off_map` (at most
-    ``off_map_budget`` of the examples ``off_map`` fixed; none: no such bound)."""
+    ``off_map_budget`` of the examples ``off_map`` fixed; none: no such bound). With
+    ``groups`` (N,) (e.g. the database each example was ranked against) the budget holds in
+    every group, not only pooled."""
     t_prec = threshold_for_precision(p, y, target, weight)
     t_off = 0.0
     if off_map is not None and off_map_budget is not None and np.any(off_map):
-        t_off = threshold_for_off_map(
-            np.asarray(p)[np.asarray(off_map, dtype=bool)], off_map_budget
+        p, off = np.asarray(p), np.asarray(off_map, dtype=bool)
+        g = np.zeros(len(p), np.int64) if groups is None else np.asarray(groups)
+        t_off = max(
+            threshold_for_off_map(p[off & (g == k)], off_map_budget) for k in np.unique(g[off])
         )
     return {"threshold": max(t_prec, t_off), "threshold_precision": t_prec,
             "threshold_off_map": t_off}  # fmt: skip
@@ -245,19 +250,20 @@ def fit_with_threshold(
     weight: np.ndarray | None = None,
     off_map: np.ndarray | None = None,
     off_map_budget: float | None = None,
+    groups: np.ndarray | None = None,
 ) -> Calibrator:
     """:func:`fit_logistic` on everything (``weight``: per-example weights, of the fit and of
     the precision), with the fix threshold for ``target_precision`` (and at most
-    ``off_map_budget`` of the examples ``off_map`` fixed) chosen on cross-fitted probabilities
-    (:func:`cross_fitted`, :func:`fix_threshold`); ``info`` is kept with it (what it was
-    fitted on)."""
+    ``off_map_budget`` of the examples ``off_map`` fixed, in each of ``groups``) chosen on
+    cross-fitted probabilities (:func:`cross_fitted`, :func:`fix_threshold`); ``info`` is
+    kept with it (what it was fitted on)."""
     y = np.asarray(y, dtype=bool)
     folds = int(min(5, y.sum(), (~y).sum()))
     if folds >= 2:
         oof = cross_fitted(x, y, names, folds, weight=weight)
     else:
         oof = fit_logistic(x, y, names, weight=weight).predict(x)
-    chosen = fix_threshold(oof, y, target_precision, weight, off_map, off_map_budget)
+    chosen = fix_threshold(oof, y, target_precision, weight, off_map, off_map_budget, groups)
     cal = fit_logistic(x, y, names, weight=weight)
     extra = {
         **chosen,

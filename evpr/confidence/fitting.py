@@ -18,7 +18,8 @@ rankings and databases: :mod:`evpr.confidence.ranked`). Nothing here looks at th
 
 The fix threshold of a calibrator is the lowest that reaches the target precision; a sequence
 calibrator's is also raised until at most :data:`~evpr.confidence.calibrator.OFF_MAP_BUDGET`
-(1 %) of its off-map examples would get a fix. Single bursts get no such bound: their off-map
+(1 %) of its off-map examples would get a fix, against each database of ``maps`` (pooled, a
+budget held on val failed on a world of another generator: 13 of 488 off-map test fixes). Single bursts get no such bound: their off-map
 examples are too few to estimate a 1 % tail from, and on the demo route the bound cut the test
 fixes from 194 to 14 of 600 to spare 1 of 554 off-map fixes, already under 1 %
 (docs/confidence.md, "The off-map budget").
@@ -120,7 +121,8 @@ def fit_calibration(
     sequence one a :class:`~evpr.confidence.product.ProductCalibrator` when there are off-map
     examples and both right and wrong answers on the map) with its fix threshold for
     ``target_precision`` (the sequence ones also for ``off_map_budget``: the most of the
-    off-map examples they may fix; None: no bound), and what it was fitted on (``where``),
+    off-map examples they may fix against each database; None: no bound), and what it was
+    fitted on (``where``),
     from the
     examples of every ``(splits, database)`` of ``maps`` (databases of several sizes); a
     calibrator whose answers were all right or all wrong is left out, and ``skipped`` says so."""
@@ -131,12 +133,14 @@ def fit_calibration(
     skipped: dict[str, str] = {}
     scored = all(sp.logits is not None for splits, _ in maps for sp in splits)
 
-    def pooled(make) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pooled(make) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every map's examples, and the map each one was ranked against."""
         parts = [make(splits, db) for splits, db in maps]
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+        group = np.concatenate([np.full(len(p[1]), k) for k, p in enumerate(parts)])
+        return (*(np.concatenate([p[i] for p in parts]) for i in range(3)), group)
 
     def fit(key: str, target: dict, examples, names, **info) -> None:
-        x, y, off = examples
+        x, y, off, group = examples
         y, off = np.asarray(y, dtype=bool), np.asarray(off, dtype=bool)
         if not y.any() or y.all():
             skipped[key] = f"{int(y.sum())} right of {len(y)} answers: nothing to calibrate on"
@@ -147,7 +151,7 @@ def fit_calibration(
         if names == SEQUENCE and off.any() and y[~off].any() and not y[~off].all():
             cal = fit_product_with_threshold(
                 x, y, off, names, SEQUENCE_ON_MAP, SEQUENCE_PLACE, target_precision, info,
-                weight, off_map_budget,
+                weight, off_map_budget, group,
             )  # fmt: skip
         else:  # single bursts: one logistic, its threshold for the precision alone (module doc)
             cal = fit_with_threshold(x, y, names, target_precision, info, weight)

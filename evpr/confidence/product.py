@@ -137,9 +137,10 @@ def fit_product_with_threshold(
     info: dict[str, Any] | None = None,
     weight: np.ndarray | None = None,
     off_map_budget: float | None = None,
+    groups: np.ndarray | None = None,
 ) -> ProductCalibrator:
     """:func:`fit_product` on everything, with the fix threshold for ``target_precision`` (and
-    at most ``off_map_budget`` of the off-map examples fixed) chosen on cross-fitted
+    at most ``off_map_budget`` of the off-map examples fixed, in each of ``groups``) chosen on cross-fitted
     probabilities (folds stratified by right and off the map, so each fit sees all of them),
     as :func:`~evpr.confidence.calibrator.fit_with_threshold` does."""
     y = np.asarray(right, dtype=bool)
@@ -160,7 +161,7 @@ def fit_product_with_threshold(
         oof = fit_product(x, y, off, names, on_map_names, place_names, w).predict(x)
     cal = fit_product(x, y, off, names, on_map_names, place_names, w)
     extra = {
-        **fix_threshold(oof, y, target_precision, w, off, off_map_budget),
+        **fix_threshold(oof, y, target_precision, w, off, off_map_budget, groups),
         "target_precision": float(target_precision),
         **({"off_map_budget": float(off_map_budget)} if off_map_budget is not None else {}),
         "examples": int(len(y)),

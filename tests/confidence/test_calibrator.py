@@ -99,6 +99,21 @@ def test_fix_threshold_is_the_higher_of_precision_and_off_map_budget():
     assert 0.98 < tight["threshold"] <= 0.99  # the off-map 0.98 no longer passes
 
 
+def test_the_budget_holds_in_every_group():
+    """Pooled, one of 20 off-map examples may pass; per group (two of 10), none may: the
+    high one of the second group is held back."""
+    p = np.r_[np.linspace(0.1, 0.5, 10), np.linspace(0.1, 0.5, 9), 0.97, 0.99, 0.98]
+    y = np.r_[np.zeros(20, bool), True, True]
+    off = np.r_[np.ones(20, bool), False, False]
+    groups = np.r_[np.zeros(10), np.ones(10), 0, 1]
+    pooled = fix_threshold(p, y, 0.5, off_map=off, off_map_budget=0.05)
+    each = fix_threshold(p, y, 0.5, off_map=off, off_map_budget=0.05, groups=groups)
+    assert pooled["threshold_off_map"] <= 0.97 < each["threshold_off_map"]
+    assert ((p >= each["threshold"]) & off).sum() == 0 and (p >= pooled["threshold"])[
+        off
+    ].sum() == 1
+
+
 def test_off_map_budget_holds_out_of_sample():
     """Off-map draws that score like on-map ones (only the first feature, shifted, tells them
     apart): at a loose precision target nearly half of new off-map draws get a fix; with a
