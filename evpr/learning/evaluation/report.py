@@ -70,75 +70,61 @@ def _table_iii_section(results: dict[str, Any]) -> list[str]:
     return parts + [table_iii(results), ""]
 
 
+def _captioned(title: str, caption: str, table: str | None) -> list[str]:
+    """A section's lines: its title, caption and table (none without the table)."""
+    if not table:
+        return []
+    return [f"### {title}", "", caption, "", table, ""]
+
+
 def _sequence_section(results: dict[str, Any]) -> list[str]:
     seq = sequence_methods(results)
     if not seq:
         return []
     info = results.get("sequence") or {}
-    return [
-        "### Sequence matching and temporal-window ensembles",
-        "",
+    return _captioned(
+        "Sequence matching and temporal-window ensembles",
         f"Each traverse's queries in time order; a sequence-L row ranks query n by "
         f"{info.get('method', 'sequence')} matching over queries n-L+1..n (fewer at the "
         f"traverse's start), over each query's top {info.get('depth', '-')} retrieval "
         "candidates (docs/sequences.md).",
-        "",
         recall_table(results, seq),
-        "",
-    ]
+    )
 
 
 def _confidence_section(results: dict[str, Any]) -> list[str]:
-    conf = confidence_table(results)
-    if not conf:
-        return []
-    return [
-        "### Confidence: p_correct and fixes",
-        "",
+    return _captioned(
+        "Confidence: p_correct and fixes",
         "The checkpoint's calibrators (fitted on val) on this split: PR-AUC, recall at 99 % "
         "and 100 % precision (of all queries), ECE and Brier of p_correct on the queries "
         "on the map, and the ECE with the off-map queries weighted to the prior share the "
-        "calibrators were fitted for; AUROC of right answers against wrong or off-map ones (each query "
-        "against the database without its half of the stretch); the off-map queries that "
-        "get a fix at the served threshold (of them wrong); kidnapped sessions' queries "
-        "until the sequence fix is right again (docs/confidence.md).",
-        "",
-        conf,
-        "",
-    ]
+        "calibrators were fitted for; AUROC of right answers against wrong or off-map ones "
+        "(each query against the database without its half of the stretch); the off-map "
+        "queries that get a fix at the served threshold (of them wrong); kidnapped sessions' "
+        "queries until the sequence fix is right again (docs/confidence.md).",
+        confidence_table(results),
+    )
 
 
 def _map_scale_section(results: dict[str, Any]) -> list[str]:
-    scale = map_scale_table(results)
-    if not scale:
-        return []
-    return [
-        "### Map scale: the whole route as the database",
-        "",
+    return _captioned(
+        "Map scale: the whole route as the database",
         "The same queries against the whole daytime traverse (every split: the route a "
         "robot's map holds) instead of the paper's test stretch: a query must also beat "
         "the look-alikes of the train and val stretches (docs/results.md, Map scale).",
-        "",
-        scale,
-        "",
-    ]
+        map_scale_table(results),
+    )
 
 
 def _errors_section(results: dict[str, Any]) -> list[str]:
-    errors = error_table(results)
-    if not errors:
-        return []
-    return [
-        "### Where the first answers are wrong",
-        "",
+    return _captioned(
+        "Where the first answers are wrong",
         "Per traverse: the queries whose first answer is wrong, @ the median distance from "
         "the query to that answer. Near misses lie just beyond the radius; look-alikes "
         "elsewhere on the route hundreds of metres away. Recall@K - Recall@1 is what "
         "re-ranking the top K can at most recover.",
-        "",
-        errors,
-        "",
-    ]
+        error_table(results),
+    )
 
 
 def markdown_report(results: dict[str, Any]) -> str:
