@@ -19,10 +19,10 @@ rankings and databases: :mod:`evpr.confidence.ranked`). Nothing here looks at th
 The fix threshold of a calibrator is the lowest that reaches the target precision; a sequence
 calibrator's is also raised until at most :data:`~evpr.confidence.calibrator.OFF_MAP_BUDGET`
 (1 %) of its off-map examples would get a fix, against each database of ``maps`` (pooled, a
-budget held on val failed on a world of another generator: 13 of 488 off-map test fixes). Single bursts get no such bound: their off-map
-examples are too few to estimate a 1 % tail from, and on the demo route the bound cut the test
-fixes from 194 to 14 of 600 to spare 1 of 554 off-map fixes, already under 1 %
-(docs/confidence.md, "The off-map budget").
+budget held on val failed on a world of another generator: 13 of 488 off-map test fixes).
+Single bursts get no such bound: their off-map examples are too few to estimate a 1 % tail
+from, and on the demo route the bound cut the test fixes from 194 to 14 of 600 to spare 1 of
+554 off-map fixes, already under 1 % (docs/confidence.md, "The off-map budget").
 """
 
 from __future__ import annotations
@@ -122,8 +122,7 @@ def fit_calibration(
     examples and both right and wrong answers on the map) with its fix threshold for
     ``target_precision`` (the sequence ones also for ``off_map_budget``: the most of the
     off-map examples they may fix against each database; None: no bound), and what it was
-    fitted on (``where``),
-    from the
+    fitted on (``where``), from the
     examples of every ``(splits, database)`` of ``maps`` (databases of several sizes); a
     calibrator whose answers were all right or all wrong is left out, and ``skipped`` says so."""
     out: dict[str, Any] = {"target_precision": float(target_precision), "fitted_on": where}
@@ -148,13 +147,17 @@ def fit_calibration(
         info.update(fitted_on=where, off_map=int(off.sum()), policy=policy.to_dict())
         info["off_map_share"] = OFF_MAP_SHARE
         weight = off_map_weight(off, OFF_MAP_SHARE)
+        # the budget is the sequence calibrators', whichever form they take (module doc)
+        budget = off_map_budget if names == SEQUENCE else None
         if names == SEQUENCE and off.any() and y[~off].any() and not y[~off].all():
             cal = fit_product_with_threshold(
                 x, y, off, names, SEQUENCE_ON_MAP, SEQUENCE_PLACE, target_precision, info,
-                weight, off_map_budget, group,
+                weight, budget, group,
             )  # fmt: skip
-        else:  # single bursts: one logistic, its threshold for the precision alone (module doc)
-            cal = fit_with_threshold(x, y, names, target_precision, info, weight)
+        else:  # single bursts, or sequences without both labels on the map: one logistic
+            cal = fit_with_threshold(
+                x, y, names, target_precision, info, weight, off, budget, group
+            )
         target[key.rsplit("/", 1)[-1]] = cal.to_dict()
 
     def bursts(rerank: bool):

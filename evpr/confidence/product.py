@@ -140,9 +140,9 @@ def fit_product_with_threshold(
     groups: np.ndarray | None = None,
 ) -> ProductCalibrator:
     """:func:`fit_product` on everything, with the fix threshold for ``target_precision`` (and
-    at most ``off_map_budget`` of the off-map examples fixed, in each of ``groups``) chosen on cross-fitted
-    probabilities (folds stratified by right and off the map, so each fit sees all of them),
-    as :func:`~evpr.confidence.calibrator.fit_with_threshold` does."""
+    at most ``off_map_budget`` of the off-map examples fixed, in each of ``groups``) chosen on
+    cross-fitted probabilities (folds stratified by right and off the map, so each fit sees
+    all of them), as :func:`~evpr.confidence.calibrator.fit_with_threshold` does."""
     y = np.asarray(right, dtype=bool)
     off = np.asarray(off_map, dtype=bool)
     w = np.ones(len(y)) if weight is None else np.asarray(weight, dtype=np.float64)

@@ -117,3 +117,27 @@ def test_nothing_right_is_skipped_and_says_so():
     block = fit_calibration([([sp], db)], Policy(5, 8.0, 0.0), "synthetic", sequence_methods=())
     assert "retrieval" not in block and "rerank" not in block
     assert block["skipped"]["retrieval"].startswith(f"0 right of {2 * M} answers")
+
+
+def test_a_sequence_calibrator_of_one_logistic_keeps_the_off_map_budget(monkeypatch):
+    """Every sequence answer on the map right (no place factor to fit): the sequence
+    calibrator is one logistic, and its threshold still holds the off-map budget."""
+    import evpr.confidence.fitting as fitting
+
+    rng = np.random.default_rng(0)
+    n = 400
+    off = rng.random(n) < 0.5
+    x = rng.normal(size=(n, len(SEQUENCE))) + np.where(off[:, None], 0.0, 1.0)
+
+    def examples(splits, db, policy, method, fused):
+        return x, ~off, off
+
+    monkeypatch.setattr(fitting, "sequence_examples", examples)
+    block = fit_calibration(
+        [([_split(2)], Database.of_stretch(_db()))], Policy(5, 8.0, 0.0), "synthetic",
+        sequence_methods=("seqslam",),
+    )  # fmt: skip
+    seq = block["sequence"]["seqslam_distance"]
+    assert seq["kind"] == "logistic" and seq["off_map_budget"] == 0.01
+    p = parse_calibrator(seq).predict(x)
+    assert (p[off] >= seq["threshold"]).mean() <= 0.02
