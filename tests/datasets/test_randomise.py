@@ -169,12 +169,19 @@ def test_a_randomised_route_passes_the_dataset_check(tmp_path):
     from evpr.datasets.check import check
     from evpr.datasets.simulate import simulate
 
+    from evpr.datasets.simulate.generate import scenario_of
+
     out = simulate(
-        tmp_path / "r", preset="tiny", seed=3, traverses=["night"], randomise="sensors", workers=1
+        tmp_path / "r", preset="tiny", seed=3, traverses=["night"], randomise="full", workers=1
     )
     meta = json.loads((out / "dataset.json").read_text())
-    rand = meta["provenance"]["randomisation"]
-    assert rand["preset"] == "sensors" and rand["drawn"] == draw(SENSORS, 3, ("night",)).drawn
+    rand, full = meta["provenance"]["randomisation"], RANDOMISATIONS["full"]
+    look = draw(full, 3, ("night",))
+    assert rand["preset"] == "full" and rand["drawn"] == json.loads(json.dumps(look.drawn))
     assert meta["provenance"]["dvs"]["theta_on"] == pytest.approx(rand["drawn"]["theta_on"])
+    # the scene and the night's light it was rendered in
+    assert meta["provenance"]["scene"]["hue_deg"] == look.scene.hue_deg
+    night = meta["provenance"]["scenarios"]["night"]
+    assert night["lamps"] == pytest.approx(scenario_of("night", look).lamps) != 1.0
     report = check(out)
     assert report.ok, report.problems

@@ -273,7 +273,7 @@ def test_grey_render_of_one_pose_equals_the_whole_image_path(traverse):
     layout = R.plan_places(p.places, p.spacing_m, p.test_min_m, p.val_frac, p.gap_m)
     world, route = build_world(layout.length_m, 0), R.Route(layout.length_m, 0)
     sr = G.SampleRenderer(world, route, G.RenderConfig(seed=0, traverses=(traverse,)))
-    lit, traj, rend = sr.lighting(R.TRAVERSES[traverse].scenario), sr.traj[traverse], sr.dvs_r
+    lit, traj, rend = sr.lighting(traverse), sr.traj[traverse], sr.dvs_r
     for k in (5, 30, 50):
         pose = traj.pose(float(traj.t_at(float(layout.s[k]))))
         one = rend.render(pose, lit, vehicles=sr.veh[traverse])

@@ -84,10 +84,11 @@ def simulate(
         seed: everything is deterministic for a seed.
         overwrite: replace an existing dataset; otherwise an existing one is kept (skipped).
         workers: processes (default: the CPUs available).
-        randomise: domain randomisation of the sensors, a preset of
+        randomise: domain randomisation, a preset of
             :data:`~evpr.datasets.simulate.randomise.RANDOMISATIONS` (``none``: today's look,
             byte for byte; ``sensors``: the DVS and the cameras drawn per route; ``fleet``: the
-            same, but the DVS drawn per traverse).
+            same, but the DVS drawn per traverse; ``scene``: the street grammar and materials
+            per route, the light per traverse; ``full``: ``sensors`` and ``scene``).
 
     Raises:
         DatasetError: unknown preset, traverse or randomisation, too few places, a negative
@@ -111,9 +112,9 @@ def simulate(
     except ValueError as exc:
         raise DatasetError(f"--places {n_places}: {exc}") from None
     t_start = time.perf_counter()
-    world = build_world(layout.length_m, seed)
-    route = R.Route(layout.length_m, seed)
     look = draw(rand, seed, trav)
+    world = build_world(layout.length_m, seed, look.scene)
+    route = R.Route(layout.length_m, seed)
     cfg = G.RenderConfig(seed=seed, traverses=trav, vehicles=p.vehicles, look=look)
     tasks = [(t, i, float(s)) for t in trav for i, s in enumerate(layout.s)]
     provenance = _provenance(preset, seed, n_places, p, layout, trav, cfg)
@@ -178,8 +179,8 @@ def _provenance(
     """``dataset.json``'s provenance of a generated route (``layout``: its places, ``trav``:
     its traverses, ``cfg``: the :class:`~evpr.datasets.simulate.generate.RenderConfig`)."""
     from evpr.datasets.simulate import generate as G
-    from evpr.datasets.simulate import illumination as IL
     from evpr.datasets.simulate import route as R
+    from evpr.datasets.simulate.scene import SceneStyle
 
     look = cfg.look
     return {
@@ -197,7 +198,7 @@ def _provenance(
         "places": n_places,
         "spacing_m": p.spacing_m,
         "route_length_m": round(layout.length_m, 1),
-        "scenarios": {t: asdict(IL.SCENARIOS[R.TRAVERSES[t].scenario]) for t in trav},
+        "scenarios": {t: asdict(G.scenario_of(t, look)) for t in trav},
         "traverses": {t: asdict(R.TRAVERSES[t]) for t in trav},
         "dvs": asdict(cfg.dvs),
         "dvs_rate_hz": cfg.dvs_rate_hz,
@@ -211,6 +212,7 @@ def _provenance(
             if look.dvs_by_traverse
             else {}
         ),
+        **({"scene": asdict(look.scene)} if look.scene != SceneStyle() else {}),
     }
 
 

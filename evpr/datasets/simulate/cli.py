@@ -59,11 +59,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--randomise",
         default="none",
-        choices=["none", "sensors", "fleet"],
+        choices=["none", "sensors", "fleet", "scene", "full"],
         help="domain randomisation: none (today's look, the default), sensors (the DVS "
         "thresholds, noise and bandwidth, and the cameras' optics, tone and colour drawn per "
-        "route) or fleet (the same, with the DVS drawn per traverse: each traverse another "
-        "robot's event camera); docs/simulator.md",
+        "route), fleet (the same, with the DVS drawn per traverse: each traverse another "
+        "robot's event camera), scene (the street grammar and materials drawn per route, the "
+        "sun, weather and city lights per traverse) or full (sensors and scene); "
+        "docs/simulator.md",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.set_defaults(func=_simulate)

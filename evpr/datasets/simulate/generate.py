@@ -75,19 +75,20 @@ class SampleRenderer:
         self.rgb = Camera(look.rgb, seed=cfg.seed)
         self.rgb_by_traverse = {t: self.rgb.with_white_balance(wb) for t, wb in look.rgb_wb.items()}
         self.traj = {n: Trajectory(TRAVERSES[n], route.length_m, cfg.seed) for n in cfg.traverses}
+        rate = look.scene.vehicles_scale
         self.veh = {
-            n: (t.vehicles(route.length_m, cfg.seed) if cfg.vehicles else [])
+            n: (t.vehicles(route.length_m, cfg.seed, rate) if cfg.vehicles else [])
             for n, t in self.traj.items()
         }
         self._lit: tuple[str, IL.Lighting] | None = None
 
-    def lighting(self, scenario: str) -> IL.Lighting:
-        if self._lit is None or self._lit[0] != scenario:
+    def lighting(self, traverse: str) -> IL.Lighting:
+        """The baked lighting of ``traverse``: its scenario under the look's light for it
+        (cached for the traverse last asked for)."""
+        if self._lit is None or self._lit[0] != traverse:
             self._lit = None  # free the previous one first
-            self._lit = (
-                scenario,
-                IL.bake(self.world, IL.SCENARIOS[scenario], self.route.heading_at),
-            )
+            self._lit = (traverse, IL.bake(self.world, scenario_of(traverse, self.cfg.look),
+                                           self.route.heading_at))  # fmt: skip
         return self._lit[1]
 
     def sample(self, traverse: str, index: int, s_place: float) -> dict:
@@ -98,7 +99,7 @@ class SampleRenderer:
         ti = cfg.traverses.index(traverse)
         rng = np.random.default_rng([cfg.seed, ti, index, 0x5A])
         traj, veh = self.traj[traverse], self.veh[traverse]
-        lit = self.lighting(TRAVERSES[traverse].scenario)
+        lit = self.lighting(traverse)
         s = s_place + rng.uniform(-cfg.jitter_m, cfg.jitter_m)
         t_us = int(round(float(traj.t_at(s))))
         # DVS: sub-frame renders at dvs_rate_hz over [t - window - margin, t]
@@ -135,6 +136,12 @@ class SampleRenderer:
         L, depth = renderer.render(mid, lit, color=True, vehicles=veh, depth=True)
         L = cam.motion_blur(L, depth, traj.pose(t_us - exp_us, dx), traj.pose(t_us, dx))
         return cam.expose(L, exp_us, gain, rng)
+
+
+def scenario_of(traverse: str, look: Look) -> IL.Scenario:
+    """The lighting scenario ``traverse`` is rendered in: its Brisbane-Event-VPR scenario
+    under the light ``look`` draws for it (today's scenario without one)."""
+    return look.light_for(traverse).apply(IL.SCENARIOS[TRAVERSES[traverse].scenario])
 
 
 def metered(L: np.ndarray) -> float:

@@ -1,4 +1,5 @@
-"""Domain randomisation of the simulator's sensors: the event camera and the frame cameras.
+"""Domain randomisation of the simulator: the event camera, the frame cameras, the scene and
+the light.
 
 Weights trained on one renderer learn its look: its contrast thresholds, its noise, its
 camera's field of view, tone curve and colour. A real camera is one more draw only if the
@@ -16,13 +17,17 @@ another robot with its own event camera: the DVS is drawn per traverse (same ran
 route trains on a family of event cameras, not one. The draws use their own random stream, so a
 randomised route has the same world, route and sample times as the plain one of its seed.
 
+The scene knobs (:class:`~evpr.datasets.simulate.scene.SceneStyle`: the street grammar and the
+materials) are drawn per route, the light knobs (:class:`~evpr.datasets.simulate.scene.
+LightStyle`: the sun, the weather, the city's lights) per traverse, each from its own stream.
+
 The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors`` and
-``fleet`` span the ranges below (:data:`RANDOMISATIONS`).
+``fleet`` span the sensor ranges below, ``scene`` the scene and light ranges, ``full`` both
+(:data:`RANDOMISATIONS`).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
@@ -30,31 +35,16 @@ import numpy as np
 from evpr.core.errors import DatasetError
 from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, CameraSpec
 from evpr.datasets.simulate.dvs import DvsConfig
-
-
-@dataclass(frozen=True)
-class Range:
-    """A knob's range, ``low <= v <= high``: drawn uniformly, or log-uniformly (``log``),
-    rounded to an integer (``integer``)."""
-
-    low: float
-    high: float
-    log: bool = False
-    integer: bool = False
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.low) and math.isfinite(self.high) and self.low <= self.high):
-            raise DatasetError(f"a knob's range must be finite with low <= high: {self}")
-        if self.log and self.low <= 0:
-            raise DatasetError(f"a log-uniform knob needs low > 0: {self}")
-
-    def draw(self, rng: np.random.Generator) -> float:
-        if self.log:
-            v = math.exp(rng.uniform(math.log(self.low), math.log(self.high)))
-        else:
-            v = rng.uniform(self.low, self.high)
-        v = min(max(v, self.low), self.high)
-        return float(round(v)) if self.integer else float(v)
+from evpr.datasets.simulate.ranges import Range
+from evpr.datasets.simulate.scene import (
+    LIGHT_KNOBS,
+    SCENE_KNOBS,
+    SCENE_RANGES,
+    LightStyle,
+    SceneStyle,
+    draw_light,
+    draw_scene,
+)
 
 
 @dataclass(frozen=True)
@@ -83,6 +73,11 @@ class Randomisation:
         aps_gamma, aps_read_noise: the DAVIS APS's tone curve and read noise.
         dvs_per_traverse: draw the DVS knobs anew for each traverse (a fleet of event cameras)
             rather than once for the route.
+        district_weights ... ground_gain: the scene knobs, per route, as the fields of
+            :class:`~evpr.datasets.simulate.scene.SceneStyle` (``district_weights``: each of
+            the five weights drawn from the range).
+        sun_azimuth_offset_deg ... lit_scale: the light knobs, per traverse, as the fields of
+            :class:`~evpr.datasets.simulate.scene.LightStyle`.
     """
 
     name: str
@@ -106,6 +101,28 @@ class Randomisation:
     rgb_wb: Range | None = None
     aps_gamma: Range | None = None
     aps_read_noise: Range | None = None
+    district_weights: Range | None = None
+    district_length_scale: Range | None = None
+    setback_offset_m: Range | None = None
+    height_scale: Range | None = None
+    gap_scale: Range | None = None
+    cross_street_spacing_scale: Range | None = None
+    lamp_spacing_scale: Range | None = None
+    bg_tree_share: Range | None = None
+    tree_scale: Range | None = None
+    vehicles_scale: Range | None = None
+    hue_deg: Range | None = None
+    saturation: Range | None = None
+    albedo_gain: Range | None = None
+    grain_scale: Range | None = None
+    ground_gain: Range | None = None
+    sun_azimuth_offset_deg: Range | None = None
+    sun_elevation_offset_deg: Range | None = None
+    sun_gain: Range | None = None
+    sky_gain: Range | None = None
+    haze_scale: Range | None = None
+    lamp_gain: Range | None = None
+    lit_scale: Range | None = None
 
     def knobs(self) -> dict[str, Range]:
         """The knobs this preset draws, by name."""
@@ -161,6 +178,8 @@ RANDOMISATIONS: dict[str, Randomisation] = {
     "none": Randomisation("none"),
     "sensors": Randomisation("sensors", **_SENSORS),
     "fleet": Randomisation("fleet", dvs_per_traverse=True, **_SENSORS),
+    "scene": Randomisation("scene", **SCENE_RANGES),
+    "full": Randomisation("full", **_SENSORS, **SCENE_RANGES),
 }
 
 
@@ -168,7 +187,8 @@ RANDOMISATIONS: dict[str, Randomisation] = {
 class Look:
     """One route's sensors: the DVS parameters, the APS and RGB specs, the RGB white balance
     of each traverse that has its own (``rgb_wb``: traverse -> red, green, blue gains) and,
-    in a fleet, the DVS of each traverse (``dvs_by_traverse``; else ``dvs`` drives them all)."""
+    in a fleet, the DVS of each traverse (``dvs_by_traverse``; else ``dvs`` drives them all);
+    its scene (``scene``) and the light of each traverse that has its own (``light``)."""
 
     dvs: DvsConfig = DvsConfig()
     aps: CameraSpec = DAVIS_APS
@@ -176,6 +196,12 @@ class Look:
     rgb_wb: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     drawn: dict[str, object] = field(default_factory=dict)
     dvs_by_traverse: dict[str, DvsConfig] = field(default_factory=dict)
+    scene: SceneStyle = SceneStyle()
+    light: dict[str, LightStyle] = field(default_factory=dict)
+
+    def light_for(self, traverse: str) -> LightStyle:
+        """The light adjustments of ``traverse`` (none: today's lighting)."""
+        return self.light.get(traverse, LightStyle())
 
     def dvs_for(self, traverse: str) -> DvsConfig:
         """The event camera's parameters in ``traverse``."""
@@ -199,8 +225,9 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
     knobs = rand.knobs()
     if not knobs:
         return Look()
+    world_knobs = SCENE_KNOBS + LIGHT_KNOBS  # drawn from their own streams, below
     rng = np.random.default_rng([seed, 0xD0, 0x3A])
-    v = {k: r.draw(rng) for k, r in knobs.items() if k != "rgb_wb"}
+    v = {k: r.draw(rng) for k, r in knobs.items() if k != "rgb_wb" and k not in world_knobs}
     by_traverse: dict[str, DvsConfig] = {}
     drawn_dvs: dict[str, dict[str, float]] = {}
     if rand.dvs_per_traverse:
@@ -224,7 +251,11 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
         drawn["rgb_wb"] = {t: [round(g[0], 4), round(g[2], 4)] for t, g in wb.items()}
     if drawn_dvs:
         drawn["dvs_by_traverse"] = drawn_dvs
-    return Look(dvs, aps, rgb, wb, drawn, by_traverse)
+    scene, drawn_scene = draw_scene(knobs, seed)
+    light, drawn_light = draw_light(knobs, seed, traverses)
+    drawn.update({"scene": drawn_scene} if drawn_scene else {})
+    drawn.update({"light": drawn_light} if drawn_light else {})
+    return Look(dvs, aps, rgb, wb, drawn, by_traverse, scene, light)
 
 
 def _dvs(v: dict[str, float]) -> DvsConfig:

@@ -156,11 +156,12 @@ class Trajectory:
         h = CAMERA_H_M + 0.01 * math.sin(2 * math.pi * 11.0 * ts + ph[6])
         return Pose(s=s, x=x, h=h, yaw=yaw, pitch=pitch, t_us=int(t_us))
 
-    def vehicles(self, length_m: float, seed: int) -> list[Vehicle]:
-        """Oncoming cars in the right lane and a few cars pulling away ahead of us."""
+    def vehicles(self, length_m: float, seed: int, rate_scale: float = 1.0) -> list[Vehicle]:
+        """Oncoming cars in the right lane and a few cars pulling away ahead of us
+        (``rate_scale`` times the traverse's vehicles per km)."""
         sp = self.spec
         rng = np.random.default_rng([seed, 0xCA2, sum(map(ord, sp.name))])
-        n = int(rng.poisson(sp.vehicles_per_km * length_m / 1000.0))
+        n = int(rng.poisson(sp.vehicles_per_km * rate_scale * length_m / 1000.0))
         out = []
         t_end = float(self.t_grid[-1]) * 1e-6
         for _ in range(n):

@@ -106,6 +106,8 @@ def car(p: Painter, band: str, s: float):
 
 
 def paint_furniture(p: Painter, world: W.World):
+    """The furniture planes: lamps, then per district trees (``world.scene.tree_scale`` times
+    today's chance), parked cars, signs, bus stops, hedges and fences; traffic lights."""
     rng = p.rng
     for s, x, _ in world.lamps:
         band = W.side_band(int(np.sign(x)), "fur")
@@ -118,13 +120,14 @@ def paint_furniture(p: Painter, world: W.World):
         "park": 1.2,
         "highrise": 0.2,
     }
+    trees = world.scene.tree_scale
     for a, b, kind in world.districts:
         for side in (-1, 1):
             band = W.side_band(side, "fur")
             s = a + rng.uniform(0, 8)
             while s < b:
                 u = rng.random()
-                if u < density[kind] * 0.35:
+                if u < density[kind] * 0.35 * trees:
                     tree(p, band, s)
                     s += rng.uniform(5, 12)
                 elif u < 0.5 and kind in ("commercial", "residential", "highrise"):

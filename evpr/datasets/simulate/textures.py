@@ -15,6 +15,7 @@ import numpy as np
 from evpr.datasets.simulate import world as W
 from evpr.datasets.simulate.facades import background, facade
 from evpr.datasets.simulate.painter import Painter
+from evpr.datasets.simulate.scene import recolour
 from evpr.datasets.simulate.street import paint_furniture, paint_ground
 
 
@@ -44,8 +45,23 @@ def _modulate(img: np.ndarray, rows: slice, tile: np.ndarray, amp: float) -> Non
         )
 
 
+def _apply_materials(world: W.World) -> None:
+    """In place: the scene's colour change on the facade and background bands and its gain on
+    the ground band (nothing at today's values)."""
+    sc = world.scene
+    if sc.recolours:
+        for name in ("fac_l", "fac_r", "bg_l", "bg_r"):
+            b = world.bands[name]
+            recolour(world.atlas_rgb[b.row0 : b.row0 + b.rows], sc.hue_deg, sc.saturation,
+                     sc.albedo_gain)  # fmt: skip
+    if sc.ground_gain != 1.0:
+        b = world.bands["ground"]
+        recolour(world.atlas_rgb[b.row0 : b.row0 + b.rows], 0.0, 1.0, sc.ground_gain)
+
+
 def paint_world(world: W.World, rng: np.random.Generator) -> None:
-    """Draw every surface of ``world`` into its atlases (in place)."""
+    """Draw every surface of ``world`` into its atlases (in place), in the materials of
+    ``world.scene``: its grain, the facades' and background's colour, the ground's albedo."""
     p = Painter(world, rng)
     paint_ground(p, world)
     for (side, row), br in world.rows.items():
@@ -57,6 +73,7 @@ def paint_world(world: W.World, rng: np.random.Generator) -> None:
                 background(p, band, br.s0[k], br.s1[k], br.h[k], br.style[k])
     paint_furniture(p, world)
     tile = _noise_tile(rng)
+    grain = world.scene.grain_scale
     for name, amp in (
         ("fac_l", 0.07),
         ("fac_r", 0.07),
@@ -65,10 +82,11 @@ def paint_world(world: W.World, rng: np.random.Generator) -> None:
         ("ground", 0.07),
     ):
         b = world.bands[name]
-        _modulate(world.atlas_rgb, slice(b.row0, b.row0 + b.rows), tile, amp)
+        _modulate(world.atlas_rgb, slice(b.row0, b.row0 + b.rows), tile, amp * grain)
     rgb = world.fur_rgba[..., :3].copy()
-    _modulate(rgb, slice(0, rgb.shape[0]), tile, 0.08)
+    _modulate(rgb, slice(0, rgb.shape[0]), tile, 0.08 * grain)
     world.fur_rgba[..., :3] = rgb
+    _apply_materials(world)
     world.atlas_y[:] = cv2.cvtColor(world.atlas_rgb, cv2.COLOR_RGB2GRAY)
     world.fur_ya[..., 0] = cv2.cvtColor(
         np.ascontiguousarray(world.fur_rgba[..., :3]), cv2.COLOR_RGB2GRAY

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evpr.datasets.simulate.scene import SceneStyle
+
 RES_M = 0.1  # texel size of every texture band, metres
 BACK_M = 12.0  # atlas starts this far before s = 0
 FAR_M = 150.0  # rendering distance; the atlas extends this far past the route's end
@@ -100,6 +102,8 @@ class World:
         lamps: float (L, 3) street lamp heads: ``s``, ``x``, ``y`` (metres).
         intersections: float (I, 2) cross streets: centre ``s`` and width (metres).
         districts: list of ``(s0, s1, kind)``.
+        scene: the route's street grammar and materials (:class:`SceneStyle`; today's by
+            default).
     """
 
     length_m: float
@@ -115,6 +119,7 @@ class World:
     lamps: np.ndarray
     intersections: np.ndarray
     districts: list[tuple[float, float, str]]
+    scene: SceneStyle = field(default_factory=SceneStyle)
 
     @property
     def res(self) -> float:
@@ -164,33 +169,32 @@ def side_band(side: int, kind: str) -> str:
 
 
 def plan_districts(
-    rng: np.random.Generator, s_lo: float, s_hi: float
+    rng: np.random.Generator, s_lo: float, s_hi: float, scene: SceneStyle = SceneStyle()
 ) -> list[tuple[float, float, str]]:
-    """Consecutive districts of 120-420 m, no kind twice in a row."""
+    """Consecutive districts of 120-420 m (parks 80-180 m; times the scene's length scale),
+    no kind twice in a row, drawn with the scene's weights."""
     out, s, prev = [], s_lo, ""
-    weights = {
-        "commercial": 0.3,
-        "residential": 0.3,
-        "industrial": 0.15,
-        "park": 0.1,
-        "highrise": 0.15,
-    }
+    weights = dict(zip(DISTRICTS, scene.district_weights, strict=True))
+    scale = scene.district_length_scale
     while s < s_hi:
         kinds = [k for k in DISTRICTS if k != prev]
         p = np.array([weights[k] for k in kinds])
         kind = str(rng.choice(kinds, p=p / p.sum()))
         length = float(rng.uniform(120, 420)) if kind != "park" else float(rng.uniform(80, 180))
+        length *= scale
         out.append((s, min(s + length, s_hi), kind))
         s, prev = s + length, kind
     return out
 
 
-def plan_intersections(rng: np.random.Generator, s_lo: float, s_hi: float) -> np.ndarray:
-    """Cross streets every 110-320 m: (I, 2) centre ``s`` and width."""
+def plan_intersections(
+    rng: np.random.Generator, s_lo: float, s_hi: float, spacing_scale: float = 1.0
+) -> np.ndarray:
+    """Cross streets every 110-320 m (times ``spacing_scale``): (I, 2) centre ``s`` and width."""
     out, s = [], s_lo + rng.uniform(40, 150)
     while s < s_hi:
         out.append((s, rng.uniform(11, 16)))
-        s += rng.uniform(110, 320)
+        s += rng.uniform(110, 320) * spacing_scale
     return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
@@ -217,8 +221,10 @@ def plan_front_row(
     s_hi: float,
     districts: list[tuple[float, float, str]],
     intersections: np.ndarray,
+    scene: SceneStyle = SceneStyle(),
 ) -> BuildingRow:
-    """The front row of one side: buildings separated by gaps, none across a cross street."""
+    """The front row of one side: buildings separated by gaps, none across a cross street
+    (setbacks, heights and gaps as the district's :data:`STYLE`, adjusted by ``scene``)."""
     blocked = [(c - w / 2 - 1.0, c + w / 2 + 1.0) for c, w in intersections]
     s0, s1, d, h, depth, style = [], [], [], [], [], []
     s = s_lo
@@ -238,17 +244,20 @@ def plan_front_row(
         if b - a >= 3.0:
             s0.append(a)
             s1.append(b)
-            d.append(rng.uniform(*dr))
-            h.append(min(rng.uniform(*hr), FACADE_H_M - 0.2))
+            d.append(rng.uniform(*dr) + scene.setback_offset_m)
+            h.append(min(rng.uniform(*hr) * scene.height_scale, FACADE_H_M - 0.2))
             depth.append(rng.uniform(*der))
             style.append(kind)
-        s = b + (rng.uniform(*gr) if rng.random() < gp else 0.0)
+        s = b + (rng.uniform(*gr) * scene.gap_scale if rng.random() < gp else 0.0)
     arr = [np.array(v, dtype=np.float64) for v in (s0, s1, d, h, depth)]
     return BuildingRow(*arr, band="fac", style=style)
 
 
-def plan_bg_row(rng: np.random.Generator, s_lo: float, s_hi: float) -> BuildingRow:
-    """The background row: contiguous far buildings and tree lines (no gaps)."""
+def plan_bg_row(
+    rng: np.random.Generator, s_lo: float, s_hi: float, tree_share: float = 0.45
+) -> BuildingRow:
+    """The background row: contiguous far buildings and tree lines (``tree_share`` of them;
+    no gaps)."""
     s0, s1, d, h, depth, style = [], [], [], [], [], []
     s = s_lo
     while s < s_hi:
@@ -256,7 +265,7 @@ def plan_bg_row(rng: np.random.Generator, s_lo: float, s_hi: float) -> BuildingR
         s0.append(s)
         s1.append(s + w)
         d.append(rng.uniform(36, 55))
-        kind = "trees" if rng.random() < 0.45 else "far"
+        kind = "trees" if rng.random() < tree_share else "far"
         h.append(rng.uniform(6, BG_H_M - 0.2) if kind == "far" else rng.uniform(7, 12))
         depth.append(30.0)
         style.append(kind)
@@ -265,13 +274,16 @@ def plan_bg_row(rng: np.random.Generator, s_lo: float, s_hi: float) -> BuildingR
     return BuildingRow(*arr, band="bg", style=style)
 
 
-def plan_lamps(rng: np.random.Generator, s_lo: float, s_hi: float) -> np.ndarray:
-    """Street lamps on both sides every 26-38 m (staggered): (L, 3) s, x of the head, height."""
+def plan_lamps(
+    rng: np.random.Generator, s_lo: float, s_hi: float, spacing_scale: float = 1.0
+) -> np.ndarray:
+    """Street lamps on both sides every 26-38 m (times ``spacing_scale``; staggered): (L, 3)
+    ``s``, ``x`` of the head, height."""
     out = []
     for side, phase in ((-1, 0.0), (1, 15.0)):
         s = s_lo + phase + rng.uniform(0, 10)
         while s < s_hi:
             out.append((s, side * (FURNITURE_D_M - 1.6), 6.6))
-            s += rng.uniform(26, 38)
+            s += rng.uniform(26, 38) * spacing_scale
     lamps = np.array(out, dtype=np.float64).reshape(-1, 3)
     return lamps[np.argsort(lamps[:, 0])]

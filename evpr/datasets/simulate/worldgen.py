@@ -11,24 +11,26 @@ import numpy as np
 
 from evpr.datasets.simulate import textures
 from evpr.datasets.simulate import world as W
+from evpr.datasets.simulate.scene import SceneStyle
 
 log = logging.getLogger(__name__)
 
 
-def build_world(length_m: float, seed: int) -> W.World:
-    """Generate the world of a route of ``length_m`` metres, deterministically from ``seed``.
+def build_world(length_m: float, seed: int, scene: SceneStyle = SceneStyle()) -> W.World:
+    """Generate the world of a route of ``length_m`` metres, deterministically from ``seed``,
+    in the street grammar and materials of ``scene`` (today's by default).
 
     Memory is about 0.2 GB per km of route (the atlases, uint8).
     """
     rng = np.random.default_rng([seed, 0x57EE7])
     s_lo, s_hi = -W.BACK_M, float(length_m) + W.FAR_M
-    districts = W.plan_districts(rng, s_lo, s_hi)
-    inter = W.plan_intersections(rng, s_lo, s_hi)
+    districts = W.plan_districts(rng, s_lo, s_hi, scene)
+    inter = W.plan_intersections(rng, s_lo, s_hi, scene.cross_street_spacing_scale)
     rows = {}
     for side in (-1, 1):
-        rows[(side, "front")] = W.plan_front_row(rng, s_lo, s_hi, districts, inter)
-        rows[(side, "bg")] = W.plan_bg_row(rng, s_lo, s_hi)
-    lamps = W.plan_lamps(rng, s_lo, s_hi)
+        rows[(side, "front")] = W.plan_front_row(rng, s_lo, s_hi, districts, inter, scene)
+        rows[(side, "bg")] = W.plan_bg_row(rng, s_lo, s_hi, scene.bg_tree_share)
+    lamps = W.plan_lamps(rng, s_lo, s_hi, scene.lamp_spacing_scale)
     bands, n_atlas, n_fur = W.band_layout()
     width = int(np.ceil((s_hi - s_lo) / W.RES_M)) + 2
     world = W.World(
@@ -45,6 +47,7 @@ def build_world(length_m: float, seed: int) -> W.World:
         lamps=lamps,
         intersections=inter,
         districts=districts,
+        scene=scene,
     )
     textures.paint_world(world, np.random.default_rng([seed, 0x7E47]))
     log.debug(
