@@ -168,7 +168,6 @@ def test_a_fleet_route_records_each_traverse_camera_and_its_events_differ(tmp_pa
 def test_a_randomised_route_passes_the_dataset_check(tmp_path):
     from evpr.datasets.check import check
     from evpr.datasets.simulate import simulate
-
     from evpr.datasets.simulate.generate import scenario_of
 
     out = simulate(

@@ -167,3 +167,42 @@ def test_a_scene_changes_the_painted_world_and_the_rendered_sample():
     )
     assert a["t_us"] == b["t_us"] and not np.array_equal(a["rgb"], b["rgb"])
     assert G.scenario_of("daytime", look) == look.light_for("daytime").apply(SCENARIOS["daytime"])
+
+
+def test_a_city_draws_the_district_knobs_per_district():
+    from evpr.datasets.simulate.ranges import Range
+    from evpr.datasets.simulate.scene import DISTRICT_KNOBS, draw_district_scenes
+    from evpr.datasets.simulate.worldgen import build_world
+
+    city = RANDOMISATIONS["city"]
+    look = draw(city, 4, TRAVERSES)
+    assert set(look.district_ranges) == set(DISTRICT_KNOBS) and city.to_dict()["scene_per_district"]
+    # the route-wide draw holds the route knobs only; the districts draw the rest
+    assert not set(DISTRICT_KNOBS) & set(look.drawn["scene"])
+    assert look.scene.height_scale == 1.0 and look.scene.district_length_scale != 1.0
+    world = build_world(1500.0, 4, look.scene, look.district_ranges)
+    styles = world.district_scenes
+    assert len(styles) == len(world.districts) > 2 and len({s.hue_deg for s in styles}) == len(
+        styles
+    )
+    for s in styles:
+        for k in DISTRICT_KNOBS:
+            r = city.knobs()[k]
+            assert r.low <= getattr(s, k) <= r.high
+    # a district's draw does not depend on how many follow it
+    assert draw_district_scenes(look.scene, look.district_ranges, 4, 5)[:3] == styles[:3]
+    # each building stands where its own district puts it
+    plain = build_world(1500.0, 4, look.scene)
+    front, base = world.rows[(-1, "front")], plain.rows[(-1, "front")]  # planned first
+    assert np.array_equal(front.s0[:1], base.s0[:1])
+    first = world.scene_of(W.district_index(world.districts, front.s0[0]))
+    assert front.d[0] == pytest.approx(base.d[0] + first.setback_offset_m)
+    # one hue for every district paints the same atlas as that hue for the route
+    one = build_world(600.0, 4, SceneStyle(), {"hue_deg": Range(30.0, 30.0)})
+    assert np.array_equal(one.atlas_rgb, build_world(600.0, 4, SceneStyle(hue_deg=30.0)).atlas_rgb)
+
+
+def test_the_command_line_offers_every_preset():
+    from evpr.datasets.simulate.cli import RANDOMISATION_NAMES
+
+    assert tuple(RANDOMISATIONS) == RANDOMISATION_NAMES

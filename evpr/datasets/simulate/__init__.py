@@ -113,13 +113,15 @@ def simulate(
         raise DatasetError(f"--places {n_places}: {exc}") from None
     t_start = time.perf_counter()
     look = draw(rand, seed, trav)
-    world = build_world(layout.length_m, seed, look.scene)
+    world = build_world(layout.length_m, seed, look.scene, look.district_ranges)
     route = R.Route(layout.length_m, seed)
     cfg = G.RenderConfig(seed=seed, traverses=trav, vehicles=p.vehicles, look=look)
     tasks = [(t, i, float(s)) for t in trav for i, s in enumerate(layout.s)]
     provenance = _provenance(preset, seed, n_places, p, layout, trav, cfg)
     if rand.knobs():  # a plain route's dataset.json is unchanged
-        provenance["randomisation"] = {**rand.to_dict(), "drawn": look.drawn}
+        provenance["randomisation"] = {**rand.to_dict(), "drawn": dict(look.drawn)}
+    if world.district_scenes:  # a city: each district's own draw, where it lies
+        provenance["randomisation"]["drawn"]["scene_by_district"] = _by_district(world)
     split = {
         "method": "contiguous stretches along the route",
         "segments_m": {k: [round(a, 1), round(b, 1)] for k, (a, b) in layout.segments.items()},
@@ -214,6 +216,18 @@ def _provenance(
         ),
         **({"scene": asdict(look.scene)} if look.scene != SceneStyle() else {}),
     }
+
+
+def _by_district(world) -> list[dict]:
+    """A city's districts for the provenance: where each lies, its kind, and the district
+    knobs drawn for it."""
+    from evpr.datasets.simulate.scene import DISTRICT_KNOBS
+
+    return [
+        {"s_m": [round(a, 1), round(b, 1)], "kind": kind,
+         **{k: getattr(world.scene_of(i), k) for k in DISTRICT_KNOBS}}
+        for i, (a, b, kind) in enumerate(world.districts)
+    ]  # fmt: skip
 
 
 def _camera(spec) -> dict:

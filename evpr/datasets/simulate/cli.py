@@ -8,6 +8,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+#: The presets of :data:`evpr.datasets.simulate.randomise.RANDOMISATIONS` (named here so that
+#: ``evpr --help`` does not import the simulator; a test checks the two agree).
+RANDOMISATION_NAMES = ("none", "sensors", "fleet", "scene", "city", "full")
+
 
 def _simulate(args: argparse.Namespace) -> int:
     from evpr.datasets.simulate import simulate
@@ -59,12 +63,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--randomise",
         default="none",
-        choices=["none", "sensors", "fleet", "scene", "full"],
+        choices=RANDOMISATION_NAMES,
         help="domain randomisation: none (today's look, the default), sensors (the DVS "
         "thresholds, noise and bandwidth, and the cameras' optics, tone and colour drawn per "
         "route), fleet (the same, with the DVS drawn per traverse: each traverse another "
         "robot's event camera), scene (the street grammar and materials drawn per route, the "
-        "sun, weather and city lights per traverse) or full (sensors and scene); "
+        "sun, weather and city lights per traverse), city (the same, with the streets' widths, "
+        "heights, trees and materials drawn per district) or full (sensors and scene); "
         "docs/simulator.md",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")

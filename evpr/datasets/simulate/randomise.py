@@ -37,6 +37,7 @@ from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, CameraSpec
 from evpr.datasets.simulate.dvs import DvsConfig
 from evpr.datasets.simulate.ranges import Range
 from evpr.datasets.simulate.scene import (
+    DISTRICT_KNOBS,
     LIGHT_KNOBS,
     SCENE_KNOBS,
     SCENE_RANGES,
@@ -73,6 +74,9 @@ class Randomisation:
         aps_gamma, aps_read_noise: the DAVIS APS's tone curve and read noise.
         dvs_per_traverse: draw the DVS knobs anew for each traverse (a fleet of event cameras)
             rather than once for the route.
+        scene_per_district: draw the district knobs of the scene
+            (:data:`~evpr.datasets.simulate.scene.DISTRICT_KNOBS`) anew for each district (a
+            city of many streets in one route) rather than once for the route.
         district_weights ... ground_gain: the scene knobs, per route, as the fields of
             :class:`~evpr.datasets.simulate.scene.SceneStyle` (``district_weights``: each of
             the five weights drawn from the range).
@@ -82,6 +86,7 @@ class Randomisation:
 
     name: str
     dvs_per_traverse: bool = False
+    scene_per_district: bool = False
     theta_on: Range | None = None
     theta_off_ratio: Range | None = None
     theta_sigma: Range | None = None
@@ -129,13 +134,16 @@ class Randomisation:
         return {
             f.name: getattr(self, f.name)
             for f in fields(self)
-            if f.name not in ("name", "dvs_per_traverse") and getattr(self, f.name) is not None
+            if f.name not in ("name", "dvs_per_traverse", "scene_per_district")
+            and getattr(self, f.name) is not None
         }
 
     def to_dict(self) -> dict:
         d = {"preset": self.name, "ranges": {k: asdict(r) for k, r in self.knobs().items()}}
         if self.dvs_per_traverse:
             d["dvs_per_traverse"] = True
+        if self.scene_per_district:
+            d["scene_per_district"] = True
         return d
 
 
@@ -179,6 +187,7 @@ RANDOMISATIONS: dict[str, Randomisation] = {
     "sensors": Randomisation("sensors", **_SENSORS),
     "fleet": Randomisation("fleet", dvs_per_traverse=True, **_SENSORS),
     "scene": Randomisation("scene", **SCENE_RANGES),
+    "city": Randomisation("city", scene_per_district=True, **SCENE_RANGES),
     "full": Randomisation("full", **_SENSORS, **SCENE_RANGES),
 }
 
@@ -188,7 +197,9 @@ class Look:
     """One route's sensors: the DVS parameters, the APS and RGB specs, the RGB white balance
     of each traverse that has its own (``rgb_wb``: traverse -> red, green, blue gains) and,
     in a fleet, the DVS of each traverse (``dvs_by_traverse``; else ``dvs`` drives them all);
-    its scene (``scene``) and the light of each traverse that has its own (``light``)."""
+    its scene (``scene``), the ranges it draws anew per district (``district_ranges``: a
+    city; the world's builder draws them) and the light of each traverse that has its own
+    (``light``)."""
 
     dvs: DvsConfig = DvsConfig()
     aps: CameraSpec = DAVIS_APS
@@ -198,6 +209,7 @@ class Look:
     dvs_by_traverse: dict[str, DvsConfig] = field(default_factory=dict)
     scene: SceneStyle = SceneStyle()
     light: dict[str, LightStyle] = field(default_factory=dict)
+    district_ranges: dict[str, Range] = field(default_factory=dict)
 
     def light_for(self, traverse: str) -> LightStyle:
         """The light adjustments of ``traverse`` (none: today's lighting)."""
@@ -251,11 +263,14 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
         drawn["rgb_wb"] = {t: [round(g[0], 4), round(g[2], 4)] for t, g in wb.items()}
     if drawn_dvs:
         drawn["dvs_by_traverse"] = drawn_dvs
-    scene, drawn_scene = draw_scene(knobs, seed)
+    per_district = {k: r for k, r in knobs.items() if k in DISTRICT_KNOBS}
+    district_ranges = per_district if rand.scene_per_district else {}
+    route_knobs = {k: r for k, r in knobs.items() if k not in district_ranges}
+    scene, drawn_scene = draw_scene(route_knobs, seed)
     light, drawn_light = draw_light(knobs, seed, traverses)
     drawn.update({"scene": drawn_scene} if drawn_scene else {})
     drawn.update({"light": drawn_light} if drawn_light else {})
-    return Look(dvs, aps, rgb, wb, drawn, by_traverse, scene, light)
+    return Look(dvs, aps, rgb, wb, drawn, by_traverse, scene, light, district_ranges)
 
 
 def _dvs(v: dict[str, float]) -> DvsConfig:

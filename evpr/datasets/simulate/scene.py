@@ -71,11 +71,6 @@ class SceneStyle:
     grain_scale: float = 1.0
     ground_gain: float = 1.0
 
-    @property
-    def recolours(self) -> bool:
-        """Whether the facades' and background's colours change (else they are left as is)."""
-        return (self.hue_deg, self.saturation, self.albedo_gain) != (0.0, 1.0, 1.0)
-
 
 @dataclass(frozen=True)
 class LightStyle:
@@ -188,6 +183,35 @@ def draw_light(
         drawn[t] = {k: round(knobs[k].draw(rng), 6) for k in names}
         light[t] = LightStyle(**drawn[t])
     return light, drawn
+
+
+#: The scene knobs a ``city`` draws anew for every district (the others stay per route).
+DISTRICT_KNOBS = (
+    "setback_offset_m",
+    "height_scale",
+    "gap_scale",
+    "tree_scale",
+    "hue_deg",
+    "saturation",
+    "albedo_gain",
+    "ground_gain",
+)
+
+
+def draw_district_scenes(
+    scene: SceneStyle, knobs: dict[str, Range], seed: int, n: int
+) -> list[SceneStyle]:
+    """``n`` districts' styles: ``scene`` with the :data:`DISTRICT_KNOBS` of ``knobs`` drawn
+    anew for each (district ``i`` from its own stream, so a district's look does not depend
+    on how many follow it). No such knob: an empty list (every district has ``scene``)."""
+    names = [k for k in DISTRICT_KNOBS if k in knobs]
+    if not names:
+        return []
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed, 0xD0, 0x5D, i])
+        out.append(replace(scene, **{k: round(knobs[k].draw(rng), 6) for k in names}))
+    return out
 
 
 def recolour(rgb: np.ndarray, hue_deg: float, saturation: float, gain: float) -> None:

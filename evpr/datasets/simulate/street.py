@@ -106,7 +106,7 @@ def car(p: Painter, band: str, s: float):
 
 
 def paint_furniture(p: Painter, world: W.World):
-    """The furniture planes: lamps, then per district trees (``world.scene.tree_scale`` times
+    """The furniture planes: lamps, then per district trees (the district's ``tree_scale`` times
     today's chance), parked cars, signs, bus stops, hedges and fences; traffic lights."""
     rng = p.rng
     for s, x, _ in world.lamps:
@@ -120,8 +120,8 @@ def paint_furniture(p: Painter, world: W.World):
         "park": 1.2,
         "highrise": 0.2,
     }
-    trees = world.scene.tree_scale
-    for a, b, kind in world.districts:
+    for i, (a, b, kind) in enumerate(world.districts):
+        trees = world.scene_of(i).tree_scale
         for side in (-1, 1):
             band = W.side_band(side, "fur")
             s = a + rng.uniform(0, 8)

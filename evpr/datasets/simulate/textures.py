@@ -46,17 +46,23 @@ def _modulate(img: np.ndarray, rows: slice, tile: np.ndarray, amp: float) -> Non
 
 
 def _apply_materials(world: W.World) -> None:
-    """In place: the scene's colour change on the facade and background bands and its gain on
-    the ground band (nothing at today's values)."""
-    sc = world.scene
-    if sc.recolours:
-        for name in ("fac_l", "fac_r", "bg_l", "bg_r"):
-            b = world.bands[name]
-            recolour(world.atlas_rgb[b.row0 : b.row0 + b.rows], sc.hue_deg, sc.saturation,
-                     sc.albedo_gain)  # fmt: skip
-    if sc.ground_gain != 1.0:
-        b = world.bands["ground"]
-        recolour(world.atlas_rgb[b.row0 : b.row0 + b.rows], 0.0, 1.0, sc.ground_gain)
+    """In place: each district's colour change on the facade and background bands and its
+    gain on the ground band, over the district's atlas columns (the first and the last
+    district reach the atlas's edges; nothing at today's values)."""
+    n, width = len(world.districts), world.atlas_rgb.shape[1]
+    for i, (a, b, _) in enumerate(world.districts):
+        sc = world.scene_of(i)
+        c0 = 0 if i == 0 else int(round((a - world.s_origin) / W.RES_M))
+        c1 = width if i == n - 1 else int(round((b - world.s_origin) / W.RES_M))
+        for names, change in (
+            (("fac_l", "fac_r", "bg_l", "bg_r"), (sc.hue_deg, sc.saturation, sc.albedo_gain)),
+            (("ground",), (0.0, 1.0, sc.ground_gain)),
+        ):
+            if change == (0.0, 1.0, 1.0):
+                continue
+            for name in names:
+                band = world.bands[name]
+                recolour(world.atlas_rgb[band.row0 : band.row0 + band.rows, c0:c1], *change)
 
 
 def paint_world(world: W.World, rng: np.random.Generator) -> None:

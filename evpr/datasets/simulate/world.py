@@ -21,6 +21,7 @@ puts the plan and the paint together.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -104,6 +105,8 @@ class World:
         districts: list of ``(s0, s1, kind)``.
         scene: the route's street grammar and materials (:class:`SceneStyle`; today's by
             default).
+        district_scenes: each district's own style where they differ (a ``city``); empty:
+            every district has ``scene``.
     """
 
     length_m: float
@@ -120,6 +123,11 @@ class World:
     intersections: np.ndarray
     districts: list[tuple[float, float, str]]
     scene: SceneStyle = field(default_factory=SceneStyle)
+    district_scenes: list[SceneStyle] = field(default_factory=list)
+
+    def scene_of(self, district: int) -> SceneStyle:
+        """The style of district number ``district`` (``scene`` unless they differ)."""
+        return self.district_scenes[district] if self.district_scenes else self.scene
 
     @property
     def res(self) -> float:
@@ -198,11 +206,17 @@ def plan_intersections(
     return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
-def district_at(districts: list[tuple[float, float, str]], s: float) -> str:
-    for a, b, kind in districts:
+def district_index(districts: list[tuple[float, float, str]], s: float) -> int:
+    """The number of the district that holds ``s`` (the last one past the end)."""
+    for i, (a, b, _) in enumerate(districts):
         if a <= s < b:
-            return kind
-    return districts[-1][2]
+            return i
+    return len(districts) - 1
+
+
+def district_at(districts: list[tuple[float, float, str]], s: float) -> str:
+    """The kind of the district that holds ``s``."""
+    return districts[district_index(districts, s)][2]
 
 
 # width range, gap range, gap probability, setback range, height range, depth range
@@ -221,15 +235,17 @@ def plan_front_row(
     s_hi: float,
     districts: list[tuple[float, float, str]],
     intersections: np.ndarray,
-    scene: SceneStyle = SceneStyle(),
+    scene: SceneStyle | Sequence[SceneStyle] = SceneStyle(),
 ) -> BuildingRow:
     """The front row of one side: buildings separated by gaps, none across a cross street
-    (setbacks, heights and gaps as the district's :data:`STYLE`, adjusted by ``scene``)."""
+    (setbacks, heights and gaps as the district's :data:`STYLE`, adjusted by ``scene``: one
+    style, or one per district)."""
     blocked = [(c - w / 2 - 1.0, c + w / 2 + 1.0) for c, w in intersections]
     s0, s1, d, h, depth, style = [], [], [], [], [], []
     s = s_lo
     while s < s_hi:
-        kind = district_at(districts, s)
+        i = district_index(districts, s)
+        kind, st = districts[i][2], scene if isinstance(scene, SceneStyle) else scene[i]
         wr, gr, gp, dr, hr, der = STYLE[kind]
         if kind == "park":
             s += rng.uniform(8, 20)
@@ -244,11 +260,11 @@ def plan_front_row(
         if b - a >= 3.0:
             s0.append(a)
             s1.append(b)
-            d.append(rng.uniform(*dr) + scene.setback_offset_m)
-            h.append(min(rng.uniform(*hr) * scene.height_scale, FACADE_H_M - 0.2))
+            d.append(rng.uniform(*dr) + st.setback_offset_m)
+            h.append(min(rng.uniform(*hr) * st.height_scale, FACADE_H_M - 0.2))
             depth.append(rng.uniform(*der))
             style.append(kind)
-        s = b + (rng.uniform(*gr) * scene.gap_scale if rng.random() < gp else 0.0)
+        s = b + (rng.uniform(*gr) * st.gap_scale if rng.random() < gp else 0.0)
     arr = [np.array(v, dtype=np.float64) for v in (s0, s1, d, h, depth)]
     return BuildingRow(*arr, band="fac", style=style)
 

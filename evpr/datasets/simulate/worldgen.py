@@ -11,24 +11,35 @@ import numpy as np
 
 from evpr.datasets.simulate import textures
 from evpr.datasets.simulate import world as W
-from evpr.datasets.simulate.scene import SceneStyle
+from evpr.datasets.simulate.ranges import Range
+from evpr.datasets.simulate.scene import SceneStyle, draw_district_scenes
 
 log = logging.getLogger(__name__)
 
 
-def build_world(length_m: float, seed: int, scene: SceneStyle = SceneStyle()) -> W.World:
+def build_world(
+    length_m: float,
+    seed: int,
+    scene: SceneStyle = SceneStyle(),
+    district_ranges: dict[str, Range] | None = None,
+) -> W.World:
     """Generate the world of a route of ``length_m`` metres, deterministically from ``seed``,
-    in the street grammar and materials of ``scene`` (today's by default).
+    in the street grammar and materials of ``scene`` (today's by default); with
+    ``district_ranges`` (a ``city``), the district knobs among them are drawn anew for every
+    district (:func:`~evpr.datasets.simulate.scene.draw_district_scenes`).
 
     Memory is about 0.2 GB per km of route (the atlases, uint8).
     """
     rng = np.random.default_rng([seed, 0x57EE7])
     s_lo, s_hi = -W.BACK_M, float(length_m) + W.FAR_M
     districts = W.plan_districts(rng, s_lo, s_hi, scene)
+    by_district = draw_district_scenes(scene, district_ranges or {}, seed, len(districts))
     inter = W.plan_intersections(rng, s_lo, s_hi, scene.cross_street_spacing_scale)
     rows = {}
     for side in (-1, 1):
-        rows[(side, "front")] = W.plan_front_row(rng, s_lo, s_hi, districts, inter, scene)
+        rows[(side, "front")] = W.plan_front_row(
+            rng, s_lo, s_hi, districts, inter, by_district or scene
+        )
         rows[(side, "bg")] = W.plan_bg_row(rng, s_lo, s_hi, scene.bg_tree_share)
     lamps = W.plan_lamps(rng, s_lo, s_hi, scene.lamp_spacing_scale)
     bands, n_atlas, n_fur = W.band_layout()
@@ -48,6 +59,7 @@ def build_world(length_m: float, seed: int, scene: SceneStyle = SceneStyle()) ->
         intersections=inter,
         districts=districts,
         scene=scene,
+        district_scenes=by_district,
     )
     textures.paint_world(world, np.random.default_rng([seed, 0x7E47]))
     log.debug(
