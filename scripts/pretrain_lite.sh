@@ -18,7 +18,9 @@
 # the shipped file's provenance gives its steps), DEVICE (auto), EVPR (.venv/bin/evpr),
 # RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras once for
 # the route: one other sensor, not a family; docs/simulator.md), OUT (evpr/pretrained/
-# lite-synthetic.pt: where the init file is written).
+# lite-synthetic.pt: where the init file is written), INIT (unset: random weights; a checkpoint,
+# an init file or 'pretrained' to continue from: `evpr train --init`; the new file's provenance
+# then holds the init's own, and its route seeds both).
 # About 10 minutes of simulation, MINUTES of retrieval training and 6 of the re-ranker on 2 CPU
 # cores. Every stage skips work already done (delete WORK_DIR to redo it); the init file is
 # written atomically.
@@ -34,6 +36,9 @@ EVPR=${EVPR:-.venv/bin/evpr}
 PY=$(dirname "$EVPR")/python
 OUT=${OUT:-evpr/pretrained/lite-synthetic.pt}
 RANDOMISE=${RANDOMISE:-none}
+INIT=${INIT:-}
+INIT_ARGS=()
+if [ -n "$INIT" ]; then INIT_ARGS=(--init "$INIT"); fi
 BUDGET=(--max-minutes "$MINUTES")
 if [ -n "${STEPS:-}" ]; then BUDGET=(--max-steps "$STEPS"); fi
 case " 0 1 2 " in *" $SEED "*)
@@ -47,18 +52,18 @@ RUN="$WORK/run"
 test -f "$DATA/dataset.json" ||
     "$EVPR" simulate --preset demo --seed "$SEED" --places "$PLACES" --randomise "$RANDOMISE" \
         --out "$DATA"
-"$EVPR" train --dataset "$DATA" --preset lite "${BUDGET[@]}" \
+"$EVPR" train --dataset "$DATA" --preset lite "${BUDGET[@]}" "${INIT_ARGS[@]}" \
     --out "$RUN" --device "$DEVICE" --cache-dir "$WORK/cache"
 
 COMMIT=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)
-"$PY" - "$RUN" "$OUT" "$SEED" "$PLACES" "$COMMIT" "$RANDOMISE" <<'EOF'
+"$PY" - "$RUN" "$OUT" "$SEED" "$PLACES" "$COMMIT" "$RANDOMISE" "$INIT" <<'EOF'
 import json, sys
 from pathlib import Path
 
-from evpr.learning.model.init_weights import write_init
+from evpr.learning.model.init_weights import init_source_of, write_init
 
 run, out, seed, places, commit = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
-randomise = sys.argv[6]
+randomise, init = sys.argv[6], sys.argv[7]
 done = json.loads((run / "done.json").read_text())
 last = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
 rerank = json.loads((run / "rerank" / "done.json").read_text())
@@ -77,6 +82,10 @@ source = {
     "randomise": randomise,
     "built_by": "scripts/pretrain_lite.sh",
 }
+if init:  # continued from other weights: their provenance, and their routes, go with it
+    init_source = init_source_of(init)
+    source["init"] = init_source
+    source["route_seeds"] = sorted({seed, *init_source["route_seeds"]})
 path = write_init(run / "retrieval.pt", out, source, reranker=run / "best.pt")
 print(path, json.dumps(source))
 EOF

@@ -78,6 +78,20 @@ def resolve_init(init: str | Path, preset: str) -> Path:
     return path
 
 
+def init_source_of(init: str | Path, preset: str = "lite") -> dict[str, Any]:
+    """The provenance of the init file ``init`` (``"pretrained"``: the shipped one of
+    ``preset``) with its sha256: what a file continued from it records as its ``init``.
+    ModelError when it has none (a training checkpoint: its routes are unknown)."""
+    path = resolve_init(init, preset)
+    source = _read(path).get("source")
+    if not isinstance(source, dict) or "route_seeds" not in source:
+        raise ModelError(
+            f"{path}: no provenance (route seeds) to carry: continue from an init file "
+            "(scripts/pretrain_lite.sh writes them)"
+        )
+    return {**source, "sha256": sha256_file(path)}
+
+
 def _mismatches(own: dict[str, torch.Tensor], src: dict[str, torch.Tensor]) -> tuple[list, list]:
     """Keys of ``own`` absent from ``src``, and ``"key (src shape) != (own shape)"`` of those
     present with another shape."""

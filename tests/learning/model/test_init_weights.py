@@ -14,6 +14,7 @@ from evpr.learning.model.init_weights import (
     BRANCHES,
     FORMAT,
     PRETRAINED_DIR,
+    init_source_of,
     is_reranker_key,
     load_init,
     load_reranker_init,
@@ -55,6 +56,17 @@ def test_write_and_load_an_init_file(tiny_checkpoint, tmp_path):
     info = load_init(fresh, tiny_checkpoint)
     for k, v in _branches(fresh).items():
         assert torch.equal(v, want[k])
+
+
+def test_the_provenance_a_continued_file_carries(tiny_checkpoint, tmp_path):
+    shipped = init_source_of("pretrained")
+    assert shipped["route_seeds"] and len(shipped["sha256"]) == 64
+    path = write_init(tiny_checkpoint, tmp_path / "init.pt", {"route_seeds": [7], "steps": 3})
+    from evpr.core.hashing import sha256_file
+
+    assert init_source_of(path) == {"route_seeds": [7], "steps": 3, "sha256": sha256_file(path)}
+    with pytest.raises(ModelError, match="no provenance"):  # a checkpoint: routes unknown
+        init_source_of(tiny_checkpoint)
 
 
 def test_an_init_of_another_architecture_is_refused_whole(tiny_checkpoint, tmp_path):
