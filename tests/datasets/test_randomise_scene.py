@@ -9,16 +9,10 @@ import numpy as np
 import pytest
 
 from evpr.datasets.simulate import world as W
+from evpr.datasets.simulate.light import LIGHT_KNOBS, LightStyle
 from evpr.datasets.simulate.randomise import RANDOMISATIONS, draw
 from evpr.datasets.simulate.scenarios import SCENARIOS
-from evpr.datasets.simulate.scene import (
-    DISTRICT_WEIGHTS,
-    LIGHT_KNOBS,
-    SCENE_KNOBS,
-    LightStyle,
-    SceneStyle,
-    recolour,
-)
+from evpr.datasets.simulate.scene import DISTRICT_WEIGHTS, SCENE_KNOBS, SceneStyle, recolour
 
 SCENE = RANDOMISATIONS["scene"]
 TRAVERSES = ("daytime", "sunset2", "night")

@@ -18,8 +18,9 @@ route trains on a family of event cameras, not one. The draws use their own rand
 randomised route has the same world, route and sample times as the plain one of its seed.
 
 The scene knobs (:class:`~evpr.datasets.simulate.scene.SceneStyle`: the street grammar and the
-materials) are drawn per route, the light knobs (:class:`~evpr.datasets.simulate.scene.
-LightStyle`: the sun, the weather, the city's lights) per traverse, each from its own stream.
+materials) are drawn per route (in a ``city``, some per district), the light knobs
+(:class:`~evpr.datasets.simulate.light.LightStyle`: the sun, the weather, the city's lights)
+per traverse, each from its own stream.
 
 The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors`` and
 ``fleet`` span the sensor ranges below, ``scene`` the scene and light ranges, ``full`` both
@@ -35,15 +36,13 @@ import numpy as np
 from evpr.core.errors import DatasetError
 from evpr.datasets.simulate.cameras import CONSUMER, DAVIS_APS, CameraSpec
 from evpr.datasets.simulate.dvs import DvsConfig
+from evpr.datasets.simulate.light import LIGHT_KNOBS, LIGHT_RANGES, LightStyle, draw_light
 from evpr.datasets.simulate.ranges import Range
 from evpr.datasets.simulate.scene import (
     DISTRICT_KNOBS,
-    LIGHT_KNOBS,
     SCENE_KNOBS,
     SCENE_RANGES,
-    LightStyle,
     SceneStyle,
-    draw_light,
     draw_scene,
 )
 
@@ -81,7 +80,7 @@ class Randomisation:
             :class:`~evpr.datasets.simulate.scene.SceneStyle` (``district_weights``: each of
             the five weights drawn from the range).
         sun_azimuth_offset_deg ... lit_scale: the light knobs, per traverse, as the fields of
-            :class:`~evpr.datasets.simulate.scene.LightStyle`.
+            :class:`~evpr.datasets.simulate.light.LightStyle`.
     """
 
     name: str
@@ -186,9 +185,9 @@ RANDOMISATIONS: dict[str, Randomisation] = {
     "none": Randomisation("none"),
     "sensors": Randomisation("sensors", **_SENSORS),
     "fleet": Randomisation("fleet", dvs_per_traverse=True, **_SENSORS),
-    "scene": Randomisation("scene", **SCENE_RANGES),
-    "city": Randomisation("city", scene_per_district=True, **SCENE_RANGES),
-    "full": Randomisation("full", **_SENSORS, **SCENE_RANGES),
+    "scene": Randomisation("scene", **SCENE_RANGES, **LIGHT_RANGES),
+    "city": Randomisation("city", scene_per_district=True, **SCENE_RANGES, **LIGHT_RANGES),
+    "full": Randomisation("full", **_SENSORS, **SCENE_RANGES, **LIGHT_RANGES),
 }
 
 

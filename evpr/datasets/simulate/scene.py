@@ -1,13 +1,13 @@
-"""The scene and the light of a route as knobs: what ``--randomise scene`` draws.
+"""The scene of a route as knobs: what ``--randomise scene`` and ``city`` draw (the light:
+:mod:`.light`).
 
 A :class:`SceneStyle` is one route's street grammar and materials (drawn per route: one city's
-look): the mix and length of its districts, how far the facades stand from the road, how tall
-and how far apart the buildings are, how often cross streets, lamps, trees and moving cars
-come, and the colour, brightness and grain of its surfaces. A :class:`LightStyle` adjusts one
-traverse's :class:`~evpr.datasets.simulate.scenarios.Scenario` (drawn per traverse: the hour,
-the weather and the city's lights of that drive). Their defaults are today's world, value for
-value, and leave every draw of the world's random streams where it was: a plain route is the
-same bytes as before the knobs existed (docs/simulator.md, "Domain randomisation").
+look; in a ``city`` some per district): the mix and length of its districts, how far the
+facades stand from the road, how tall and how far apart the buildings are, how often cross
+streets, lamps, trees and moving cars come, and the colour, brightness and grain of its
+surfaces. Its defaults are today's world, value for value, and leave every draw of the world's
+random streams where it was: a plain route is the same bytes as before the knobs existed
+(docs/simulator.md, "Domain randomisation").
 
 Domain randomisation of the scene follows Tobin et al. (IROS 2017) and Tremblay et al. (CVPRW
 2018): a real street should look like one more draw of the family trained on.
@@ -17,14 +17,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from evpr.datasets.simulate.ranges import Range
-
-if TYPE_CHECKING:  # scenarios imports the world, which imports this module
-    from evpr.datasets.simulate.scenarios import Scenario
 
 #: The weights of today's district mix, in :data:`evpr.datasets.simulate.world.DISTRICTS`
 #: order (commercial, residential, industrial, park, high-rise).
@@ -72,60 +68,12 @@ class SceneStyle:
     ground_gain: float = 1.0
 
 
-@dataclass(frozen=True)
-class LightStyle:
-    """Adjustments to one traverse's lighting; the defaults change nothing.
-
-    Attributes:
-        sun_azimuth_offset_deg: added to the sun's azimuth (another hour or season).
-        sun_elevation_offset_deg: added to the sun's elevation where the sun is up; it stays
-            at least 0.5 deg above the horizon, and a night stays a night.
-        sun_gain: scales the direct sun (clouds: below 1).
-        sky_gain: scales the sky: its ambient light and the dome's radiance.
-        haze_scale: scales the extinction length of the air (fog: below 1).
-        lamp_gain: scales the street lamps' intensity where they are on.
-        lit_scale: scales the shares of lit windows, shops and signs (at most all).
-    """
-
-    sun_azimuth_offset_deg: float = 0.0
-    sun_elevation_offset_deg: float = 0.0
-    sun_gain: float = 1.0
-    sky_gain: float = 1.0
-    haze_scale: float = 1.0
-    lamp_gain: float = 1.0
-    lit_scale: float = 1.0
-
-    def apply(self, sc: Scenario) -> Scenario:
-        """``sc`` under this light (``sc`` itself at the defaults)."""
-        if self == LightStyle():
-            return sc
-        elevation = sc.sun_elevation_deg
-        if sc.sun > 0:
-            elevation = max(0.5, elevation + self.sun_elevation_offset_deg)
-        lit = self.lit_scale
-        return replace(
-            sc,
-            sun_elevation_deg=elevation,
-            sun_azimuth_deg=(sc.sun_azimuth_deg + self.sun_azimuth_offset_deg) % 360.0,
-            sun=sc.sun * self.sun_gain,
-            sky=sc.sky * self.sky_gain,
-            zenith=sc.zenith * self.sky_gain,
-            horizon=sc.horizon * self.sky_gain,
-            haze_m=sc.haze_m * self.haze_scale,
-            lamps=sc.lamps * self.lamp_gain,
-            windows_lit=min(1.0, sc.windows_lit * lit),
-            shops_lit=min(1.0, sc.shops_lit * lit),
-            signs_lit=min(1.0, sc.signs_lit * lit),
-        )
-
-
-#: The knobs of the scene (per route) and of the light (per traverse), by field name.
+#: The knobs of the scene (per route), by field name.
 SCENE_KNOBS = tuple(f.name for f in fields(SceneStyle))
-LIGHT_KNOBS = tuple(f.name for f in fields(LightStyle))
 
 
-#: The ranges of the ``scene`` preset: the street grammar and materials per route, the light
-#: per traverse (today's values inside every range).
+#: The ranges of the scene knobs of the ``scene`` and ``city`` presets (today's values inside
+#: every range).
 SCENE_RANGES = dict(
     district_weights=Range(0.03, 0.5),
     district_length_scale=Range(0.5, 1.6),
@@ -142,13 +90,6 @@ SCENE_RANGES = dict(
     albedo_gain=Range(0.6, 1.4),
     grain_scale=Range(0.5, 2.5),
     ground_gain=Range(0.6, 1.5),
-    sun_azimuth_offset_deg=Range(-60.0, 60.0),
-    sun_elevation_offset_deg=Range(-3.0, 10.0),
-    sun_gain=Range(0.3, 1.3, log=True),
-    sky_gain=Range(0.6, 1.8, log=True),
-    haze_scale=Range(0.3, 3.0, log=True),
-    lamp_gain=Range(0.5, 2.0, log=True),
-    lit_scale=Range(0.4, 2.5, log=True),
 )
 
 
@@ -167,22 +108,6 @@ def draw_scene(knobs: dict[str, Range], seed: int) -> tuple[SceneStyle, dict[str
     return SceneStyle(**drawn), {
         k: list(x) if isinstance(x, tuple) else x for k, x in drawn.items()
     }
-
-
-def draw_light(
-    knobs: dict[str, Range], seed: int, traverses: tuple[str, ...]
-) -> tuple[dict[str, LightStyle], dict[str, dict[str, float]]]:
-    """Each traverse's :class:`LightStyle` under the light knobs of ``knobs`` (none drawn:
-    no entry), and what was drawn."""
-    names = [k for k in LIGHT_KNOBS if k in knobs]
-    if not names:
-        return {}, {}
-    light, drawn = {}, {}
-    for t in traverses:
-        rng = np.random.default_rng([seed, 0xD0, 0x11, *t.encode()])
-        drawn[t] = {k: round(knobs[k].draw(rng), 6) for k in names}
-        light[t] = LightStyle(**drawn[t])
-    return light, drawn
 
 
 #: The scene knobs a ``city`` draws anew for every district (the others stay per route).
