@@ -17,10 +17,11 @@
 # `--max-steps`, instead of the time budget, so that a busy machine trains the same network;
 # the shipped file's provenance gives its steps), DEVICE (auto), EVPR (.venv/bin/evpr),
 # RANDOMISE (none: `evpr simulate --randomise`; sensors draws the DVS and the cameras once for
-# the route: one other sensor, not a family; docs/simulator.md), OUT (evpr/pretrained/
-# lite-synthetic.pt: where the init file is written), INIT (unset: random weights; a checkpoint,
-# an init file or 'pretrained' to continue from: `evpr train --init`; the new file's provenance
-# then holds the init's own, and its route seeds both).
+# the route: one other sensor, not a family; fleet a DVS per traverse; city the streets and
+# materials per district and the light per traverse; docs/simulator.md), OUT (evpr/pretrained/
+# lite-synthetic.pt: where the init file is written), INIT (unset: random weights; an init file
+# or 'pretrained' to continue from: `evpr train --init`; the new file's provenance then holds
+# the init's own, and the route seeds of both).
 # About 10 minutes of simulation, MINUTES of retrieval training and 6 of the re-ranker on 2 CPU
 # cores. Every stage skips work already done (delete WORK_DIR to redo it); the init file is
 # written atomically.
