@@ -39,7 +39,21 @@ OUT=${OUT:-evpr/pretrained/lite-synthetic.pt}
 RANDOMISE=${RANDOMISE:-none}
 INIT=${INIT:-}
 INIT_ARGS=()
-if [ -n "$INIT" ]; then INIT_ARGS=(--init "$INIT"); fi
+if [ -n "$INIT" ]; then
+    INIT_ARGS=(--init "$INIT")
+    # its provenance goes into the new file: refuse one without it before any work is done
+    "$PY" - "$INIT" <<'EOF'
+import sys
+
+from evpr.core.errors import EvprError
+from evpr.learning.model.init_weights import init_source_of
+
+try:
+    init_source_of(sys.argv[1])
+except EvprError as exc:
+    sys.exit(f"INIT={sys.argv[1]}: {exc}")
+EOF
+fi
 BUDGET=(--max-minutes "$MINUTES")
 if [ -n "${STEPS:-}" ]; then BUDGET=(--max-steps "$STEPS"); fi
 case " 0 1 2 " in *" $SEED "*)
