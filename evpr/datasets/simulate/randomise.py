@@ -23,7 +23,8 @@ materials) are drawn per route (in a ``city``, some per district), the light kno
 per traverse, each from its own stream.
 
 The preset ``none`` (the default) draws nothing: today's look, byte for byte. ``sensors`` and
-``fleet`` span the sensor ranges below, ``scene`` the scene and light ranges, ``full`` both
+``fleet`` span the sensor ranges below, ``scene`` the scene and light ranges, ``city`` the
+same with the district knobs per district, ``full`` the sensors and the scene
 (:data:`RANDOMISATIONS`).
 """
 
