@@ -64,7 +64,7 @@ def _plan(scene: SceneStyle, seed: int = 5, length_m: float = 400.0):
     lo, hi = -W.BACK_M, length_m + W.FAR_M
     districts = W.plan_districts(rng, lo, hi, scene)
     inter = W.plan_intersections(rng, lo, hi, scene.cross_street_spacing_scale)
-    front = W.plan_front_row(rng, lo, hi, districts, inter, scene)
+    front = W.plan_front_row(rng, lo, hi, districts, inter, [scene] * len(districts))
     bg = W.plan_bg_row(rng, lo, hi, scene.bg_tree_share)
     lamps = W.plan_lamps(rng, lo, hi, scene.lamp_spacing_scale)
     return districts, inter, front, bg, lamps

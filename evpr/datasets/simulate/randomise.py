@@ -268,8 +268,10 @@ def draw(rand: Randomisation, seed: int, traverses: tuple[str, ...]) -> Look:
     route_knobs = {k: r for k, r in knobs.items() if k not in district_ranges}
     scene, drawn_scene = draw_scene(route_knobs, seed)
     light, drawn_light = draw_light(knobs, seed, traverses)
-    drawn.update({"scene": drawn_scene} if drawn_scene else {})
-    drawn.update({"light": drawn_light} if drawn_light else {})
+    if drawn_scene:
+        drawn["scene"] = drawn_scene
+    if drawn_light:
+        drawn["light"] = drawn_light
     return Look(dvs, aps, rgb, wb, drawn, by_traverse, scene, light, district_ranges)
 
 

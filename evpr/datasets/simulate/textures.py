@@ -45,15 +45,15 @@ def _modulate(img: np.ndarray, rows: slice, tile: np.ndarray, amp: float) -> Non
         )
 
 
-def _apply_materials(world: W.World) -> None:
+def _apply_materials(p: Painter, world: W.World) -> None:
     """In place: each district's colour change on the facade and background bands and its
-    gain on the ground band, over the district's atlas columns (the first and the last
-    district reach the atlas's edges; nothing at today's values)."""
-    n, width = len(world.districts), world.atlas_rgb.shape[1]
+    gain on the ground band, over the district's atlas columns (:meth:`Painter.cols`; the
+    last district reaches the atlas's edge; nothing at today's values)."""
+    n = len(world.districts)
     for i, (a, b, _) in enumerate(world.districts):
         sc = world.scene_of(i)
-        c0 = 0 if i == 0 else int(round((a - world.s_origin) / W.RES_M))
-        c1 = width if i == n - 1 else int(round((b - world.s_origin) / W.RES_M))
+        c0, c1 = p.cols(a, b)
+        c1 = p.ncols if i == n - 1 else c1
         for names, change in (
             (("fac_l", "fac_r", "bg_l", "bg_r"), (sc.hue_deg, sc.saturation, sc.albedo_gain)),
             (("ground",), (0.0, 1.0, sc.ground_gain)),
@@ -92,7 +92,7 @@ def paint_world(world: W.World, rng: np.random.Generator) -> None:
     rgb = world.fur_rgba[..., :3].copy()
     _modulate(rgb, slice(0, rgb.shape[0]), tile, 0.08 * grain)
     world.fur_rgba[..., :3] = rgb
-    _apply_materials(world)
+    _apply_materials(p, world)
     world.atlas_y[:] = cv2.cvtColor(world.atlas_rgb, cv2.COLOR_RGB2GRAY)
     world.fur_ya[..., 0] = cv2.cvtColor(
         np.ascontiguousarray(world.fur_rgba[..., :3]), cv2.COLOR_RGB2GRAY

@@ -214,11 +214,6 @@ def district_index(districts: list[tuple[float, float, str]], s: float) -> int:
     return len(districts) - 1
 
 
-def district_at(districts: list[tuple[float, float, str]], s: float) -> str:
-    """The kind of the district that holds ``s``."""
-    return districts[district_index(districts, s)][2]
-
-
 # width range, gap range, gap probability, setback range, height range, depth range
 STYLE = {
     "commercial": ((6, 15), (0.0, 2.5), 0.35, (9.5, 10.5), (5.0, 12.0), (12, 20)),
@@ -235,17 +230,17 @@ def plan_front_row(
     s_hi: float,
     districts: list[tuple[float, float, str]],
     intersections: np.ndarray,
-    scene: SceneStyle | Sequence[SceneStyle] = SceneStyle(),
+    styles: Sequence[SceneStyle] | None = None,
 ) -> BuildingRow:
     """The front row of one side: buildings separated by gaps, none across a cross street
-    (setbacks, heights and gaps as the district's :data:`STYLE`, adjusted by ``scene``: one
-    style, or one per district)."""
+    (setbacks, heights and gaps as the district's :data:`STYLE`, adjusted by ``styles``: one
+    per district; None: today's in every one)."""
     blocked = [(c - w / 2 - 1.0, c + w / 2 + 1.0) for c, w in intersections]
     s0, s1, d, h, depth, style = [], [], [], [], [], []
     s = s_lo
     while s < s_hi:
         i = district_index(districts, s)
-        kind, st = districts[i][2], scene if isinstance(scene, SceneStyle) else scene[i]
+        kind, st = districts[i][2], SceneStyle() if styles is None else styles[i]
         wr, gr, gp, dr, hr, der = STYLE[kind]
         if kind == "park":
             s += rng.uniform(8, 20)

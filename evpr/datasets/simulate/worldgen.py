@@ -38,7 +38,7 @@ def build_world(
     rows = {}
     for side in (-1, 1):
         rows[(side, "front")] = W.plan_front_row(
-            rng, s_lo, s_hi, districts, inter, by_district or scene
+            rng, s_lo, s_hi, districts, inter, by_district or [scene] * len(districts)
         )
         rows[(side, "bg")] = W.plan_bg_row(rng, s_lo, s_hi, scene.bg_tree_share)
     lamps = W.plan_lamps(rng, s_lo, s_hi, scene.lamp_spacing_scale)
